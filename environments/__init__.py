@@ -1,0 +1,22 @@
+"""Partially observable worlds of the GateL0RD paper, their simulators and datasets.
+
+Importing this package registers the Gymnasium ids ``RobotRemoteControl-v0`` (50-step limit)
+and ``Shepherd-v0`` (100-step limit).
+"""
+
+from gymnasium.envs.registration import register, registry
+
+if "RobotRemoteControl-v0" not in registry:
+    register(
+        id="RobotRemoteControl-v0",
+        entry_point="environments.robot_remote_control:RobotRemoteControlEnv",
+        max_episode_steps=50,
+    )
+if "Shepherd-v0" not in registry:
+    register(
+        id="Shepherd-v0",
+        entry_point="environments.shepherd:ShepherdEnv",
+        max_episode_steps=100,
+    )
+
+ENV_IDS = {"rrc": "RobotRemoteControl-v0", "shepherd": "Shepherd-v0"}
