@@ -1,0 +1,89 @@
+"""The planning-task protocol (DESIGN.md 3.2) and the registry of tasks.
+
+A task glues an environment to what the planner optimises: a cost on *predicted observations*
+(so the same cost serves the oracle and every learned model), a success test on the env's
+``info``, the planning horizon and the episode length. Environments know nothing about costs
+and planners know nothing about tasks.
+
+Symbols: N = candidate action sequences, H = horizon.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import torch
+
+import environments  # noqa: F401  (registers the env ids)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Task:
+    """A planning task.
+
+    Attributes:
+        name: short name used on the command line (``rrc``, ``shepherd``).
+        env_id: registered Gymnasium id.
+        horizon: planning horizon H.
+        episode_steps: MPC steps per episode.
+        obs_dim: observation size.
+        act_dim: action size.
+        step_cost: ``[N, H, obs_dim] -> [N, H]`` cost of every predicted step.
+        success_key: the ``info`` flag that means success.
+        description: one line for ``--help`` and tables.
+    """
+
+    name: str
+    env_id: str
+    horizon: int
+    episode_steps: int
+    obs_dim: int
+    act_dim: int
+    step_cost: Callable[[torch.Tensor], torch.Tensor] = field(repr=False)
+    success_key: str
+    description: str
+
+    def make_env(self, planning: bool = True, render_mode: str | None = None) -> gym.Env:
+        """The task's env; ``planning=True`` gives the planning variant (radii x1.5)."""
+        return gym.make(
+            self.env_id,
+            planning=planning,
+            render_mode=render_mode,
+            max_episode_steps=self.episode_steps,
+        )
+
+    def cost(self, pred_obs: torch.Tensor) -> torch.Tensor:
+        """Total cost ``[N]`` of predicted observations ``[N, H, obs_dim]`` (lower is better)."""
+        if pred_obs.dim() != 3 or pred_obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"{self.name}.cost: pred_obs must be [N, H, obs_dim={self.obs_dim}], "
+                f"got {tuple(pred_obs.shape)}"
+            )
+        return self.step_cost(pred_obs).sum(dim=1)
+
+    def success(self, info: dict[str, Any]) -> bool:
+        """Whether the episode has reached the goal."""
+        return bool(info[self.success_key])
+
+
+_REGISTRY: dict[str, Callable[[], Task]] = {}
+
+
+def register_task(name: str, factory: Callable[[], Task]) -> None:
+    """Make ``get_task(name)`` return ``factory()``."""
+    _REGISTRY[name] = factory
+
+
+def task_names() -> tuple[str, ...]:
+    """Names of the registered tasks."""
+    return tuple(sorted(_REGISTRY))
+
+
+def get_task(name: str) -> Task:
+    """The task called ``name``; an unknown name lists the valid choices."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; choose one of {', '.join(task_names())}")
+    return _REGISTRY[name]()

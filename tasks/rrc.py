@@ -1,0 +1,43 @@
+"""Robot Remote Control planning (supplement B.3).
+
+Hidden: whether the agent controls the robot - the planner only ever sees the robot move after
+the agent has touched the computer, so a model has to predict the control onset.
+
+Optimised: the distance robot-goal summed over the horizon (H = 50), on predicted observations
+(robot x - 2, robot y) against the goal at (2.5, -0.5). Planning variant: computer and goal
+radii x1.5 (0.15); success = robot within 0.15 of the goal within 50 steps.
+
+Headline: ``gatelord plan --task rrc --model oracle --episodes 100`` (iCEM, N = 256).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from environments import robot_remote_control as rrc
+from tasks.base import Task, register_task
+
+GOAL_OBS = (rrc.GOAL[0] - 2.0, rrc.GOAL[1])  # goal in observation coordinates
+
+
+def step_cost(pred_obs: torch.Tensor) -> torch.Tensor:
+    """Robot-goal distance per step ``[N, H]`` from predicted observations ``[N, H, 4]``."""
+    return (pred_obs[..., 2:4] - pred_obs.new_tensor(GOAL_OBS)).norm(dim=-1)
+
+
+def make_task() -> Task:
+    """The RRC planning task."""
+    return Task(
+        name="rrc",
+        env_id="RobotRemoteControl-v0",
+        horizon=50,
+        episode_steps=50,
+        obs_dim=rrc.OBS_DIM,
+        act_dim=rrc.ACT_DIM,
+        step_cost=step_cost,
+        success_key="success",
+        description="Robot Remote Control: steer the robot into the goal area via the computer",
+    )
+
+
+register_task("rrc", make_task)
