@@ -1,0 +1,88 @@
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from planner.noise import NOISE_BACKENDS, colored_noise
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.mark.parametrize("backend", NOISE_BACKENDS)
+@pytest.mark.parametrize("beta", [0.0, 2.0, 3.0])
+def test_power_spectrum_slope_follows_beta(backend, beta):
+    x = colored_noise(beta, 512, 256, 1, _gen(1), backend=backend)[:, :, 0].double().numpy()
+    psd = (np.abs(np.fft.rfft(x, axis=1)) ** 2).mean(axis=0)  # periodogram over time
+    freqs = np.fft.rfftfreq(256)
+    slope = np.polyfit(np.log(freqs[1:]), np.log(psd[1:]), 1)[0]
+    assert slope == pytest.approx(-beta, abs=0.15)
+
+
+@pytest.mark.parametrize("backend", NOISE_BACKENDS)
+@pytest.mark.parametrize("beta", [0.0, 3.0])
+@pytest.mark.parametrize("horizon", [1, 2, 5, 64])
+def test_unit_marginal_variance_and_zero_mean(backend, beta, horizon):
+    x = colored_noise(beta, 20000, horizon, 2, _gen(2), backend=backend)
+    assert x.shape == (20000, horizon, 2)
+    var = x.double().var(dim=0)  # [H, A]: variance of each entry across samples
+    assert torch.allclose(var, torch.ones_like(var), atol=0.06)
+    assert x.double().mean().abs() < 0.03
+
+
+@pytest.mark.parametrize("backend", NOISE_BACKENDS)
+def test_time_is_the_correlated_axis(backend):
+    x = colored_noise(3.0, 4000, 20, 3, _gen(3), backend=backend).double()
+    # neighbouring steps of one series are strongly correlated ...
+    lag1 = torch.corrcoef(torch.stack([x[:, 4, 0], x[:, 5, 0]]))[0, 1]
+    assert lag1 > 0.8
+    # ... action dims are independent
+    cross = torch.corrcoef(torch.stack([x[:, 4, 0], x[:, 4, 1]]))[0, 1]
+    assert abs(cross) < 0.06
+
+
+@pytest.mark.parametrize("backend", NOISE_BACKENDS)
+def test_no_warnings_and_horizon_one(backend):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for horizon in (1, 2, 3, 50):
+            x = colored_noise(3.0, 7, horizon, 2, _gen(), backend=backend)
+            assert x.shape == (7, horizon, 2)
+            assert torch.isfinite(x).all()
+
+
+@pytest.mark.parametrize("backend", NOISE_BACKENDS)
+def test_reproducible_from_the_torch_generator(backend):
+    a = colored_noise(3.0, 5, 10, 2, _gen(7), backend=backend)
+    b = colored_noise(3.0, 5, 10, 2, _gen(7), backend=backend)
+    c = colored_noise(3.0, 5, 10, 2, _gen(8), backend=backend)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+    g = _gen(7)
+    first, second = (colored_noise(3.0, 5, 10, 2, g, backend=backend) for _ in range(2))
+    assert not torch.equal(first, second)  # the generator advances
+
+
+def test_dtype_option():
+    x = colored_noise(2.0, 3, 4, 2, _gen(), dtype=torch.float64)
+    assert x.dtype == torch.float64
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(beta=-1.0), "beta must be a finite number >= 0"),
+        (dict(beta=float("nan")), "beta"),
+        (dict(num_samples=0), "num_samples must be an integer >= 1"),
+        (dict(horizon=0), "horizon must be an integer >= 1, got 0"),
+        (dict(act_dim=1.5), "act_dim"),
+        (dict(backend="scipy"), "backend must be one of"),
+    ],
+)
+def test_validation(kwargs, match):
+    args = dict(beta=3.0, num_samples=4, horizon=5, act_dim=2, generator=_gen())
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        colored_noise(**args)
