@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 import environments  # noqa: F401  (registers the env ids)
@@ -34,6 +35,7 @@ class Task:
         step_cost: ``[N, H, obs_dim] -> [N, H]`` cost of every predicted step.
         success_key: the ``info`` flag that means success.
         description: one line for ``--help`` and tables.
+        visuals: how to draw the task (Rerun logs), or None.
     """
 
     name: str
@@ -45,6 +47,7 @@ class Task:
     step_cost: Callable[[torch.Tensor], torch.Tensor] = field(repr=False)
     success_key: str
     description: str
+    visuals: Visuals | None = field(default=None, repr=False)
 
     def make_env(self, planning: bool = True, render_mode: str | None = None) -> gym.Env:
         """The task's env; ``planning=True`` gives the planning variant (radii x1.5)."""
@@ -67,6 +70,40 @@ class Task:
     def success(self, info: dict[str, Any]) -> bool:
         """Whether the episode has reached the goal."""
         return bool(info[self.success_key])
+
+
+Color = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Static geometry of one episode for drawing (arena units).
+
+    Attributes:
+        boxes: name -> (min corner [2], size [2], colour) of walls, rooms, the stable.
+        discs: name -> (centre [2], radius, colour) of computer, goal, lever, ...
+    """
+
+    boxes: dict[str, tuple[tuple[float, float], tuple[float, float], Color]]
+    discs: dict[str, tuple[tuple[float, float], float, Color]]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Visuals:
+    """How to draw a task: scene, object colours and object positions from observations.
+
+    Attributes:
+        scene: env -> :class:`Scene` after ``reset``.
+        colors: object name -> colour.
+        positions: observations ``[..., obs_dim]`` -> {object: ``[..., 2]`` arena units}, NaN
+            where an object is not observed (the masked sheep).
+        true_positions: env -> {object: ``[2]``} from the env's full (hidden) state.
+    """
+
+    scene: Callable[[gym.Env], Scene]
+    colors: dict[str, Color]
+    positions: Callable[[np.ndarray], dict[str, np.ndarray]]
+    true_positions: Callable[[gym.Env], dict[str, np.ndarray]]
 
 
 _REGISTRY: dict[str, Callable[[], Task]] = {}

@@ -12,10 +12,12 @@ Headline: ``gatelord plan --task rrc --model oracle --episodes 100`` (iCEM, N = 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from environments import _render
 from environments import robot_remote_control as rrc
-from tasks.base import Task, register_task
+from tasks.base import Scene, Task, Visuals, register_task
 
 GOAL_OBS = (rrc.GOAL[0] - 2.0, rrc.GOAL[1])  # goal in observation coordinates
 
@@ -23,6 +25,39 @@ GOAL_OBS = (rrc.GOAL[0] - 2.0, rrc.GOAL[1])  # goal in observation coordinates
 def step_cost(pred_obs: torch.Tensor) -> torch.Tensor:
     """Robot-goal distance per step ``[N, H]`` from predicted observations ``[N, H, 4]``."""
     return (pred_obs[..., 2:4] - pred_obs.new_tensor(GOAL_OBS)).norm(dim=-1)
+
+
+def scene(env) -> Scene:
+    """Rooms, computer and goal area of the (planning) env."""
+    base = env.unwrapped
+    boxes = {
+        f"{name}_room": ((x0, y0), (x1 - x0, y1 - y0), _render.DARK)
+        for name, ((x0, x1), (y0, y1)) in (("agent", rrc.AGENT_ROOM), ("robot", rrc.ROBOT_ROOM))
+    }
+    discs = {
+        "computer": (rrc.COMPUTER, base.control_radius, _render.YELLOW),
+        "goal": (rrc.GOAL, base.goal_radius, _render.GREEN),
+    }
+    return Scene(boxes=boxes, discs=discs)
+
+
+def positions(obs: np.ndarray) -> dict[str, np.ndarray]:
+    """Agent and robot positions ``[..., 2]`` in arena units from observations ``[..., 4]``."""
+    return {"agent": obs[..., 0:2], "robot": obs[..., 2:4] + np.array([2.0, 0.0])}
+
+
+def true_positions(env) -> dict[str, np.ndarray]:
+    """Agent and robot positions from the env's state."""
+    state = env.unwrapped.get_state()
+    return {"agent": state.agent[0].numpy(), "robot": state.robot[0].numpy()}
+
+
+VISUALS = Visuals(
+    scene=scene,
+    colors={"agent": _render.PINK, "robot": _render.BLUE},
+    positions=positions,
+    true_positions=true_positions,
+)
 
 
 def make_task() -> Task:
@@ -37,6 +72,7 @@ def make_task() -> Task:
         step_cost=step_cost,
         success_key="success",
         description="Robot Remote Control: steer the robot into the goal area via the computer",
+        visuals=VISUALS,
     )
 
 

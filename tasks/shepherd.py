@@ -14,10 +14,12 @@ Headline: ``gatelord plan --task shepherd --model checkpoints/shepherd-gatelord.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from environments import _render
 from environments import shepherd as shp
-from tasks.base import Task, register_task
+from tasks.base import Scene, Task, Visuals, register_task
 
 MAX_STEP_COST = 2.0
 ABOVE_GATE_PENALTY = 2.0
@@ -34,6 +36,48 @@ def step_cost(pred_obs: torch.Tensor) -> torch.Tensor:
     return torch.clamp(ABOVE_GATE_PENALTY * above + dist, max=MAX_STEP_COST)
 
 
+def scene(env) -> Scene:
+    """Field, stable, this episode's wall, gate and lever."""
+    base = env.unwrapped
+    wall = float(base.get_state().wall[0])
+    (fx0, fx1), (fy0, fy1) = shp.FIELD
+    gx0, gx1 = shp.GATE_X
+    boxes = {
+        "field": ((fx0, fy0), (fx1 - fx0, fy1 - fy0), _render.DARK),
+        "stable": ((gx0, 0.0), (gx1 - gx0, shp.SHEEP_START_Y), _render.DARK),
+        "wall": ((gx0, 0.0), (gx1 - gx0, wall), _render.ORANGE),
+        "gate": ((gx0, -0.05), (gx1 - gx0, 0.05), _render.BROWN),
+    }
+    discs = {"lever": (shp.LEVER, base.lever_radius, _render.YELLOW)}
+    return Scene(boxes=boxes, discs=discs)
+
+
+def _world(p: np.ndarray) -> np.ndarray:
+    return np.stack([p[..., 0] * 2.0 + 1.0, p[..., 1]], axis=-1)
+
+
+def positions(obs: np.ndarray) -> dict[str, np.ndarray]:
+    """Agent, sheep and cage ``[..., 2]`` in arena units; the masked sheep is NaN."""
+    sheep = _world(obs[..., 2:4])
+    masked = obs[..., 3] > 1.0
+    sheep = np.where(masked[..., None], np.nan, sheep)
+    return {"agent": _world(obs[..., 0:2]), "sheep": sheep, "cage": _world(obs[..., 4:6])}
+
+
+def true_positions(env) -> dict[str, np.ndarray]:
+    """Agent, sheep (also while hidden) and cage from the env's state."""
+    s = env.unwrapped.get_state()
+    return {"agent": s.agent[0].numpy(), "sheep": s.sheep[0].numpy(), "cage": s.cage[0].numpy()}
+
+
+VISUALS = Visuals(
+    scene=scene,
+    colors={"agent": _render.PINK, "sheep": _render.CYAN, "cage": _render.PURPLE},
+    positions=positions,
+    true_positions=true_positions,
+)
+
+
 def make_task() -> Task:
     """The Shepherd planning task."""
     return Task(
@@ -46,6 +90,7 @@ def make_task() -> Task:
         step_cost=step_cost,
         success_key="caught",
         description="Shepherd: open the gate and catch the hidden sheep in the cage",
+        visuals=VISUALS,
     )
 
 

@@ -1,0 +1,186 @@
+"""Planning jobs: a task + a model (oracle, random or a checkpoint) + an optimizer -> results.
+
+:func:`plan_task` is what ``gatelord plan`` runs; it returns the results dict of DESIGN.md 3.3
+(schema version, task, model, checkpoint hash, seeds, per-episode records, success rate with a
+95% Wilson interval, ms per planning step) that ``gatelord table`` aggregates.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from environments.oracle import OracleModel
+from planner import OPTIMIZERS, make_optimizer, run_episodes, summarize
+from tasks.base import Task, get_task
+
+logger = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+MODEL_KEYWORDS = ("oracle", "random")
+PLANNER_CHOICES = tuple(sorted(OPTIMIZERS))
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 hex digest of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]]:
+    """The model for ``spec``: ``oracle``, ``random`` or a checkpoint path.
+
+    Returns:
+        (model implementing the rollout protocol, description dict for the results).
+    """
+    if spec in MODEL_KEYWORDS:
+        return OracleModel(env), {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
+    path = Path(spec)
+    if not path.exists():
+        raise ValueError(
+            f"--model must be 'oracle', 'random' or a checkpoint file; {spec!r} does not exist"
+        )
+    from world_models.checkpoint import load_checkpoint
+
+    model, meta = load_checkpoint(path, task=task.name, obs_dim=task.obs_dim, act_dim=task.act_dim)
+    model.eval()
+    info = {
+        "model": model.config.model_type,
+        "checkpoint": str(path),
+        "checkpoint_sha256": file_sha256(path),
+        "checkpoint_summary": meta.get("summary", {}),
+    }
+    return model, info
+
+
+def plan_task(
+    task_name: str,
+    model_spec: str,
+    *,
+    planner: str = "icem",
+    episodes: int = 20,
+    seed: int = 0,
+    population: int | None = None,
+    horizon: int | None = None,
+    iterations: int | None = None,
+    elites: int | None = None,
+    rerun: str | Path | None = None,
+    on_episode: Callable[[Any], None] | None = None,
+) -> dict[str, Any]:
+    """Plan ``episodes`` episodes of a task and return the results dict.
+
+    Args:
+        task_name: ``rrc`` or ``shepherd``.
+        model_spec: ``oracle``, ``random`` (random actions) or a checkpoint path.
+        planner: optimizer name (``icem``, ``cem``, ``random_shooting``, ``random``).
+        episodes: number of episodes (> 0); episode ``i`` uses env seed ``seed * 1000 + i``.
+        seed: base seed.
+        population: candidates per iteration N (default 256).
+        horizon: planning horizon (default: the task's).
+        iterations: optimizer iterations (iCEM/CEM; default 3).
+        elites: number of elites (default 10).
+        rerun: write a Rerun recording of every episode to this ``.rrd`` file.
+        on_episode: called with each ``EpisodeRecord``.
+
+    Raises:
+        ValueError: bad settings, before any episode runs.
+    """
+    task = get_task(task_name)
+    if planner not in OPTIMIZERS:
+        raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(PLANNER_CHOICES)}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes}")
+    horizon = task.horizon if horizon is None else horizon
+    if horizon < 2:
+        raise ValueError(f"horizon must be >= 2, got {horizon}")
+    if model_spec == "random":
+        planner = "random"
+    overrides: dict[str, Any] = {}
+    if planner != "random":
+        if population is not None:
+            overrides["num_samples"] = population
+        if elites is not None:
+            overrides["num_elites"] = elites
+        if iterations is not None and planner in ("icem", "cem"):
+            overrides["num_iterations"] = iterations
+        n, e = overrides.get("num_samples", 256), overrides.get("num_elites", 10)
+        if planner in ("icem", "cem") and n < e:
+            raise ValueError(f"population ({n}) must be >= the number of elites ({e})")
+    env = task.make_env(planning=True)
+    low = torch.as_tensor(env.action_space.low, dtype=torch.float32)
+    high = torch.as_tensor(env.action_space.high, dtype=torch.float32)
+    optimizer = make_optimizer(
+        planner, horizon=horizon, action_low=low, action_high=high,
+        generator=torch.Generator().manual_seed(seed), **overrides,
+    )  # fmt: skip
+    model, model_info = load_planning_model(model_spec, task, env)
+    seeds = [seed * 1000 + i for i in range(episodes)]
+    recorder = None
+    if rerun is not None:
+        from tasks.recording import EpisodeRecorder
+
+        recorder = EpisodeRecorder(task, rerun)
+    episode_index = [0]
+    on_step = None if recorder is None else (lambda step: recorder.log_step(step, env))
+
+    def episode_done(record):
+        if recorder is not None:
+            recorder.end_episode(record)
+            episode_index[0] += 1
+        if on_episode is not None:
+            on_episode(record)
+
+    start = time.perf_counter()
+    records = []
+    try:
+        for s in seeds:
+            if recorder is not None:
+                # reset here only to draw the scene; run_episode resets with the same seed
+                env.reset(seed=s)
+                recorder.start_episode(episode_index[0], s, env)
+            records += run_episodes(
+                env, model, task, optimizer, seeds=[s], on_step=on_step,
+                on_episode=episode_done, record_predictions=recorder is not None,
+            )  # fmt: skip
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = summarize(records)
+    results = {
+        "schema_version": SCHEMA_VERSION,
+        "kind": "plan",
+        "task": task.name,
+        **model_info,
+        "planner": planner,
+        "planner_config": {"horizon": horizon, **overrides},
+        "seed": seed,
+        "seeds": seeds,
+        **summary,
+        "wall_s": time.perf_counter() - start,
+        "episodes": [r.to_dict() for r in records],
+        "torch_threads": torch.get_num_threads(),
+    }
+    return results
+
+
+def write_json(results: dict[str, Any], path: str | Path) -> Path:
+    """Write results JSON atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(results, f, indent=2)
+    os.replace(tmp, path)
+    return path

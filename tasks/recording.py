@@ -1,0 +1,147 @@
+"""Rerun recordings of planning episodes (``gatelord plan --rerun OUT.rrd``).
+
+Per episode ``e`` the recording holds, under ``episode_{e:03d}/``:
+
+* ``world/scene/*`` - the static arena (rooms or field, stable, wall, gate, computer, goal,
+  lever) as boxes and discs;
+* ``world/true/{object}`` - the true position of every object at every env step (also the
+  occluded sheep, read from the env's hidden state);
+* ``world/plan/best/{object}`` and ``world/plan/elites/{object}`` - the predicted trajectory of
+  the best plan and of a few elites as line strips;
+* ``plan/best_cost``, ``plan/ms`` - the best plan's predicted cost and the planning time;
+* ``env/{flag}`` - the hidden flags from ``info`` (0/1), e.g. ``controlled``, ``gate_open``;
+* ``model/gates_open`` and ``model/latent/h{i}`` - for models with gates / latent states
+  (GateL0RD): the number of gates open and each latent dimension after the real input of the
+  step, as time series.
+
+Time lines: ``step`` (env step within the episode) and ``env_step`` (across episodes).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasks.base import Task
+
+_POINT_RADIUS = 0.04
+
+
+class EpisodeRecorder:
+    """Write planning episodes of one task to an ``.rrd`` file.
+
+    Args:
+        task: the task being planned (must have ``visuals``).
+        path: the ``.rrd`` file to write.
+        application_id: Rerun application id shown in the viewer.
+    """
+
+    def __init__(self, task: Task, path: str | Path, application_id: str = "gatelord"):
+        os.environ.setdefault("RERUN_DISABLE_ANALYTICS", "1")
+        import rerun as rr
+
+        if task.visuals is None:
+            raise ValueError(f"EpisodeRecorder: task {task.name!r} has no visuals to record")
+        self._rr = rr
+        self.task = task
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(application_id)
+        self.rec.save(str(self.path))
+        self._episode = 0
+        self._env_step = 0
+
+    def _time(self, step: int) -> None:
+        self.rec.set_time("step", sequence=step)
+        self.rec.set_time("env_step", sequence=self._env_step)
+
+    def start_episode(self, index: int, seed: int, env: Any) -> None:
+        """Log the static scene and the start positions of episode ``index``."""
+        rr, v = self._rr, self.task.visuals
+        self._episode = index
+        root = self._root
+        scene = v.scene(env)
+        for name, (mins, sizes, color) in scene.boxes.items():
+            self.rec.log(
+                f"{root}/world/scene/{name}",
+                rr.Boxes2D(mins=[mins], sizes=[sizes], colors=[color]),
+                static=True,
+            )
+        for name, (center, radius, color) in scene.discs.items():
+            self.rec.log(
+                f"{root}/world/scene/{name}",
+                rr.Points2D([center], radii=radius, colors=[color], labels=[name]),
+                static=True,
+            )
+        self.rec.log(
+            f"{root}/seed", rr.TextDocument(f"task {self.task.name}, seed {seed}"), static=True
+        )
+        self._time(0)
+        self._log_true(env)
+
+    @property
+    def _root(self) -> str:
+        return f"episode_{self._episode:03d}"
+
+    def _log_true(self, env: Any) -> None:
+        rr, v = self._rr, self.task.visuals
+        for name, pos in v.true_positions(env).items():
+            self.rec.log(
+                f"{self._root}/world/true/{name}",
+                rr.Points2D([pos], radii=_POINT_RADIUS, colors=[v.colors[name]], labels=[name]),
+            )
+
+    def log_step(self, step: Any, env: Any) -> None:
+        """Log one MPC step (a ``planner.StepRecord``) after the env has stepped."""
+        rr, v = self._rr, self.task.visuals
+        self._env_step += 1
+        self._time(step.t + 1)
+        root = self._root
+        self._log_true(env)
+        self.rec.log(f"{root}/plan/best_cost", rr.Scalars(float(step.plan.best_cost)))
+        self.rec.log(f"{root}/plan/ms", rr.Scalars(float(step.plan_ms)))
+        for key, value in step.info.items():
+            if isinstance(value, bool | np.bool_):
+                self.rec.log(f"{root}/env/{key}", rr.Scalars(float(value)))
+        pred = step.prediction
+        if pred is None:
+            return
+        obs = pred.obs.detach().cpu().numpy()  # [k, H, obs_dim]
+        start = v.positions(step.obs[None, None])  # {obj: [1, 1, 2]}
+        for name, traj in v.positions(obs).items():  # {obj: [k, H, 2]}
+            strips = np.concatenate([np.repeat(start[name], len(traj), 0), traj], axis=1)
+            strips = [s[np.isfinite(s).all(-1)] for s in strips]
+            color = v.colors[name]
+            self.rec.log(
+                f"{root}/world/plan/best/{name}",
+                rr.LineStrips2D(strips[:1], colors=[color], radii=0.01),
+            )
+            if len(strips) > 1:
+                faded = tuple(int(c * 0.4 + 255 * 0.6) for c in color)
+                self.rec.log(
+                    f"{root}/world/plan/elites/{name}",
+                    rr.LineStrips2D(strips[1:], colors=[faded], radii=0.005),
+                )
+        if pred.gates is not None:
+            gates = pred.gates[0, 0].detach().cpu().numpy()  # [L] at the executed real input
+            self.rec.log(f"{root}/model/gates_open", rr.Scalars(float((gates > 0).sum())))
+        if pred.latent is not None:
+            latent = pred.latent[0, 0].detach().cpu().numpy()  # [L]
+            for i, h in enumerate(latent):
+                self.rec.log(f"{root}/model/latent/h{i}", rr.Scalars(float(h)))
+
+    def end_episode(self, record: Any) -> None:
+        """Log the outcome of the episode (a ``planner.EpisodeRecord``)."""
+        self.rec.log(
+            f"{self._root}/outcome",
+            self._rr.TextDocument(f"success={record.success} after {record.steps} steps"),
+            static=True,
+        )
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self.rec.flush()
+        self.rec.disconnect()
