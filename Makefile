@@ -6,7 +6,13 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 1
 export RERUN_DISABLE_ANALYTICS := 1
 
-.PHONY: setup demo test test-slow data figures bench clean
+MODELS := gatelord gru lstm elman
+CHECKPOINTS := $(foreach t,rrc shepherd,$(foreach m,$(MODELS),checkpoints/$(t)-$(m).pt))
+SEEDS := 0 1 2
+EPISODES ?= 20
+GATELORD := $(VENV)/bin/gatelord
+
+.PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning
 
 setup: $(STAMP)
 
@@ -17,12 +23,44 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-demo: $(STAMP) data
+# Main job: plan 20 Shepherd episodes with the bundled GateL0RD checkpoint, log them to Rerun.
+demo: $(STAMP)
+	$(GATELORD) plan --task shepherd --model checkpoints/shepherd-gatelord.pt --episodes 20 \
+		--json results/demo/shepherd-gatelord.json --rerun results/demo/shepherd-gatelord.rrd
 
-data: $(STAMP)
-	$(VENV)/bin/gatelord generate --task rrc --dataset time --out data/rrc-time
-	$(VENV)/bin/gatelord generate --task rrc --dataset random --out data/rrc-random
-	$(VENV)/bin/gatelord generate --task shepherd --out data/shepherd
+data: data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json
+
+data/rrc-time/meta.json: | $(STAMP)
+	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time
+data/rrc-random/meta.json: | $(STAMP)
+	$(GATELORD) generate --task rrc --dataset random --out data/rrc-random
+data/shepherd/meta.json: | $(STAMP)
+	$(GATELORD) generate --task shepherd --out data/shepherd
+
+# The bundled checkpoints: short schedule, seed 0 (run with `make -j2 checkpoints`).
+checkpoints: $(CHECKPOINTS)
+
+checkpoints/rrc-%.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) train --task rrc --model $* --data data/rrc-time --gen-data data/rrc-random \
+		--seed 0 --out runs/rrc-$*-s0/model.pt
+	cp runs/rrc-$*-s0/model.pt $@
+
+checkpoints/shepherd-%.pt: | data/shepherd/meta.json
+	$(GATELORD) train --task shepherd --model $* --data data/shepherd --seed 0 \
+		--out runs/shepherd-$*-s0/model.pt
+	cp runs/shepherd-$*-s0/model.pt $@
+
+# Plan with every bundled checkpoint, the oracle and random actions on both tasks (3 seeds
+# x $(EPISODES) episodes each) and write results/planning/table.{md,csv,png}.
+reproduce-planning: $(STAMP)
+	mkdir -p results/planning
+	for task in rrc shepherd; do for seed in $(SEEDS); do \
+		for model in oracle random $(foreach m,$(MODELS),checkpoints/$$task-$(m).pt); do \
+			name=$$(basename $$model .pt); \
+			$(GATELORD) -q plan --task $$task --model $$model --episodes $(EPISODES) --seed $$seed \
+				--json results/planning/$$task-$${name#$$task-}-s$$seed.json || exit 1; \
+		done; done; done
+	$(GATELORD) table results/planning/*-s*.json --out results/planning/table --plot
 
 test: $(STAMP)
 	$(VENV)/bin/pytest

@@ -16,6 +16,7 @@ from pathlib import Path
 logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd")
+MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
 
 class UserError(Exception):
@@ -96,6 +97,153 @@ def cmd_generate(args: argparse.Namespace) -> int:
     stats = load_meta(out)["statistics"]
     logger.info("wrote %s in %.1f s; statistics %s", out, time.perf_counter() - start, stats)
     print(f"dataset {out} ({config.task}/{policy}, sizes {config.sizes}): {stats}")
+    return 0
+
+
+# --- train --------------------------------------------------------------------------------
+def _load_sequences(folder: Path, split: str, task: str):
+    """One split of a dataset folder as ``SequenceData``, checking the dataset's task."""
+    from environments.datasets import load_meta, load_split
+    from world_models.data import SequenceData
+
+    meta = load_meta(folder)
+    if meta["task"] != task:
+        raise UserError(f"dataset {folder} is for task {meta['task']!r}, not {task!r}")
+    return SequenceData.from_arrays(load_split(folder, split, meta)), meta
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a world model with scheduled sampling; keep the best checkpoint atomically."""
+    import dataclasses
+
+    from world_models.config import default_model_config
+    from world_models.model import build_model
+    from world_models.train import default_train_config, train
+
+    _set_threads(args.threads)
+    train_data, meta = _load_sequences(args.data, "train", args.task)
+    val_data, _ = _load_sequences(args.data, "val", args.task)
+    gen_data = _load_sequences(args.gen_data, "val", args.task)[0] if args.gen_data else None
+    if args.train_size:
+        train_data = train_data.subset(slice(0, args.train_size))
+    if args.val_size:
+        val_data = val_data.subset(slice(0, args.val_size))
+        gen_data = gen_data.subset(slice(0, args.val_size)) if gen_data is not None else None
+    overrides = {"impl": args.impl} if args.impl else {}
+    if args.no_init:
+        overrides["use_init"] = False
+    if args.gate:
+        overrides["gate"] = args.gate
+    model_config = default_model_config(args.task, args.model, **overrides)
+    train_overrides = {
+        k: v
+        for k, v in (
+            ("epochs", args.epochs),
+            ("lr", args.lr),
+            ("gate_lambda", args.gate_lambda),
+            ("ss_decay", args.ss_decay),
+        )
+        if v is not None
+    }
+    config = default_train_config(
+        args.task, args.model, args.schedule, seed=args.seed, **train_overrides
+    )
+    import torch
+
+    torch.manual_seed(args.seed)
+    model = build_model(model_config)
+    logger.info(
+        "training %s on %s (%s) -> %s; %s",
+        args.model,
+        args.data,
+        meta["policy"],
+        args.out,
+        dataclasses.asdict(config),
+    )
+    bar = _progress_bar(config.epochs, f"train {args.task}/{args.model}", "epoch")
+
+    def progress(p: dict) -> None:
+        bar.update(p["epoch"] - bar.n)
+
+        def fmt(v):
+            return "-" if v is None else f"{v:.2e}"
+
+        bar.set_postfix(
+            loss=fmt(p["loss"]),
+            val=fmt(p["val_mse"]),
+            gen=fmt(p.get("gen_mse")),
+            gate=fmt(p.get("gate_open_rate")),
+            p=f"{p['teacher_prob']:.3f}",
+        )
+
+    with bar:
+        result = train(
+            model,
+            train_data,
+            val_data,
+            config,
+            out=args.out,
+            task=args.task,
+            resume=args.resume,
+            progress=progress,
+            gen_data=gen_data,
+        )
+    print(
+        f"best checkpoint {result.checkpoint}: epoch {result.best_epoch}, val MSE "
+        f"{result.best_val_mse:.3e}, {result.seconds_per_epoch:.2f} s/epoch"
+    )
+    return 0
+
+
+# --- evaluate -------------------------------------------------------------------------------
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Score a checkpoint: autoregressive MSE per split, gate statistics, latent plots."""
+    from environments.datasets import load_meta
+    from world_models.checkpoint import load_checkpoint
+    from world_models.evaluate import evaluate_model
+
+    _set_threads(args.threads)
+    task = load_meta(args.data)["task"]
+    model, ckpt = load_checkpoint(args.model, task=task)
+    model.eval()
+    splits = {"test": _load_sequences(args.data, "test", task)[0]}
+    if args.gen_data:
+        splits["generalization"] = _load_sequences(args.gen_data, "test", task)[0]
+    if args.size:
+        splits = {k: v.subset(slice(0, args.size)) for k, v in splits.items()}
+    event = {"rrc": "controlled", "shepherd": "gate_open"}[task]
+    result = evaluate_model(model, splits, event=event, task=task, checkpoint=Path(args.model))
+    for name, scores in result["splits"].items():
+        line = f"{task} {model.config.model_type} {name}: MSE {scores['mse']:.3e}"
+        gates = scores.get("gates")
+        if gates and gates.get("table"):
+            t = gates["table"]
+            line += (
+                f"; gates vs {event} onset: hits {t['hits']:.3f}, misses {t['misses']:.3f}, "
+                f"false alarms {t['false_alarms']:.3f}, correct rejections "
+                f"{t['correct_rejections']:.3f}"
+            )
+        if scores.get("latent"):
+            line += f"; latent dims changed {scores['latent'].get('dims_changed')}"
+        print(line)
+    if args.json:
+        from tasks.planning import write_json
+
+        write_json(result, args.json)
+        logger.info("wrote %s", args.json)
+    if args.plots:
+        from world_models.plots import plot_latents, plot_training_curves
+
+        args.plots.mkdir(parents=True, exist_ok=True)
+        data = splits.get("generalization", splits["test"])
+        onset = data.event(event)[:, -1].nonzero().flatten()[:2].tolist()
+        quiet = (~data.event(event)[:, -1]).nonzero().flatten()[:1].tolist()
+        if model.config.model_type != "oracle":
+            path = plot_latents(model, data, onset + quiet, args.plots / "latents.png", event=event)
+            logger.info("wrote %s", path)
+        history = ckpt.get("summary", {}).get("history")
+        if history:
+            logger.info("wrote %s", plot_training_curves(history, args.plots / "training.png"))
     return 0
 
 
@@ -196,6 +344,55 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser(
+        "train",
+        help="train a world model",
+        description="Train GateL0RD or a baseline RNN with scheduled sampling (p_i = max(decay^i, "
+        "p_min)), Adam and gradient clipping as in supplement B.1; the model with the best "
+        "autoregressive validation MSE is kept at --out (written atomically). The default "
+        "'short' schedule fits this 2-core machine; 'paper' uses the supplement's epochs.",
+    )
+    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--model", required=True, choices=MODEL_CHOICES, help="model type")
+    p.add_argument("--data", required=True, type=Path, help="dataset folder (train/val)")
+    p.add_argument(
+        "--gen-data",
+        type=Path,
+        default=None,
+        help="generalisation dataset (e.g. RRC D_random); its val split is scored as gen MSE",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed for init, batches and sampling")
+    p.add_argument("--out", required=True, type=Path, help="checkpoint .pt to write")
+    p.add_argument("--schedule", choices=("short", "paper"), default="short")
+    p.add_argument("--epochs", type=_positive_int, default=None, help="override the epochs")
+    p.add_argument("--lr", type=float, default=None, help="override the learning rate")
+    p.add_argument("--gate-lambda", type=float, default=None, help="override the L0 weight")
+    p.add_argument("--ss-decay", type=float, default=None, help="scheduled-sampling decay k")
+    p.add_argument("--impl", choices=("fused", "reference"), default=None, help="GateL0RD path")
+    p.add_argument("--gate", choices=("retanh", "sigmoid", "heaviside"), default=None)
+    p.add_argument("--no-init", action="store_true", help="no f_init: h_0 = 0")
+    p.add_argument("--train-size", type=_positive_int, default=None, help="use the first N")
+    p.add_argument("--val-size", type=_positive_int, default=None, help="use the first N")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate a checkpoint",
+        description="Autoregressive prediction MSE on the test split of --data (and of "
+        "--gen-data as 'generalization'), gate openings against the hidden event onsets "
+        "(supplement Table 2), latent dimensions used, and optional PNG plots.",
+    )
+    p.add_argument("--model", required=True, type=Path, help="checkpoint .pt")
+    p.add_argument("--data", required=True, type=Path, help="dataset folder (test split)")
+    p.add_argument("--gen-data", type=Path, default=None, help="generalisation dataset")
+    p.add_argument("--size", type=_positive_int, default=None, help="use the first N sequences")
+    p.add_argument("--json", type=Path, default=None, help="write the scores as JSON")
+    p.add_argument("--plots", type=Path, default=None, help="folder for latent/training PNGs")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.set_defaults(func=cmd_evaluate)
 
     from planner import OPTIMIZERS
 
