@@ -1,0 +1,145 @@
+"""Training-step and rollout speed of the world models, in one process on one thread.
+
+Usage::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world_models.py [--repeats 15]
+        [--rounds 3] [--compile]
+
+Training step = forward + backward + Adam step with RRC sizes, B=128, T=49, teacher_prob 0.5,
+training mode (gate noise on), gate_reg weight 1e-3. Each configuration is timed in ``--rounds``
+interleaved rounds of ``--repeats`` steps after warm-up; the median step is printed, so a busy
+neighbour on the shared cores skews every configuration alike. Rollout throughput: N=256, H=100
+from an observed state, in rollouts (candidate sequences) per second.
+
+``--compile`` also times ``torch.compile`` of the whole unrolled training forward for GateL0RD
+(reference cell) and GRU; compilation takes minutes and is reported separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+from world_models import MODEL_TYPES, build_model, default_model_config
+
+B, T, N, H = 128, 49, 256, 100
+
+
+def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(B, T + 1, 4, generator=g) * 2 - 1
+    act = torch.rand(B, T, 2, generator=g) * 2 - 1
+    return obs, act
+
+
+def _train_step_fn(model, forward=None):
+    obs, act = _data()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-4)
+    gen = torch.Generator().manual_seed(1)
+    forward = forward or model
+
+    def step() -> None:
+        out = forward(obs, act, teacher_prob=0.5, generator=gen)
+        loss = F.mse_loss(out.pred_obs, obs[:, 1:]) + 1e-3 * out.gate_reg
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
+        opt.step()
+
+    return step
+
+
+def _time(fn, repeats: int) -> list[float]:
+    """CPU seconds of the process per call (a busy neighbour inflates wall time, not this)."""
+    out = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        fn()
+        out.append(time.process_time() - t0)
+    return out
+
+
+def _bench_train(configs: dict[str, object], repeats: int, rounds: int) -> dict[str, float]:
+    steps = {}
+    for name, cfg in configs.items():
+        torch.manual_seed(0)
+        steps[name] = _train_step_fn(build_model(cfg).train())
+        _time(steps[name], 3)  # warm-up
+    samples: dict[str, list[float]] = {name: [] for name in configs}
+    for _ in range(rounds):
+        for name, step in steps.items():
+            samples[name] += _time(step, repeats)
+    return {name: statistics.median(s) * 1e3 for name, s in samples.items()}
+
+
+def _bench_rollout(model_type: str, repeats: int) -> float:
+    torch.manual_seed(0)
+    model = build_model(default_model_config("rrc", model_type)).eval()
+    obs, act = _data()
+    state = model.observe(obs[0, :6], act[0, :5])
+    seqs = torch.rand(N, H, 2) * 2 - 1
+    model.rollout(obs[0, 5], seqs, state)
+    times = _time(lambda: model.rollout(obs[0, 5], seqs, state), repeats)
+    return N / statistics.median(times)
+
+
+def _bench_compile(repeats: int) -> None:
+    from world_models.model import SequenceOutput
+
+    for model_type in ("gatelord", "gru"):
+        torch.manual_seed(0)
+        model = build_model(default_model_config("rrc", model_type, impl="reference")).train()
+        core = model._unroll
+        compiled = torch.compile(core, dynamic=False)
+
+        def forward(obs, act, teacher_prob, generator, model=model, compiled=compiled):
+            model._unroll = compiled
+            try:
+                return SequenceOutput(*model(obs, act, teacher_prob=teacher_prob,
+                                             generator=generator))
+            finally:
+                del model._unroll
+
+        step = _train_step_fn(model, forward)
+        t0 = time.perf_counter()
+        step()
+        compile_s = time.perf_counter() - t0
+        _time(step, 3)
+        ms = statistics.median(_time(step, repeats)) * 1e3
+        print(f"  compiled {model_type:9s} train step {ms:7.2f} ms   (compile {compile_s:.0f} s)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--compile", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"B={B} T={T} RRC sizes, teacher_prob 0.5")
+    configs = {}
+    for model_type in MODEL_TYPES:
+        impls = ("reference", "fused") if model_type == "gatelord" else ("fused",)
+        for impl in impls:
+            configs[f"{model_type}/{impl}"] = default_model_config("rrc", model_type, impl=impl)
+    ms = _bench_train(configs, args.repeats, args.rounds)
+    print("training step (forward + backward + clip + Adam), median ms:")
+    for name, value in ms.items():
+        print(f"  {name:20s} {value:7.2f} ms")
+    print(f"ratio GateL0RD(fused) / GRU          = {ms['gatelord/fused'] / ms['gru/fused']:.2f}")
+    print(f"ratio GateL0RD(reference) / (fused)  = "
+          f"{ms['gatelord/reference'] / ms['gatelord/fused']:.2f}")
+    print(f"rollout throughput, N={N} H={H}, eval, rollouts/s:")
+    for model_type in MODEL_TYPES:
+        print(f"  {model_type:9s} {_bench_rollout(model_type, args.repeats):9.0f}")
+    if args.compile:
+        _bench_compile(args.repeats)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,161 @@
+"""Configuration of the world models (DESIGN.md 6, supplement B.1-B.5, C).
+
+One frozen, keyword-only dataclass, :class:`ModelConfig`, describes every model type: the shared
+wrapper (f_init, f_pre, recurrent core, f_post) and the options of each core. It round-trips
+through plain JSON-able dicts (:meth:`ModelConfig.to_dict`, :meth:`ModelConfig.from_dict`) so a
+checkpoint can rebuild its model from the file alone. :func:`default_model_config` gives the
+per-task sizes of the supplement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+MODEL_TYPES = ("gatelord", "lstm", "gru", "elman", "crnn")
+GATE_TYPES = ("retanh", "sigmoid", "heaviside")
+GATE_PENALTIES = ("l0", "l1", "l2")
+IMPLS = ("reference", "fused")
+TASKS = ("rrc", "shepherd", "fetch")
+
+# Per-task sizes (supplement B.3, B.4, B.5). Shepherd: the supplement gives f_init as the
+# three layers 64 -> 32 -> 16 on the first two inputs, which does not end at the latent size 8;
+# we keep 64, 32 and 16 as hidden widths and add the output layer to the latent size.
+_TASK_SIZES: dict[str, dict[str, Any]] = {
+    "rrc": dict(obs_dim=4, act_dim=2, latent_dim=8, init_layers=(16,), init_steps=1,
+                pre_layers=(32, 16, 8)),
+    "shepherd": dict(obs_dim=7, act_dim=3, latent_dim=8, init_layers=(64, 32, 16), init_steps=2,
+                     pre_layers=(64, 32, 16)),
+    "fetch": dict(obs_dim=11, act_dim=4, latent_dim=16, init_layers=(32,), init_steps=1,
+                  pre_layers=(64, 32, 16)),
+}
+_TUPLE_FIELDS = ("init_layers", "pre_layers", "crnn_periods")
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...], where: str = "ModelConfig") -> None:
+    if value not in choices:
+        listed = ", ".join(repr(c) for c in choices)
+        raise ValueError(f"{where}: {name} must be one of {listed}, got {value!r}")
+
+
+def _positive_widths(name: str, widths: tuple[int, ...], allow_empty: bool) -> None:
+    if not isinstance(widths, tuple) or not all(isinstance(w, int) for w in widths):
+        raise ValueError(f"ModelConfig: {name} must be a tuple of ints, got {widths!r}")
+    if (not widths and not allow_empty) or any(w < 1 for w in widths):
+        raise ValueError(f"ModelConfig: {name} must hold positive widths, got {widths!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelConfig:
+    """Everything needed to build a :class:`~world_models.model.WorldModel`.
+
+    Raises:
+        ValueError: on an unknown choice or an out-of-range size, naming the field.
+    """
+
+    model_type: str
+    """Recurrent core: "gatelord", "lstm", "gru", "elman" or "crnn" (Clockwork RNN)."""
+    obs_dim: int
+    """Size of an observation o_t."""
+    act_dim: int
+    """Size of an action a_t."""
+    latent_dim: int = 8
+    """Size L of the latent state h_t (per layer for stacked baselines)."""
+    init_layers: tuple[int, ...] = (16,)
+    """Hidden widths of the tanh MLP f_init; its tanh output layer has the state size."""
+    init_steps: int = 1
+    """k: f_init sees the first k inputs (o_t, a_t), concatenated; they are always real."""
+    use_init: bool = True
+    """False: no f_init, h_0 = 0 (ablation C.3)."""
+    pre_layers: tuple[int, ...] = (32, 16, 8)
+    """Widths of the tanh MLP f_pre; the last one is the input size of the core."""
+    num_layers: int = 1
+    """GateL0RD: depth of its g- and r-networks (1-3); baselines: number of stacked cells."""
+    gate: str = "retanh"
+    """GateL0RD gate activation: "retanh", "sigmoid" or "heaviside" (straight-through)."""
+    gate_noise_std: float = 0.1
+    """Std sigma of the gate noise added to s_t in training mode (0: deterministic gates)."""
+    output_gate: bool = True
+    """GateL0RD output y = p(.) * o(.); False: y = p(.) only (ablation)."""
+    gate_penalty: str = "l0"
+    """gate_reg term: "l0" (Theta(Lambda), straight-through), "l1" or "l2" (for sigmoid gates)."""
+    residual_scale: float = 0.1
+    """c in o_hat_{t+1} = o_t + c * f_post(y_t)."""
+    crnn_periods: tuple[int, ...] = (1, 4, 8)
+    """Clock periods T_i of the Clockwork RNN modules (one module per period)."""
+    impl: str = "fused"
+    """"reference" (readable cell looped in Python) or "fused" (fast path, same parameters)."""
+
+    def __post_init__(self) -> None:
+        _choice("model_type", self.model_type, MODEL_TYPES)
+        _choice("gate", self.gate, GATE_TYPES)
+        _choice("gate_penalty", self.gate_penalty, GATE_PENALTIES)
+        _choice("impl", self.impl, IMPLS)
+        for name in ("obs_dim", "act_dim", "latent_dim", "init_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ModelConfig: {name} must be a positive int, got {value!r}")
+        if not isinstance(self.num_layers, int) or not 1 <= self.num_layers <= 3:
+            raise ValueError(f"ModelConfig: num_layers must be 1, 2 or 3, got {self.num_layers!r}")
+        _positive_widths("init_layers", self.init_layers, allow_empty=True)
+        _positive_widths("pre_layers", self.pre_layers, allow_empty=False)
+        _positive_widths("crnn_periods", self.crnn_periods, allow_empty=False)
+        if self.model_type == "crnn" and len(self.crnn_periods) > self.latent_dim:
+            raise ValueError(
+                f"ModelConfig: crnn needs latent_dim >= {len(self.crnn_periods)} (one unit per "
+                f"clock module), got latent_dim={self.latent_dim}"
+            )
+        if not self.gate_noise_std >= 0.0:
+            raise ValueError(f"ModelConfig: gate_noise_std must be >= 0, got {self.gate_noise_std}")
+        if not self.residual_scale > 0.0:
+            raise ValueError(f"ModelConfig: residual_scale must be > 0, got {self.residual_scale}")
+
+    @property
+    def input_size(self) -> int:
+        """Size of the core's input x_t, the output of f_pre."""
+        return self.pre_layers[-1]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Returns the fields as JSON-able values (tuples become lists)."""
+        out = dataclasses.asdict(self)
+        for name in _TUPLE_FIELDS:
+            out[name] = list(out[name])
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Builds a config from :meth:`to_dict` output; unknown keys raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {unknown}")
+        values = dict(data)
+        for name in _TUPLE_FIELDS:
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
+
+def default_model_config(task: str, model_type: str, **overrides: Any) -> ModelConfig:
+    """Returns the supplement's model sizes for ``task``, with ``overrides`` applied.
+
+    Args:
+        task: "rrc" (B.3), "shepherd" (B.4) or "fetch" (B.5).
+        model_type: one of :data:`MODEL_TYPES`.
+        **overrides: any :class:`ModelConfig` field.
+
+    Returns:
+        The config; f_init/f_pre sizes, k and obs/act/latent sizes follow the supplement.
+
+    Raises:
+        ValueError: for an unknown task, model type or field.
+    """
+    _choice("task", task, TASKS, where="default_model_config")
+    fields = {**_TASK_SIZES[task], "model_type": model_type}
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"default_model_config: unknown ModelConfig fields {unknown}")
+    fields.update(overrides)
+    return ModelConfig(**fields)

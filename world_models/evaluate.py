@@ -1,0 +1,301 @@
+"""Evaluation of trained world models: prediction error and gate/latent statistics.
+
+Two kinds of rollouts are used, both in eval mode (no gate noise) without gradients:
+    autoregressive (teacher_prob = 0): after the first k inputs the model feeds back its own
+        predictions; this gives the prediction errors (supplement Table 3, Fig. 18).
+    filtering (teacher_prob = 1): every input is the real observation; this gives the gate
+        statistics and latent usage, as the paper "feeds in all generalization sequences"
+        to classify gate openings against the hidden events (supplement D.5, Table 2).
+
+Symbols used in shapes: S = sequences, T = actions (predicted steps) per sequence,
+D = obs_dim, L = latent_dim. Input t is (o_t, a_t); its prediction is o_{t+1}.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from world_models.data import SequenceData
+
+__all__ = [
+    "DEFAULT_EVENTS",
+    "SCHEMA_VERSION",
+    "Prediction",
+    "autoregressive_scores",
+    "evaluate_model",
+    "gate_event_table",
+    "predict",
+]
+
+SCHEMA_VERSION = 1
+DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open"}
+"""The hidden event gates are scored against per task: control onset, gate (lever) opening."""
+_EVAL_BATCH = 1024
+_ACTIVE_GATE_RATE = 0.01  # a latent dim "is used" if its gate opens in more than 1% of inputs
+_LATENT_CHANGE_TOL = 1e-3  # ... or if |h_t - h_0| ever exceeds this in some sequence
+
+
+class Prediction(NamedTuple):
+    """Outputs of a model over a whole split (CPU tensors)."""
+
+    pred_obs: Tensor
+    """[S, T, D] predicted o_1 .. o_T."""
+    latent: Tensor | None
+    """[S, T, L] latent states h_1 .. h_T (None for models without one)."""
+    gates: Tensor | None
+    """[S, T, L] gate activations Lambda_t (GateL0RD only, else None)."""
+    latent0: Tensor | None
+    """[S, L] initial latent h_0 (None where the model does not expose it)."""
+
+
+def _initial_latent(model: torch.nn.Module, obs: Tensor, actions: Tensor) -> Tensor | None:
+    """h_0 [B, L] in the layout of ``SequenceOutput.latent``, where the model offers it.
+
+    Uses ``model.initial_latent(obs [B, T + 1, D], actions [B, T, act_dim]) -> [B, L]`` if the
+    model has that method; otherwise returns None and h_1 stands in for h_0.
+    """
+    init = getattr(model, "initial_latent", None)
+    if init is None:
+        return None
+    return init(obs, actions)
+
+
+@torch.no_grad()
+def predict(
+    model: torch.nn.Module,
+    data: SequenceData,
+    *,
+    teacher_prob: float = 0.0,
+    batch_size: int = _EVAL_BATCH,
+) -> Prediction:
+    """Runs ``model`` over ``data`` in eval mode, in batches, and restores its training flag.
+
+    Args:
+        model: a world model (see :mod:`world_models.model`).
+        data: the split.
+        teacher_prob: 0 for autoregressive rollouts, 1 for filtering on real inputs.
+        batch_size: sequences per forward pass (does not change the results).
+
+    Returns:
+        The concatenated outputs.
+    """
+    if teacher_prob not in (0.0, 1.0):
+        raise ValueError(
+            f"predict: teacher_prob must be 0 or 1 (deterministic), got {teacher_prob}"
+        )
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    parts: list[tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]] = []
+    try:
+        for start in range(0, len(data), batch_size):
+            obs = data.obs[start : start + batch_size].to(device)  # [B, T + 1, D]
+            actions = data.actions[start : start + batch_size].to(device)  # [B, T, act_dim]
+            out = model(obs, actions, teacher_prob=teacher_prob)
+            h0 = _initial_latent(model, obs, actions)
+            parts.append(
+                tuple(
+                    None if x is None else x.cpu()
+                    for x in (out.pred_obs, out.latent, out.gates, h0)
+                )
+            )
+    finally:
+        model.train(was_training)
+
+    def cat(i: int) -> Tensor | None:
+        return None if parts[0][i] is None else torch.cat([p[i] for p in parts])
+
+    return Prediction(cat(0), cat(1), cat(2), cat(3))
+
+
+def _error_stats(pred_obs: Tensor, data: SequenceData) -> dict[str, Any]:
+    sq_err = (pred_obs.double() - data.obs[:, 1:].double()).pow(2).mean(dim=2)  # [S, T]
+    per_seq = sq_err.mean(dim=1)  # [S]
+    num = len(per_seq)
+    std = per_seq.std().item() if num > 1 else 0.0
+    return {
+        "num_sequences": num,
+        "horizon": data.horizon,
+        "mse": per_seq.mean().item(),
+        "mse_std": std,
+        "mse_ci95": 1.96 * std / math.sqrt(num),
+        "mse_per_step": sq_err.mean(dim=0).tolist(),
+    }
+
+
+def autoregressive_scores(
+    model: torch.nn.Module, data: SequenceData, *, batch_size: int = _EVAL_BATCH
+) -> dict[str, Any]:
+    """Fully autoregressive prediction error and gate-open rate on ``data``.
+
+    Returns:
+        {num_sequences, horizon, mse (mean over sequences, steps and dims), mse_std (std over
+        sequences of the per-sequence MSE), mse_ci95, mse_per_step [T], gate_open_rate (mean of
+        Theta(Lambda) over sequences, steps and dims; None without gates)}.
+    """
+    prediction = predict(model, data, teacher_prob=0.0, batch_size=batch_size)
+    scores = _error_stats(prediction.pred_obs, data)
+    gates = prediction.gates
+    scores["gate_open_rate"] = None if gates is None else (gates > 0).double().mean().item()
+    return scores
+
+
+def _rate(count: int, total: int) -> float | None:
+    return count / total if total else None
+
+
+def gate_event_table(gate_open: Tensor, event_onset: Tensor, *, window: int = 0) -> dict[str, Any]:
+    """Classifies inputs by gate opening and hidden-event onset (supplement Table 2).
+
+    Hits = P(gate open | event), misses = P(gate closed | event), false alarms =
+    P(gate open | no event), correct rejections = P(gate closed | no event), pooled over all
+    inputs of all sequences. With ``window`` w > 0 an event also counts as hit when a gate opens
+    up to w inputs after it, and those w inputs are left out of the no-event class.
+
+    Args:
+        gate_open: [S, T] bool, any latent dim's gate open at input t.
+        event_onset: [S, T] bool, the hidden event switches on at input t.
+        window: tolerance w in inputs (0 = same input only, as in the paper).
+
+    Returns:
+        {hits, misses, false_alarms, correct_rejections (rates, None for an empty class),
+        counts: {hits, misses, false_alarms, correct_rejections, event, no_event}, window}.
+    """
+    gate_open, event_onset = torch.as_tensor(gate_open).bool(), torch.as_tensor(event_onset).bool()
+    if gate_open.shape != event_onset.shape or gate_open.ndim != 2:
+        raise ValueError(
+            "gate_event_table: gate_open and event_onset must both be [S, T], got "
+            f"{tuple(gate_open.shape)} and {tuple(event_onset.shape)}"
+        )
+    if window < 0:
+        raise ValueError(f"gate_event_table: window must be >= 0, got {window}")
+    opened_near = gate_open.clone()
+    after_event = torch.zeros_like(event_onset)
+    for shift in range(1, window + 1):
+        opened_near[:, :-shift] |= gate_open[:, shift:]
+        after_event[:, shift:] |= event_onset[:, :-shift]
+    no_event = ~event_onset & ~after_event
+    counts = {
+        "hits": int((event_onset & opened_near).sum()),
+        "misses": int((event_onset & ~opened_near).sum()),
+        "false_alarms": int((no_event & gate_open).sum()),
+        "correct_rejections": int((no_event & ~gate_open).sum()),
+        "event": int(event_onset.sum()),
+        "no_event": int(no_event.sum()),
+    }
+    return {
+        "hits": _rate(counts["hits"], counts["event"]),
+        "misses": _rate(counts["misses"], counts["event"]),
+        "false_alarms": _rate(counts["false_alarms"], counts["no_event"]),
+        "correct_rejections": _rate(counts["correct_rejections"], counts["no_event"]),
+        "counts": counts,
+        "window": window,
+    }
+
+
+def _gate_stats(
+    gates: Tensor, data: SequenceData, event: str | None, window: int
+) -> dict[str, Any]:
+    open_dims = gates > 0  # [S, T, L], Theta(Lambda_t)
+    open_any = open_dims.any(dim=2)  # [S, T]
+    dim_rate = open_dims.double().mean(dim=(0, 1))  # [L]
+    per_seq = open_any.sum(dim=1).double()  # [S]
+    stats: dict[str, Any] = {
+        "teacher_prob": 1.0,
+        "open_rate": open_dims.double().mean().item(),
+        "openings_per_sequence": per_seq.mean().item(),
+        "openings_per_sequence_std": per_seq.std().item() if len(per_seq) > 1 else 0.0,
+        "dim_openings_per_sequence": open_dims.sum(dim=(1, 2)).double().mean().item(),
+        "dim_open_rate": dim_rate.tolist(),
+        "dims_gate_active": int((dim_rate > _ACTIVE_GATE_RATE).sum()),
+        "event": event,
+        "table": None,
+    }
+    if event is not None and event in data.events:
+        stats["table"] = gate_event_table(open_any, data.event_onsets(event), window=window)
+    return stats
+
+
+def _latent_stats(latent: Tensor, latent0: Tensor | None) -> dict[str, Any]:
+    reference = latent[:, 0] if latent0 is None else latent0  # [S, L]
+    change = (latent - reference.unsqueeze(1)).abs().amax(dim=(0, 1))  # [L]
+    return {
+        "reference": "h_1" if latent0 is None else "h_0",
+        "max_change_per_dim": change.tolist(),
+        "dims_changed": int((change > _LATENT_CHANGE_TOL).sum()),
+    }
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def evaluate_model(
+    model: torch.nn.Module,
+    splits: dict[str, SequenceData],
+    *,
+    event: str | None,
+    task: str | None = None,
+    checkpoint: Path | None = None,
+    window: int = 0,
+    batch_size: int = _EVAL_BATCH,
+) -> dict[str, Any]:
+    """Scores a model on named splits; the result is JSON-able.
+
+    Per split: autoregressive prediction error (mean over sequences, steps and dims, its std
+    over sequences, 95% interval and the MSE per step) and the autoregressive gate-open rate.
+    Under filtering (real inputs at every step, teacher_prob = 1) it adds, for models with
+    gates, the Table 2 classification of inputs against the onsets of ``event`` (see
+    :func:`gate_event_table`), gate openings per sequence and ``dims_gate_active`` (dims whose
+    gate opens in more than 1% of inputs); and for models with a latent state
+    ``dims_changed`` (dims whose |h_t - h_0| exceeds 1e-3 at some step of some sequence; h_1
+    stands in for h_0 where the model does not expose it, see ``latent.reference``).
+
+    Args:
+        model: the world model.
+        splits: split name (e.g. "test", "generalization") -> data.
+        event: hidden event for the gate table, e.g. ``DEFAULT_EVENTS[task]``; None skips it.
+        task: task name to record.
+        checkpoint: checkpoint file the model came from, recorded with its SHA-256.
+        window: tolerance in inputs for gate hits (0 as in the paper).
+        batch_size: sequences per forward pass.
+
+    Returns:
+        {schema_version, task, model_type, latent_dim, init_steps, checkpoint, event, window,
+        splits: {name: {...}}}.
+    """
+    config = model.config
+    result: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION,
+        "task": task,
+        "model_type": config.model_type,
+        "latent_dim": config.latent_dim,
+        "init_steps": config.init_steps,
+        "checkpoint": None,
+        "event": event,
+        "window": window,
+        "splits": {},
+    }
+    if checkpoint is not None:
+        result["checkpoint"] = {"path": str(checkpoint), "sha256": _file_sha256(checkpoint)}
+    for name, data in splits.items():
+        scores = autoregressive_scores(model, data, batch_size=batch_size)
+        filtered = predict(model, data, teacher_prob=1.0, batch_size=batch_size)
+        scores["gates"] = None
+        scores["latent"] = None
+        if filtered.gates is not None:
+            scores["gates"] = _gate_stats(filtered.gates, data, event, window)
+        if filtered.latent is not None:
+            scores["latent"] = _latent_stats(filtered.latent, filtered.latent0)
+        result["splits"][name] = scores
+    return result

@@ -1,0 +1,495 @@
+"""One generic fit loop for every world model (supplement B.1).
+
+Training minimises ``MSE(pred_obs, obs[:, 1:]) + gate_lambda * gate_reg`` with Adam and global
+gradient-norm clipping, under scheduled sampling: in epoch i (counted from 0) each input after
+the first k is the real observation with probability ``p_i = max(ss_decay ** i, p_min)`` and the
+model's own prediction otherwise. Every ``eval_every`` epochs the model is scored by fully
+autoregressive rollouts (teacher_prob = 0, eval mode) on the validation set and, if given, a
+generalisation set; the best-validation weights are kept as a checkpoint at ``out`` and a resume
+file beside it lets an interrupted run continue bit for bit.
+
+Files written next to ``out`` (all replaced atomically, so an interrupt never leaves them
+half-written):
+    ``out``: best-validation checkpoint (:func:`world_models.checkpoint.save_checkpoint`).
+    ``resume_path(out)``: current weights, optimizer and RNG states, history (weights_only).
+    ``metrics.jsonl``: one JSON line per evaluation (the ``history`` records).
+
+Symbols used in shapes: B = batch size, T = actions per sequence, D = obs_dim.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from world_models.checkpoint import load_checkpoint, save_checkpoint
+from world_models.config import MODEL_TYPES
+from world_models.data import SequenceData, iter_batches
+from world_models.evaluate import autoregressive_scores
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["TrainConfig", "TrainResult", "default_train_config", "resume_path", "train"]
+
+_STATE_VERSION = 1
+_SCHEDULES = ("paper", "short", "custom")
+_MODEL_SEED_OFFSET = 7919  # the model's generator (noise, sampling) is seeded with seed + this
+# Settings that may change when resuming: they do not alter the weights of the epochs run.
+_RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads"})
+
+# Per task, from supplement B.3/B.4 and Table 1 (the Clockwork RNN's RRC rate is from D.6).
+_TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "rrc": {"lr": 0.005, "gate_lambda": 1e-3, "p_min": 0.02, "balance_key": "controlled"},
+    "shepherd": {"lr": 0.001, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
+}
+_LR_OVERRIDES = {("rrc", "crnn"): 0.001}
+# Paper: RRC 5k epochs (B.3; Table 2/3 report 5k-10k), Shepherd 10k (B.4).
+_PAPER = {
+    "rrc": {"epochs": 5000, "eval_every": 50},
+    "shepherd": {"epochs": 10000, "eval_every": 50},
+}
+# Short: the slowest baseline (LSTM/GRU, per-step loop) takes about 10 minutes with one torch
+# thread on this 2-core machine: measured ~1.9 s/epoch on RRC (6.4k x 50, 50 batches) and
+# ~7.8 s/epoch on Shepherd (12.8k x 100, 100 batches); GateL0RD's fused path takes ~0.85 and
+# ~4 s/epoch. Every model type gets the same epochs so that runs compare epoch for epoch.
+_SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4}}
+_SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Hyperparameters of :func:`train` (supplement B.1)."""
+
+    epochs: int
+    """Number of passes over the training set."""
+    lr: float
+    """Adam learning rate (supplement Table 1)."""
+    gate_lambda: float
+    """Weight lambda of the gate regularisation mean(Theta(Lambda)); no effect without gates."""
+    p_min: float
+    """Lowest scheduled-sampling probability of feeding the real input."""
+    batch_size: int = 128
+    """Sequences per minibatch."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """Adam beta_1, beta_2."""
+    eps: float = 1e-4
+    """Adam epsilon."""
+    grad_clip: float = 0.1
+    """Threshold on the global L2 norm of all gradients."""
+    ss_decay: float = 0.998
+    """k in p_i = max(k ** i, p_min), i = epoch index from 0 (the paper uses 0.998)."""
+    seed: int = 0
+    """Seed of the batch shuffles, gate noise and scheduled sampling (not of the weights)."""
+    balance_key: str | None = None
+    """Event to balance batches on (half with, half without it), e.g. "controlled" for RRC."""
+    eval_every: int = 1
+    """Validate (and maybe checkpoint) every this many epochs and after the last one."""
+    num_threads: int | None = 1
+    """torch intra-op threads during training; None leaves the current setting."""
+    schedule: str = "custom"
+    """Name of the schedule the config came from: "paper", "short" or "custom"."""
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "eval_every", "seed"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"TrainConfig: {name} must be an int, got {value!r}")
+        checks = [
+            ("epochs", self.epochs >= 1, "an int >= 1"),
+            ("lr", self.lr > 0, "> 0"),
+            ("gate_lambda", self.gate_lambda >= 0, ">= 0"),
+            ("p_min", 0 <= self.p_min <= 1, "in [0, 1]"),
+            ("batch_size", self.batch_size >= 1, "an int >= 1"),
+            ("betas", len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), "2 in [0, 1)"),
+            ("eps", self.eps > 0, "> 0"),
+            ("grad_clip", self.grad_clip > 0, "> 0"),
+            ("ss_decay", 0 < self.ss_decay <= 1, "in (0, 1]"),
+            ("eval_every", self.eval_every >= 1, "an int >= 1"),
+            ("num_threads", self.num_threads is None or self.num_threads >= 1, "None or >= 1"),
+        ]
+        for name, ok, expected in checks:
+            if not ok:
+                raise ValueError(
+                    f"TrainConfig: {name} must be {expected}, got {getattr(self, name)!r}"
+                )
+        if self.schedule not in _SCHEDULES:
+            raise ValueError(
+                f"TrainConfig: schedule must be one of {_SCHEDULES}, got {self.schedule!r}"
+            )
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+
+    def teacher_prob(self, epoch: int) -> float:
+        """Scheduled-sampling probability p_i = max(ss_decay ** i, p_min) of epoch index i."""
+        return max(self.ss_decay**epoch, self.p_min)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Returns the config as a JSON-able dict."""
+        values = asdict(self)
+        values["betas"] = list(self.betas)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        """Rebuilds a config from :meth:`to_dict` output; unknown keys raise ``ValueError``."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(
+                f"TrainConfig.from_dict: unknown keys {unknown}, known: {sorted(known)}"
+            )
+        values = dict(values)
+        if "betas" in values:
+            values["betas"] = tuple(values["betas"])
+        return cls(**values)
+
+
+def default_train_config(
+    task: str, model_type: str, schedule: str = "short", **overrides: Any
+) -> TrainConfig:
+    """Returns the training settings of the paper, or a short version, for a task and model.
+
+    ``"paper"``: RRC 5000 epochs (supplement B.3; the reported numbers come from 5k-10k epoch
+    runs), Shepherd 10000 epochs, ss_decay 0.998, evaluation every 50 epochs. ``"short"``: RRC
+    300 epochs, Shepherd 80, each about 10 minutes for the slowest model type (LSTM/GRU) with one
+    torch thread on two CPU cores (GateL0RD about half that). As 0.998 ** 300 is still 0.55, a
+    short schedule compresses the scheduled-sampling decay: ``ss_decay = p_min ** (1 / (0.4 *
+    epochs))``, so p reaches p_min at 40% of the run, as the paper's RRC schedule does
+    (0.998 ** 1956 = 0.02 of 5000 epochs; supplement D.2, Fig. 18a). The decay is derived from
+    the final ``epochs``, so overriding ``epochs`` rescales it unless ``ss_decay`` is given.
+
+    Args:
+        task: "rrc" or "shepherd".
+        model_type: model type name (only the Clockwork RNN changes the RRC learning rate).
+        schedule: "short" or "paper".
+        **overrides: any :class:`TrainConfig` field.
+
+    Returns:
+        The config.
+
+    Raises:
+        ValueError: for an unknown task, model type, schedule or field.
+    """
+    if task not in _TASK_DEFAULTS:
+        raise ValueError(
+            f"default_train_config: task must be one of {sorted(_TASK_DEFAULTS)}, got {task!r}"
+        )
+    if schedule not in ("short", "paper"):
+        raise ValueError(
+            f"default_train_config: schedule must be 'short' or 'paper', got {schedule!r}"
+        )
+    if model_type not in MODEL_TYPES:
+        raise ValueError(
+            f"default_train_config: model_type must be one of {MODEL_TYPES}, got {model_type!r}"
+        )
+    unknown = sorted(set(overrides) - {f.name for f in fields(TrainConfig)})
+    if unknown:
+        raise ValueError(f"default_train_config: unknown TrainConfig fields {unknown}")
+    values: dict[str, Any] = dict(_TASK_DEFAULTS[task])
+    values["lr"] = _LR_OVERRIDES.get((task, model_type), values["lr"])
+    values.update((_PAPER if schedule == "paper" else _SHORT)[task])
+    values["schedule"] = schedule
+    values.update(overrides)
+    if schedule == "short" and "ss_decay" not in overrides and values["p_min"] > 0:
+        decay_epochs = max(1.0, _SHORT_SS_FRACTION * values["epochs"])
+        values["ss_decay"] = min(0.998, values["p_min"] ** (1.0 / decay_epochs))
+    return TrainConfig(**values)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` returns; the model passed in holds the final (last-epoch) weights."""
+
+    history: list[dict[str, Any]]
+    """One record per evaluation (also in ``metrics.jsonl``)."""
+    best_epoch: int
+    """Epochs completed when the best checkpoint was taken."""
+    best_val_mse: float
+    """Autoregressive validation MSE of the best checkpoint."""
+    epochs_completed: int
+    """Epochs trained in total, across resumes."""
+    seconds_per_epoch: float
+    """Mean training seconds per epoch (without evaluation) over the whole run."""
+    checkpoint: Path
+    """Path of the best-validation checkpoint."""
+    state_path: Path
+    """Path of the resume file."""
+    metrics_path: Path
+    """Path of ``metrics.jsonl``."""
+
+
+def resume_path(out: Path) -> Path:
+    """Resume file of the checkpoint ``out``: ``run/model.pt`` -> ``run/model.state.pt``."""
+    return Path(out).with_suffix(".state.pt")
+
+
+def _atomic_replace(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_metrics(path: Path, history: list[dict[str, Any]]) -> None:
+    lines = "".join(json.dumps(record) + "\n" for record in history)
+    _atomic_replace(path, lambda tmp: tmp.write_text(lines))
+
+
+def _validate(
+    model: torch.nn.Module, data: SequenceData | None
+) -> tuple[float | None, float | None]:
+    """Autoregressive MSE and gate-open rate on ``data`` (None, None without data)."""
+    if data is None:
+        return None, None
+    scores = autoregressive_scores(model, data)
+    return scores["mse"], scores["gate_open_rate"]
+
+
+def _train_epoch(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    data: SequenceData,
+    config: TrainConfig,
+    teacher_prob: float,
+    batch_gen: torch.Generator,
+    model_gen: torch.Generator,
+) -> tuple[float, float]:
+    """Runs one epoch; returns the mean total loss and mean MSE over sequences."""
+    model.train()
+    device = next(model.parameters()).device
+    sum_loss = torch.zeros((), device=device)
+    sum_mse = torch.zeros((), device=device)
+    for idx in iter_batches(data, config.batch_size, batch_gen, config.balance_key):
+        obs = data.obs[idx].to(device)  # [B, T + 1, D]
+        actions = data.actions[idx].to(device)  # [B, T, act_dim]
+        output = model(obs, actions, teacher_prob=teacher_prob, generator=model_gen)
+        mse = F.mse_loss(output.pred_obs, obs[:, 1:])
+        loss = mse + config.gate_lambda * output.gate_reg
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        sum_loss += loss.detach() * len(idx)
+        sum_mse += mse.detach() * len(idx)
+    return sum_loss.item() / len(data), sum_mse.item() / len(data)
+
+
+def _load_state(
+    path: Path, config: TrainConfig, task: str, model: torch.nn.Module
+) -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"train: resume=True but there is no resume file {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if state.get("format_version") != _STATE_VERSION:
+        raise ValueError(
+            f"train: {path} has format {state.get('format_version')}, expected {_STATE_VERSION}"
+        )
+    if state["task"] != task:
+        raise ValueError(f"train: {path} was written for task {state['task']!r}, not {task!r}")
+    model_config = model.config.to_dict()
+    if state["model_config"] != model_config:
+        diffs = sorted(k for k in model_config if state["model_config"].get(k) != model_config[k])
+        raise ValueError(f"train: {path} was written for another model (differs in {diffs})")
+    saved, current = state["train_config"], config.to_dict()
+    changed = sorted(
+        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
+    )
+    if changed:
+        diffs = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed)
+        raise ValueError(f"train: cannot resume {path} with changed settings ({diffs})")
+    return state
+
+
+def train(
+    model: torch.nn.Module,
+    train_data: SequenceData,
+    val_data: SequenceData,
+    config: TrainConfig,
+    *,
+    out: Path,
+    task: str,
+    resume: bool = False,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    gen_data: SequenceData | None = None,
+) -> TrainResult:
+    """Trains ``model`` in place and keeps its best-validation checkpoint at ``out``.
+
+    Reproducible: the same model initialisation, data and config give bit-identical weights;
+    ``resume=True`` continues from the resume file exactly as if the run had not stopped. A
+    ``KeyboardInterrupt`` (also one raised by ``progress``) leaves the last good checkpoint and
+    resume file intact and is re-raised. Epochs in records are counts of completed epochs.
+
+    Args:
+        model: a :class:`world_models.model.WorldModel` (any type; see the module contract).
+        train_data: training split, obs [S, T + 1, D], actions [S, T, act_dim].
+        val_data: validation split; its autoregressive MSE selects the checkpoint.
+        config: training settings.
+        out: checkpoint path; the resume file and ``metrics.jsonl`` are written beside it.
+        task: task name stored in the checkpoint (e.g. "rrc").
+        resume: continue from ``resume_path(out)`` instead of starting over.
+        progress: called after every epoch with {epoch, epochs, loss, val_mse, gen_mse,
+            gate_open_rate, teacher_prob, epoch_s}; the scores are the latest evaluation's
+            (None before the first).
+        gen_data: optional generalisation split, scored like ``val_data`` as ``gen_mse``.
+
+    Returns:
+        The history and the best checkpoint's epoch and validation MSE.
+
+    Raises:
+        FileNotFoundError: if ``resume`` is set and there is no resume file.
+        ValueError: if the resume file belongs to another task, model or config.
+        FloatingPointError: if the training loss becomes non-finite.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state_path, metrics_path = resume_path(out), out.parent / "metrics.jsonl"
+    device = next(model.parameters()).device
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=config.lr, betas=config.betas, eps=config.eps
+    )
+    batch_gen = torch.Generator().manual_seed(config.seed)
+    model_gen = torch.Generator(device=device).manual_seed(config.seed + _MODEL_SEED_OFFSET)
+    history: list[dict[str, Any]] = []
+    best_val, best_epoch, start, train_s, wall_s = math.inf, 0, 0, 0.0, 0.0
+    if resume:
+        state = _load_state(state_path, config, task, model)
+        model.load_state_dict(state["model_state"])
+        optimizer.load_state_dict(state["optimizer_state"])
+        batch_gen.set_state(state["batch_rng"])
+        model_gen.set_state(state["model_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        history = list(state["history"])
+        best_val, best_epoch = state["best_val_mse"], state["best_epoch"]
+        start, train_s, wall_s = state["epoch"], state["train_s"], state["wall_s"]
+        logger.info("resuming %s at epoch %d of %d", out, start, config.epochs)
+    elif state_path.exists():
+        logger.warning("starting over: replacing the earlier run's resume file %s", state_path)
+
+    def summary(epochs_done: int) -> dict[str, Any]:
+        best = next((h for h in history if h["epoch"] == best_epoch), {})
+        last = history[-1] if history else {}
+        return {
+            "epochs": epochs_done,
+            "epochs_planned": config.epochs,
+            "complete": epochs_done >= config.epochs,
+            "seed": config.seed,
+            "best_epoch": best_epoch,
+            "val_mse": best.get("val_mse"),
+            "gen_mse": best.get("gen_mse"),
+            "final_val_mse": last.get("val_mse"),
+            "final_gen_mse": last.get("gen_mse"),
+            "seconds_per_epoch": train_s / max(epochs_done, 1),
+            "wall_s": wall_s,
+            "train_config": config.to_dict(),
+            "history_len": len(history),
+            "history": history,
+        }
+
+    def evaluate_and_save(epoch_done: int, loss: float, mse: float, p: float, window: list[float]):
+        nonlocal best_val, best_epoch, wall_s
+        t_eval = time.perf_counter()
+        val_mse, gate_rate = _validate(model, val_data)
+        gen_mse, _ = _validate(model, gen_data)
+        wall_s += time.perf_counter() - t_eval
+        record = {
+            "epoch": epoch_done, "wall_s": wall_s, "train_s": train_s, "train_loss": loss,
+            "train_mse": mse, "val_mse": val_mse, "gen_mse": gen_mse,
+            "gate_open_rate": gate_rate, "teacher_prob": p, "epoch_s": sum(window) / len(window),
+        }  # fmt: skip
+        history.append(record)
+        improved = math.isfinite(val_mse) and val_mse < best_val
+        if improved or best_epoch == 0:  # a non-finite first score is kept, then replaced
+            best_val = val_mse if improved else best_val
+            best_epoch = epoch_done
+            save_checkpoint(out, model, task=task, summary=summary(epoch_done))
+        state = {
+            "format_version": _STATE_VERSION, "task": task,
+            "model_config": model.config.to_dict(), "train_config": config.to_dict(),
+            "epoch": epoch_done, "model_state": model.state_dict(),
+            "optimizer_state": optimizer.state_dict(), "batch_rng": batch_gen.get_state(),
+            "model_rng": model_gen.get_state(), "torch_rng": torch.get_rng_state(),
+            "history": history, "best_val_mse": best_val, "best_epoch": best_epoch,
+            "train_s": train_s, "wall_s": wall_s,
+        }  # fmt: skip
+        _atomic_replace(state_path, lambda tmp: torch.save(state, tmp))
+        _write_metrics(metrics_path, history)
+        logger.info(
+            "epoch %d/%d loss %.3g val_mse %.3g gen_mse %s gate_open %s p %.3f (%.2f s/epoch)",
+            epoch_done, config.epochs, loss, val_mse, _fmt(gen_mse), _fmt(gate_rate), p,
+            record["epoch_s"],
+        )  # fmt: skip
+        return record
+
+    previous_threads = torch.get_num_threads()
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    latest: dict[str, Any] = history[-1] if history else {}
+    window: list[float] = []
+    epoch = start
+    try:
+        for epoch in range(start, config.epochs):
+            t_epoch = time.perf_counter()
+            p = config.teacher_prob(epoch)
+            loss, mse = _train_epoch(model, optimizer, train_data, config, p, batch_gen, model_gen)
+            if not math.isfinite(loss):
+                raise FloatingPointError(
+                    f"train: loss became {loss} in epoch {epoch + 1}; last good checkpoint {out}"
+                )
+            seconds = time.perf_counter() - t_epoch
+            train_s += seconds
+            wall_s += seconds
+            window.append(seconds)
+            if (epoch + 1) % config.eval_every == 0 or epoch + 1 == config.epochs:
+                latest = evaluate_and_save(epoch + 1, loss, mse, p, window)
+                window = []
+            if progress is not None:
+                progress({
+                    "epoch": epoch + 1, "epochs": config.epochs, "loss": loss,
+                    "val_mse": latest.get("val_mse"), "gen_mse": latest.get("gen_mse"),
+                    "gate_open_rate": latest.get("gate_open_rate"), "teacher_prob": p,
+                    "epoch_s": seconds,
+                })  # fmt: skip
+    except KeyboardInterrupt:
+        logger.warning(
+            "training interrupted in epoch %d; best checkpoint %s and resume file %s are intact",
+            epoch + 1, out, state_path,
+        )  # fmt: skip
+        raise
+    finally:
+        torch.set_num_threads(previous_threads)
+    done = max(start, config.epochs)
+    if done > start or not _is_final(out):  # rewrite the best weights with the full summary
+        best_model, _ = load_checkpoint(out, task=task)
+        save_checkpoint(out, best_model, task=task, summary=summary(done))
+    per_epoch = train_s / max(done, 1)
+    logger.info("trained %d epochs, %.2f s/epoch; best val_mse %.4g at epoch %d -> %s",
+                done, per_epoch, best_val, best_epoch, out)  # fmt: skip
+    return TrainResult(
+        history=history, best_epoch=best_epoch, best_val_mse=best_val, epochs_completed=done,
+        seconds_per_epoch=per_epoch, checkpoint=out, state_path=state_path,
+        metrics_path=metrics_path,
+    )  # fmt: skip
+
+
+def _is_final(out: Path) -> bool:
+    """Whether the checkpoint at ``out`` already carries a complete run's summary."""
+    if not out.exists():
+        return False
+    _, meta = load_checkpoint(out)
+    return bool(meta["summary"].get("complete"))
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"
