@@ -101,3 +101,110 @@ def test_table_refuses_foreign_json(tmp_path, capsys):
     bad.write_text("{}")
     assert main(["table", str(bad), "--out", str(tmp_path / "t")]) == 2
     assert "not a `gatelord plan` results file" in capsys.readouterr().err
+
+
+def test_train_evaluate_plan_with_a_checkpoint(tmp_path, capsys):
+    for policy in ("time", "random"):
+        assert (
+            main(
+                [
+                    "-q",
+                    "generate",
+                    "--task",
+                    "rrc",
+                    "--dataset",
+                    policy,
+                    "--out",
+                    str(tmp_path / policy),
+                    "--sizes",
+                    "64,32,32",
+                ]
+            )
+            == 0
+        )
+    ckpt = tmp_path / "run" / "model.pt"
+    assert (
+        main(
+            [
+                "-q",
+                "train",
+                "--task",
+                "rrc",
+                "--model",
+                "gatelord",
+                "--data",
+                str(tmp_path / "time"),
+                "--gen-data",
+                str(tmp_path / "random"),
+                "--epochs",
+                "2",
+                "--out",
+                str(ckpt),
+            ]
+        )
+        == 0
+    )
+    assert ckpt.exists() and (tmp_path / "run" / "metrics.jsonl").exists()
+    out_json = tmp_path / "eval.json"
+    assert (
+        main(
+            [
+                "-q",
+                "evaluate",
+                "--model",
+                str(ckpt),
+                "--data",
+                str(tmp_path / "time"),
+                "--gen-data",
+                str(tmp_path / "random"),
+                "--json",
+                str(out_json),
+                "--plots",
+                str(tmp_path / "plots"),
+            ]
+        )
+        == 0
+    )
+    scores = json.loads(out_json.read_text())
+    assert set(scores["splits"]) == {"test", "generalization"}
+    assert 0 < scores["splits"]["test"]["mse"] < 1
+    assert scores["splits"]["test"]["gates"]["table"]["hits"] is not None
+    assert (tmp_path / "plots" / "latents.png").stat().st_size > 1000
+    assert (tmp_path / "plots" / "training.png").stat().st_size > 1000
+    printed = capsys.readouterr().out
+    assert "rrc gatelord test: MSE" in printed and "hits" in printed
+    res_path = tmp_path / "plan.json"
+    rrd = tmp_path / "ep.rrd"
+    assert (
+        main(
+            [
+                "-q",
+                "plan",
+                "--task",
+                "rrc",
+                "--model",
+                str(ckpt),
+                "--episodes",
+                "1",
+                "--population",
+                "32",
+                "--horizon",
+                "10",
+                "--json",
+                str(res_path),
+                "--rerun",
+                str(rrd),
+            ]
+        )
+        == 0
+    )
+    res = json.loads(res_path.read_text())
+    assert res["model"] == "gatelord" and len(res["checkpoint_sha256"]) == 64
+    from tests.tasks.test_planning import read_rrd
+
+    ents = read_rrd(rrd)
+    assert "/episode_000/model/gates_open" in ents and "/episode_000/model/latent/h0" in ents
+    # a checkpoint for the other task is refused, naming both tasks
+    assert main(["plan", "--task", "shepherd", "--model", str(ckpt), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "'rrc'" in err and "'shepherd'" in err
