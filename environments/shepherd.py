@@ -118,7 +118,9 @@ class ShepherdSimulator:
         gate_open = s.gate_open | within_torch(agent, agent.new_tensor(LEVER), self.lever_radius)
         grasp = a[:, 2] > 0
         carried = grasp & (carried | within_torch(agent, cage, self.cage_radius))
-        caught = s.caught | (~carried & gate_open & within_torch(cage, sheep, self.cage_radius))
+        released = sheep[:, 1] < 0.0
+        near = within_torch(cage, sheep, self.cage_radius)
+        caught = s.caught | (~carried & gate_open & released & near)
         return ShepherdState(
             agent, cage, sheep, s.speed.expand(n), s.wall.expand(n), gate_open, carried, caught
         )
@@ -162,7 +164,8 @@ class ShepherdEnv(gym.Env):
     opens for good if the agent is within ``lever_radius`` of the lever at (-0.85, 0); the cage is
     grasped if ``a[2] > 0`` and the agent is within ``cage_radius`` of it (kept while
     ``a[2] > 0``, dropped when ``a[2] <= 0``); the sheep is caught if the cage is not carried, the
-    gate is open and the cage is within ``cage_radius`` of the sheep. In the stable (y >= 0) the
+    gate is open, the sheep has left the stable (y < 0) and the cage is within ``cage_radius``
+    of it. In the stable (y >= 0) the
     sheep is hidden once it falls below the wall height and waits at the closed gate; one step
     after the gate has opened it reappears at y = -0.05 with the same x and keeps falling at its
     speed down to y = -0.95. A caught sheep stops.
@@ -210,7 +213,8 @@ class ShepherdEnv(gym.Env):
     ((7,), False)
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version (a sheep waiting behind the just-opened gate is caught only once it
+      has reappeared below the gate).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -275,11 +279,9 @@ class ShepherdEnv(gym.Env):
         s["carried"] = grasp and (
             s["carried"] or within_np(s["agent"], s["cage"], self.cage_radius)
         )
-        if (
-            not s["carried"]
-            and s["gate_open"]
-            and within_np(s["cage"], s["sheep"], self.cage_radius)
-        ):
+        released = s["sheep"][1] < 0.0
+        near = within_np(s["cage"], s["sheep"], self.cage_radius)
+        if not s["carried"] and s["gate_open"] and released and near:
             s["caught"] = True
         return self._obs(), float(s["caught"]), False, False, self._info()
 

@@ -144,3 +144,13 @@ def test_start_distribution(seed):
     env = ShepherdEnv(constant_speed=True)
     env.reset(seed=seed)
     assert env.get_state().speed.item() == pytest.approx(0.025)
+
+
+def test_waiting_sheep_is_caught_only_after_it_reappears_below_the_gate():
+    # cage right below the gate, sheep waiting hidden at the gate, agent opens the gate
+    env = make(agent=(-0.6, -0.1), cage=(2.0, -0.1), sheep=(2.0, 0.0), speed=0.02, wall=0.5)
+    obs, *_, info = env.step(np.array([-1.0, 0.0, -1.0], np.float32))  # gate opens
+    assert info["gate_open"] and not info["caught"] and not info["sheep_visible"]
+    obs, *_, info = env.step(STAY)  # reappears at y = -0.05, 0.05 from the cage: caught
+    assert info["caught"] and info["sheep_visible"]
+    np.testing.assert_allclose(obs[3], -0.05, atol=1e-6)
