@@ -46,6 +46,23 @@ def within_torch(a: torch.Tensor, b: torch.Tensor, radius: float) -> torch.Tenso
     return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] < r * r
 
 
+Box = tuple[tuple[float, float], tuple[float, float]]  # ((x0, x1), (y0, y1)), arena units
+
+
+def clip_box_np(p: np.ndarray, box: Box) -> np.ndarray:
+    """Clip a point ``[2]`` (float32) into an axis-aligned box."""
+    (x0, x1), (y0, y1) = box
+    return np.array([np.clip(p[0], DTYPE(x0), DTYPE(x1)), np.clip(p[1], DTYPE(y0), DTYPE(y1))])
+
+
+def clip_box_torch(p: torch.Tensor, box: Box) -> torch.Tensor:
+    """Batched :func:`clip_box_np` for points ``[N, 2]``, with the same float32 bounds."""
+    (x0, x1), (y0, y1) = box
+    lo = p.new_tensor(np.array([x0, y0], dtype=DTYPE))
+    hi = p.new_tensor(np.array([x1, y1], dtype=DTYPE))
+    return torch.maximum(torch.minimum(p, hi), lo)
+
+
 def as_batch(x: torch.Tensor, n: int) -> torch.Tensor:
     """Broadcast a state tensor with leading batch 1 (or none) to batch ``n``."""
     if x.dim() == 0 or x.shape[0] != n:

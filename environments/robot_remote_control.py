@@ -17,7 +17,14 @@ import torch
 from gymnasium import spaces
 
 from environments import _render
-from environments._geometry import DTYPE, validate_action, within_np, within_torch
+from environments._geometry import (
+    DTYPE,
+    clip_box_np,
+    clip_box_torch,
+    validate_action,
+    within_np,
+    within_torch,
+)
 
 AGENT_ROOM = ((-0.95, 0.95), (-0.95, 0.95))  # (x range, y range), arena units
 ROBOT_ROOM = ((1.05, 2.95), (-0.95, 0.95))
@@ -42,18 +49,6 @@ class RRCState(NamedTuple):
     agent: torch.Tensor
     robot: torch.Tensor
     controlled: torch.Tensor
-
-
-def _clip_room_np(p: np.ndarray, room) -> np.ndarray:
-    (x0, x1), (y0, y1) = room
-    return np.array([np.clip(p[0], DTYPE(x0), DTYPE(x1)), np.clip(p[1], DTYPE(y0), DTYPE(y1))])
-
-
-def _clip_room_torch(p: torch.Tensor, room) -> torch.Tensor:
-    (x0, x1), (y0, y1) = room
-    lo = p.new_tensor(np.array([x0, y0], dtype=DTYPE))
-    hi = p.new_tensor(np.array([x1, y1], dtype=DTYPE))
-    return torch.maximum(torch.minimum(p, hi), lo)
 
 
 class RRCSimulator:
@@ -82,10 +77,10 @@ class RRCSimulator:
             The next state, batch N.
         """
         move = STEP_SIZE * action.clamp(-1.0, 1.0).to(state.agent.dtype)
-        agent = _clip_room_torch(state.agent + move, AGENT_ROOM)
+        agent = clip_box_torch(state.agent + move, AGENT_ROOM)
         computer = agent.new_tensor(COMPUTER)
         controlled = state.controlled | within_torch(agent, computer, self.control_radius)
-        moved_robot = _clip_room_torch(state.robot + move, ROBOT_ROOM)
+        moved_robot = clip_box_torch(state.robot + move, ROBOT_ROOM)
         robot = torch.where(controlled[:, None], moved_robot, state.robot.expand_as(moved_robot))
         return RRCState(agent, robot, controlled)
 
@@ -98,8 +93,8 @@ class RRCSimulator:
     def sample_initial(self, n: int, generator: torch.Generator) -> RRCState:
         """Random start states: agent in its room, robot in its room, no control."""
         u = torch.rand(n, 4, generator=generator) * 2.0 - 1.0  # [N, 4] in [-1, 1)
-        agent = _clip_room_torch(u[:, :2], AGENT_ROOM)
-        robot = _clip_room_torch(u[:, 2:] + u.new_tensor([2.0, 0.0]), ROBOT_ROOM)
+        agent = clip_box_torch(u[:, :2], AGENT_ROOM)
+        robot = clip_box_torch(u[:, 2:] + u.new_tensor([2.0, 0.0]), ROBOT_ROOM)
         return RRCState(agent, robot, torch.zeros(n, dtype=torch.bool))
 
     def goal_distance(self, state: RRCState) -> torch.Tensor:
@@ -183,8 +178,8 @@ class RobotRemoteControlEnv(gym.Env):
         """Start an episode; draws only from ``self.np_random``."""
         super().reset(seed=seed)
         u = self.np_random.uniform(-1.0, 1.0, size=4).astype(DTYPE)
-        self._agent = _clip_room_np(u[:2], AGENT_ROOM)
-        self._robot = _clip_room_np(u[2:] + np.array([2.0, 0.0], dtype=DTYPE), ROBOT_ROOM)
+        self._agent = clip_box_np(u[:2], AGENT_ROOM)
+        self._robot = clip_box_np(u[2:] + np.array([2.0, 0.0], dtype=DTYPE), ROBOT_ROOM)
         self._controlled = False
         return self._obs(), self._info()
 
@@ -194,11 +189,11 @@ class RobotRemoteControlEnv(gym.Env):
             raise RuntimeError("RobotRemoteControlEnv: call reset() before step()")
         a = validate_action("RobotRemoteControlEnv", action, ACT_DIM)
         move = DTYPE(STEP_SIZE) * a
-        self._agent = _clip_room_np(self._agent + move, AGENT_ROOM)
+        self._agent = clip_box_np(self._agent + move, AGENT_ROOM)
         if within_np(self._agent, np.array(COMPUTER, dtype=DTYPE), self.control_radius):
             self._controlled = True
         if self._controlled:
-            self._robot = _clip_room_np(self._robot + move, ROBOT_ROOM)
+            self._robot = clip_box_np(self._robot + move, ROBOT_ROOM)
         info = self._info()
         return self._obs(), -info["goal_distance"], False, False, info
 

@@ -21,7 +21,14 @@ import torch
 from gymnasium import spaces
 
 from environments import _render
-from environments._geometry import DTYPE, validate_action, within_np, within_torch
+from environments._geometry import (
+    DTYPE,
+    clip_box_np,
+    clip_box_torch,
+    validate_action,
+    within_np,
+    within_torch,
+)
 
 FIELD = ((-0.95, 2.95), (-0.95, -0.05))  # agent and cage, arena units
 SHEEP_X = (1.5, 2.5)  # start x range; x never changes
@@ -66,18 +73,6 @@ class ShepherdState(NamedTuple):
     caught: torch.Tensor
 
 
-def _clip_field_np(p: np.ndarray) -> np.ndarray:
-    (x0, x1), (y0, y1) = FIELD
-    return np.array([np.clip(p[0], DTYPE(x0), DTYPE(x1)), np.clip(p[1], DTYPE(y0), DTYPE(y1))])
-
-
-def _clip_field_torch(p: torch.Tensor) -> torch.Tensor:
-    (x0, x1), (y0, y1) = FIELD
-    lo = p.new_tensor(np.array([x0, y0], dtype=DTYPE))
-    hi = p.new_tensor(np.array([x1, y1], dtype=DTYPE))
-    return torch.maximum(torch.minimum(p, hi), lo)
-
-
 def _to_obs_np(p: np.ndarray) -> np.ndarray:
     return np.array([(p[0] - DTYPE(1.0)) * DTYPE(0.5), p[1]], dtype=DTYPE)
 
@@ -111,9 +106,11 @@ class ShepherdSimulator:
         a = action.clamp(-1.0, 1.0).to(s.agent.dtype)
         n = a.shape[0]
         move = STEP_SIZE * a[:, :2]
-        agent = _clip_field_torch(s.agent + move)
+        agent = clip_box_torch(s.agent + move, FIELD)
         carried = s.carried.expand(n)
-        cage = torch.where(carried[:, None], _clip_field_torch(s.cage + move), s.cage.expand(n, 2))
+        cage = torch.where(
+            carried[:, None], clip_box_torch(s.cage + move, FIELD), s.cage.expand(n, 2)
+        )
         sheep = self._move_sheep(s, n)
         gate_open = s.gate_open | within_torch(agent, agent.new_tensor(LEVER), self.lever_radius)
         grasp = a[:, 2] > 0
@@ -269,9 +266,9 @@ class ShepherdEnv(gym.Env):
         a = validate_action("ShepherdEnv", action, ACT_DIM)
         s = self._s
         move = DTYPE(STEP_SIZE) * a[:2]
-        s["agent"] = _clip_field_np(s["agent"] + move)
+        s["agent"] = clip_box_np(s["agent"] + move, FIELD)
         if s["carried"]:
-            s["cage"] = _clip_field_np(s["cage"] + move)
+            s["cage"] = clip_box_np(s["cage"] + move, FIELD)
         s["sheep"] = self._move_sheep(s)
         if within_np(s["agent"], np.array(LEVER, dtype=DTYPE), self.lever_radius):
             s["gate_open"] = True
