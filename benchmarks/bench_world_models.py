@@ -5,11 +5,13 @@ Usage::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world_models.py [--repeats 15]
         [--rounds 3] [--compile]
 
-Training step = forward + backward + Adam step with RRC sizes, B=128, T=49, teacher_prob 0.5,
-training mode (gate noise on), gate_reg weight 1e-3. Each configuration is timed in ``--rounds``
-interleaved rounds of ``--repeats`` steps after warm-up; the median step is printed, so a busy
-neighbour on the shared cores skews every configuration alike. Rollout throughput: N=256, H=100
-from an observed state, in rollouts (candidate sequences) per second.
+Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1e-4) with RRC
+sizes, B=128, T=49, teacher_prob 0.5, training mode (gate noise on), gate_reg weight 1e-3.
+Each configuration is timed in ``--rounds`` interleaved rounds of ``--repeats`` steps after
+warm-up, as process CPU time (time spent waiting for a busy neighbour on the shared cores does
+not count), and the median step is printed. The baselines have one path (PyTorch's fused cells
+stepped in Python, their fastest eager form): ``impl`` only selects GateL0RD's. Rollout
+throughput: N=256, H=100 from an observed state, in rollouts (candidate sequences) per second.
 
 ``--compile`` also times ``torch.compile`` of the whole unrolled training forward for GateL0RD
 (reference cell) and GRU; compilation takes minutes and is reported separately.
@@ -88,56 +90,52 @@ def _bench_rollout(model_type: str, repeats: int) -> float:
 
 
 def _bench_compile(repeats: int) -> None:
-    from world_models.model import SequenceOutput
-
+    """``torch.compile`` of the whole unrolled sequence (T fixed), GateL0RD reference and GRU."""
     for model_type in ("gatelord", "gru"):
         torch.manual_seed(0)
         model = build_model(default_model_config("rrc", model_type, impl="reference")).train()
-        core = model._unroll
-        compiled = torch.compile(core, dynamic=False)
-
-        def forward(obs, act, teacher_prob, generator, model=model, compiled=compiled):
-            model._unroll = compiled
-            try:
-                return SequenceOutput(*model(obs, act, teacher_prob=teacher_prob,
-                                             generator=generator))
-            finally:
-                del model._unroll
-
-        step = _train_step_fn(model, forward)
+        model._unroll = torch.compile(model._unroll, dynamic=False)
+        step = _train_step_fn(model)
         t0 = time.perf_counter()
-        step()
+        try:
+            step()
+        except Exception as error:  # no compiler, unsupported op, ...: report and go on
+            print(f"  compiled {model_type:9s} failed: {type(error).__name__}: {error}"[:200])
+            continue
         compile_s = time.perf_counter() - t0
         _time(step, 3)
         ms = statistics.median(_time(step, repeats)) * 1e3
-        print(f"  compiled {model_type:9s} train step {ms:7.2f} ms   (compile {compile_s:.0f} s)")
+        print(f"  compiled {model_type:9s} {ms:7.2f} ms   (first step, compiling: "
+              f"{compile_s:.0f} s wall)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile of the unrolled sequence (minutes)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"B={B} T={T} RRC sizes, teacher_prob 0.5")
     configs = {}
     for model_type in MODEL_TYPES:
-        impls = ("reference", "fused") if model_type == "gatelord" else ("fused",)
-        for impl in impls:
-            configs[f"{model_type}/{impl}"] = default_model_config("rrc", model_type, impl=impl)
+        for impl in ("reference", "fused") if model_type == "gatelord" else ("",):
+            name = f"{model_type}/{impl}" if impl else model_type
+            configs[name] = default_model_config("rrc", model_type, impl=impl or "fused")
     ms = _bench_train(configs, args.repeats, args.rounds)
     print("training step (forward + backward + clip + Adam), median ms:")
     for name, value in ms.items():
         print(f"  {name:20s} {value:7.2f} ms")
-    print(f"ratio GateL0RD(fused) / GRU          = {ms['gatelord/fused'] / ms['gru/fused']:.2f}")
+    print(f"ratio GateL0RD(fused) / GRU          = {ms['gatelord/fused'] / ms['gru']:.2f}")
     print(f"ratio GateL0RD(reference) / (fused)  = "
           f"{ms['gatelord/reference'] / ms['gatelord/fused']:.2f}")
     print(f"rollout throughput, N={N} H={H}, eval, rollouts/s:")
     for model_type in MODEL_TYPES:
         print(f"  {model_type:9s} {_bench_rollout(model_type, args.repeats):9.0f}")
     if args.compile:
+        print("torch.compile of the unrolled training forward (reference cell / GRUCell):")
         _bench_compile(args.repeats)
 
 

@@ -4,11 +4,13 @@
 """
 
 from world_models.cell import GateL0RDCell, gate_penalty, heaviside_st
+from world_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES, ModelConfig, default_model_config
 from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, build_model
 
 __all__ = [
     "MODEL_TYPES",
+    "CheckpointError",
     "GateL0RDCell",
     "ModelConfig",
     "ModelState",
@@ -19,4 +21,6 @@ __all__ = [
     "default_model_config",
     "gate_penalty",
     "heaviside_st",
+    "load_checkpoint",
+    "save_checkpoint",
 ]

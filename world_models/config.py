@@ -85,7 +85,8 @@ class ModelConfig:
     crnn_periods: tuple[int, ...] = (1, 4, 8)
     """Clock periods T_i of the Clockwork RNN modules (one module per period)."""
     impl: str = "fused"
-    """"reference" (readable cell looped in Python) or "fused" (fast path, same parameters)."""
+    """GateL0RD: "reference" (the readable cell looped in Python) or "fused" (the fast path on the
+    same parameters, :mod:`world_models.gatel0rd`). The baselines have one path either way."""
 
     def __post_init__(self) -> None:
         _choice("model_type", self.model_type, MODEL_TYPES)

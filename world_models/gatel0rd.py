@@ -1,12 +1,12 @@
 """GateL0RD as a recurrent core, and its fast path over whole sequences (``impl="fused"``).
 
-Symbols: T = time steps, B = batch, D = obs_dim, I = input size of the cell (output of f_pre),
-H = latent size, O = output size of the cell (= H here), W1 = width of the first f_pre layer,
-c = ``residual_scale``.
+Symbols: T = time steps, B = batch, D = obs_dim, A = act_dim, I = input size of the cell (output
+of f_pre), H = latent size, O = output size of the cell (= H here), nO = 2 O (p and o; O without
+output gate), c = ``residual_scale``.
 
 The fast path unrolls f_pre -> :class:`~world_models.cell.GateL0RDCell` -> f_post with scheduled
-sampling, on the same parameters as the reference path. It is equivalent to the reference loop
-in :meth:`world_models.model.WorldModel.forward` with ``impl="reference"``::
+sampling, on the same parameters as the reference path, and is equivalent to the reference loop
+of :meth:`world_models.model.WorldModel._unroll` (``impl="reference"``)::
 
     for t in range(T):
         o_in = o_hat if own[t] else obs[t]                  # scheduled sampling
@@ -14,37 +14,69 @@ in :meth:`world_models.model.WorldModel.forward` with ``impl="reference"``::
         y, h, gate[t] = cell(x, h, noise=noise[t])
         o_hat = o_in + c * f_post(y)
 
-and tests/world_models/test_cell.py checks outputs and all gradients against it in float64.
-What makes it fast:
+tests/world_models/test_cell.py checks outputs and all gradients against it in float64.
+Training cannot batch over time (predictions are fed back), so the cost is the number of small
+operations per step. What keeps it low:
 
-- g and r (and p and o) run as one matrix product each: the cell stores them stacked
-  (``gr_weights[l]`` is ``[2, H, in]``, viewed as ``[2H, in]``); deeper g/r layers use the
-  block-diagonal of the two weights, built once per sequence.
-- The action part of f_pre's first layer, the gate noise and the biases are added for all T steps
-  in one operation before the loop; with real inputs only (teacher forcing, ``observe``) all of
-  f_pre and the input parts of g/r/p/o are hoisted out of the loop too.
-- Training uses a hand-written backward through time (:class:`_Sequence`): the forward loop
-  stores activations, the local derivatives of every activation are computed for all steps at
-  once, the backward loop does only the recurrent products (about 16 small ops per step), and
-  every weight gradient is one matrix product over all T * B rows after the loop.
-- The loops run under ``torch.inference_mode`` (lower per-op cost); nothing is drawn per step,
-  and eval mode allocates no noise at all.
+- g and r, and p and o, run as one matrix product each (the cell stores them stacked:
+  ``gr_weights[l]`` is ``[2, H, in]`` = ``[2H, in]``); deeper g/r layers use the block-diagonal.
+  o = sigmoid(z) is computed as (1 + tanh(z / 2)) / 2 so that one tanh covers p and o.
+- Every buffer is pre-filled before the loop with what does not depend on the recurrence (biases,
+  the gate noise, the action part of f_pre); the loop only adds products in place. With real
+  inputs only (teacher forcing, ``observe``) f_pre and every input projection run for all T at
+  once, and so does everything after h_t.
+- Training uses a hand-written backward through time (:class:`_Sequence`): local derivatives
+  for all steps at once, then about 16 small in-place operations per step, then each weight
+  gradient as one product over the T * B rows.
+- Activations are stored feature-major, ``[T, W, B]``, so that the g and r halves (and p and o)
+  of a fused product are contiguous blocks for the elementwise work.
+- The buffers and their per-step views live in a per-core pool of workspaces and are reused by
+  the next call of the same shape (fresh large tensors cost page faults; views cost time).
+  A workspace belongs to one forward until its backward has run, so interleaved forwards are
+  safe. The loops run under ``torch.inference_mode``; eval mode draws no noise.
+
+What remains is about 17 small operations per step forward and 16 backward; their dispatch cost
+is the floor of this design (benchmarks/bench_world_models.py measures it).
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from world_models.cell import GateL0RDCell
 from world_models.heads import TanhMLP
 from world_models.rnn import CoreStep, RecurrentCore
 
-FEEDS = ("real", "mixed", "own")
+_POOL_KEYS, _POOL_PER_KEY = 4, 2
+
+
+class _Pool:
+    """Free workspaces by call shape; one in use belongs to its forward until its backward."""
+
+    def __init__(self) -> None:
+        self._free: dict[tuple, list[_Workspace]] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key: tuple) -> _Workspace | None:
+        with self._lock:
+            free = self._free.get(key)
+            return free.pop() if free else None
+
+    def give(self, key: tuple, ws: _Workspace) -> None:
+        with self._lock:
+            if key not in self._free and len(self._free) >= _POOL_KEYS:
+                self._free.clear()  # many shapes (evaluation batches, say): start over
+            free = self._free.setdefault(key, [])
+            if len(free) < _POOL_PER_KEY:
+                free.append(ws)
+
+    def __reduce__(self) -> tuple:
+        return _Pool, ()  # copies and pickles of a model start with an empty pool
 
 
 class GateL0RDCore(RecurrentCore):
@@ -61,6 +93,7 @@ class GateL0RDCore(RecurrentCore):
         super().__init__()
         self.cell = GateL0RDCell(input_size, hidden_size, hidden_size, **cell_kwargs)
         self.state_size = self.output_size = self.latent_size = self.noise_size = hidden_size
+        self._pool = _Pool()
 
     def step(self, x: Tensor, state: tuple[Tensor, ...], t: int,
              noise: Tensor | None = None) -> CoreStep:
@@ -70,146 +103,183 @@ class GateL0RDCore(RecurrentCore):
 
 
 class _Spec(NamedTuple):
-    feed: str  # "real": o_in = obs; "mixed": o_in = obs + keep * o_hat; "own": o_in = o_hat
+    feed: str  # "real": o_in = obs; "mixed": own prediction where own[t]; "own": after step 0
     gate: str
     output_gate: bool
     scale: float  # c
     hidden: int  # H
-    n_pre: int
-    n_gr: int
+    n_pre: int  # f_pre layers
+    n_gr: int  # g/r layers
 
     @property
     def post_scale(self) -> float:
-        """Scale of f_post on the stored y: with output gate we store 2 y (see _forward)."""
+        """Scale of f_post on the stored y (2 y with output gate, see _Workspace.y)."""
         return self.scale / 2 if self.output_gate else self.scale
 
 
-class _Params(NamedTuple):
-    """Inputs of the fused loop; ``flat()`` is the argument order of :class:`_Sequence`."""
-
-    obs: Tensor  # [T, B, D] real obs ("mixed": obs * (1 - keep); "own": [1, B, D]); no grad
-    keep: Tensor | None  # [T, B, 1] 1.0 where the own prediction is fed ("mixed")
-    a1: Tensor  # [T, B, W1] action part of f_pre's first layer, bias included
-    h0: Tensor  # [B, H]
-    noise: Tensor | None  # [T, B, H] gate noise epsilon (already scaled); no gradient
-    w1o: Tensor  # [W1, D] observation part of f_pre's first weight
-    pre: list[tuple[Tensor, Tensor]]  # f_pre layers 2..: (weight, bias)
-    w0x: Tensor  # [2H, I] g/r layer 0, input part
-    w0h: Tensor  # [2H, H] g/r layer 0, latent part
-    b0: Tensor  # [2H]
-    gr: list[tuple[Tensor, Tensor]]  # deeper g/r layers: block-diagonal [2H, 2H], bias [2H]
-    wpo: tuple[Tensor, Tensor, Tensor]  # [p; o / 2]: input part [nO, I], latent part [nO, H], bias
-    post: tuple[Tensor, Tensor]  # f_post weight [D, O], bias [D]
-
-    def flat(self) -> list[Tensor | None]:
-        out = [self.obs, self.keep, self.a1, self.h0, self.noise, self.w1o]
-        for pair in self.pre:
-            out += pair
-        out += [self.w0x, self.w0h, self.b0]
-        for pair in self.gr:
-            out += pair
-        return out + [*self.wpo, *self.post]
-
-    @classmethod
-    def unflat(cls, flat: Sequence[Tensor | None], n_pre: int, n_gr: int) -> _Params:
-        it = iter(flat)
-        head = [next(it) for _ in range(6)]
-        pre = [(next(it), next(it)) for _ in range(n_pre - 1)]
-        w0 = [next(it) for _ in range(3)]
-        gr = [(next(it), next(it)) for _ in range(n_gr - 1)]
-        wpo = (next(it), next(it), next(it))
-        return cls(*head, pre, *w0, gr, wpo, (next(it), next(it)))
+def _flat_params(f_pre: TanhMLP, cell: GateL0RDCell, f_post: nn.Linear) -> list[Tensor]:
+    out = [t for m in f_pre.linears for t in (m.weight, m.bias)]
+    out += [t for pair in zip(cell.gr_weights, cell.gr_biases, strict=True) for t in pair]
+    return out + [cell.po_weight, cell.po_bias, f_post.weight, f_post.bias]
 
 
-def _grad_names(n_pre: int, n_gr: int) -> list[str]:
-    """Names of the gradients :func:`_weight_grads` returns, in ``_Params.flat()`` order."""
-    names = ["obs", "keep", "a1", "h0", "noise", "w1o"]
-    names += [f"pre{i}{k}" for i in range(n_pre - 1) for k in "wb"]
-    names += ["w0x", "w0h", "b0"] + [f"gr{i}{k}" for i in range(n_gr - 1) for k in "wb"]
-    return names + ["wpox", "wpoh", "bpo", "wpost", "bpost"]
+class _Weights(NamedTuple):
+    """Working forms of the parameters for one call; activations are feature-major ``[W, B]``."""
+
+    w1o: Tensor  # [W1, D] observation part of f_pre's first layer
+    w1a: Tensor  # [W1, A] action part
+    b1: Tensor  # [W1, 1]
+    pre: list[tuple[Tensor, Tensor]]  # f_pre layers 2..: weight [out, in], bias [out, 1]
+    w0x: Tensor  # [2H, I] first g/r layer, input part (g rows, then r rows)
+    w0h: Tensor  # [2H, H] first g/r layer, latent part
+    gr: list[Tensor]  # deeper g/r layers: block-diagonal [2H, 2H]
+    biases: list[Tensor]  # [2H, 1] bias of each g/r layer
+    wpox: Tensor  # [nO, I] p/o input part; the o rows are halved (o = (1 + tanh(z / 2)) / 2)
+    wpoh: Tensor  # [nO, H] p/o latent part
+    bpo: Tensor  # [nO, 1]
+    halve: Tensor  # [nh] 1 for the p rows, 1/2 for the o rows
+    cw: Tensor  # [D, O] f_post weight times post_scale
+    cb: Tensor  # [D, 1] f_post bias times c
 
 
-class _Acts(NamedTuple):
-    """Activations of the unrolled model, ``[T, B, *]`` each."""
+def _weights(spec: _Spec, params: Sequence[Tensor], obs_dim: int) -> _Weights:
+    it = iter(params)
+    w1, b1 = next(it), next(it)
+    pre = [(w, b[:, None]) for w, b in [(next(it), next(it)) for _ in range(spec.n_pre - 1)]]
+    gr = [(next(it), next(it)) for _ in range(spec.n_gr)]
+    po_w, po_b, post_w, post_b = (next(it) for _ in range(4))
+    w0 = gr[0][0].flatten(0, 1)  # [2H, I + H], a view
+    inp = w0.shape[1] - spec.hidden
+    halve = po_b.new_tensor([1.0, 0.5][: po_b.shape[0]])
+    wpo = (po_w * halve[:, None, None]).flatten(0, 1)  # [nO, I + H]
+    bpo = (po_b * halve[:, None]).flatten()[:, None]
+    return _Weights(
+        w1[:, :obs_dim].contiguous(), w1[:, obs_dim:].contiguous(), b1[:, None], pre,
+        w0[:, :inp].contiguous(), w0[:, inp:].contiguous(),
+        [torch.block_diag(w[0], w[1]) for w, _ in gr[1:]], [b.flatten()[:, None] for _, b in gr],
+        wpo[:, :inp].contiguous(), wpo[:, inp:].contiguous(), bpo, halve,
+        spec.post_scale * post_w, spec.scale * post_b[:, None])
 
-    pred: Tensor  # o_hat_{t+1}                                 [T, B, D]
-    h: Tensor  # h_t                                              [T, B, H]
-    lam: Tensor  # Lambda_t                                       [T, B, H]
-    o_in: Tensor | None  # fed observations (None for "own")     [T, B, D]
-    pre: list[Tensor]  # f_pre activations                       [T, B, W_l]
-    mid: list[Tensor]  # hidden g/r activations                  [T, B, 2H]
-    z: Tensor  # last g/r layer: [tanh(s) (retanh) or s, r]       [T, B, 2H]
-    po: Tensor  # [p, tanh(z_o / 2)] (o = (1 + tanh(z_o/2)) / 2)  [T, B, nO]
-    y: Tensor  # 2 * y = p * (1 + tanh(z_o / 2)); p w/o out gate  [T, B, O]
 
+class _Workspace:
+    """Feature-major buffers ``[T, W, B]`` for one call shape, with per-step views made once.
 
-def _filled(bias: Tensor, steps: int, batch: int) -> Tensor:
-    """``bias`` ``[W]`` copied into a new ``[T, B, W]`` buffer."""
-    return bias.expand(steps, batch, -1).clone(memory_format=torch.contiguous_format)
-
-
-def _forward(spec: _Spec, p: _Params) -> _Acts:
-    """Runs the unrolled model (module docstring) and returns its activations.
-
-    Every buffer is pre-filled with what does not depend on the recurrence (biases, noise, the
-    action part of f_pre); the loop then only adds matrix products in place. ``o`` is computed
-    as (1 + tanh(z_o / 2)) / 2 = sigmoid(z_o), so one tanh covers p and o (``wpo`` holds o / 2).
+    Feature-major, the g and r halves (and p and o) of a fused product are contiguous blocks.
+    The backward buffers are made on the first backward, so inference-only shapes stay small.
     """
-    steps, batch = p.a1.shape[:2]
+
+    def __init__(self, spec: _Spec, steps: int, batch: int, widths: list[int], obs_dim: int,
+                 like: Tensor) -> None:
+        hid, two = spec.hidden, 2 * spec.hidden  # O = H
+        self.spec, self.widths, self.like = spec, widths, like.new_zeros(())
+        self.steps, self.batch, self.obs_dim = steps, batch, obs_dim
+        new = self._new
+        self.n_po = n_po = two if spec.output_gate else hid
+        self.obs, self.e = new(obs_dim), new(obs_dim)  # real and fed ("mixed") observations
+        self.pre = [new(w) for w in widths]  # f_pre activations
+        self.mid = [new(two) for _ in range(spec.n_gr - 1)]  # hidden g/r activations
+        self.z = new(two)  # last g/r layer: [tanh(s) (retanh) or s; r]
+        self.po = new(n_po)  # [p; q] with q = tanh(z_o / 2), so o = (1 + q) / 2
+        self.y = new(hid) if spec.output_gate else self.po  # p (1 + q) = 2 y; p without o
+        self.pred = new(obs_dim)  # o_hat_{t+1}
+        self.h = new(hid, steps + 1)  # h_0 .. h_T
+        self.lam = new(hid)  # Lambda_t
+        self.views: dict = {}
+        self._add_views(("e", "z", "po", "y", "pred", "h", "lam"), ("pre", "mid"))
+        v = self.views
+        v["s"], v["r"] = self.z[:, :hid].unbind(0), self.z[:, hid:].unbind(0)
+        v["p"], v["q"] = self.po[:, :hid].unbind(0), self.po[:, hid:].unbind(0)
+        self.has_backward = False
+
+    def _new(self, width: int, steps: int | None = None) -> Tensor:
+        return self.like.new_zeros(steps or self.steps, width, self.batch)
+
+    def _add_views(self, names: Sequence[str], list_names: Sequence[str]) -> None:
+        for name in names:
+            self.views[name] = getattr(self, name).unbind(0)
+        for name in list_names:
+            self.views[name] = [x.unbind(0) for x in getattr(self, name)]
+
+    def ensure_backward(self) -> None:
+        """Makes the buffers of the backward pass: local derivatives and gradients."""
+        if self.has_backward:
+            return
+        new, two, hid = self._new, 2 * self.spec.hidden, self.spec.hidden
+        self.d_gate = new(hid)
+        self.k_gr, self.g_gr, self.keep_old, self.g_lat = (new(two) for _ in range(4))
+        self.d_po, self.dz_po = new(self.n_po), new(self.n_po)
+        self.d_mid = [new(two) for _ in self.mid]
+        self.d_pre, self.dz_pre = [new(w) for w in self.widths], [new(w) for w in self.widths]
+        self.dz_gr = [new(two) for _ in range(self.spec.n_gr)]  # first .. last g/r layer
+        self.d_o = new(self.obs_dim)
+        self.dh = self.like.new_zeros(two, self.batch)  # dL/dh carried as [dh; dh]
+        self.d_oin = self.like.new_zeros(self.obs_dim, self.batch)
+        self.one = self.like.new_ones(())
+        self._add_views(("k_gr", "g_gr", "keep_old", "g_lat", "d_po", "dz_po", "d_o"),
+                        ("d_mid", "d_pre", "dz_pre", "dz_gr"))
+        self.has_backward = True
+
+
+def _fm(x: Tensor) -> Tensor:
+    return x.transpose(-1, -2)  # [T, B, W] <-> [T, W, B] (feature-major), a view
+
+
+def _bmm_(out: Tensor, weight: Tensor, x: Tensor) -> Tensor:
+    return out.baddbmm_(weight.expand(x.shape[0], -1, -1), x)  # out[t] += weight @ x[t]
+
+
+def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor | None,
+             act: Tensor, h0: Tensor, noise: Tensor | None) -> None:
+    """Runs the unrolled model (module docstring), writing every activation into ``ws``."""
     hid, real, mixed = spec.hidden, spec.feed == "real", spec.feed == "mixed"
-    wpox, wpoh, bpo = p.wpo
-    n_o = p.post[0].shape[1]
-
-    def ct(w: Tensor) -> Tensor:  # contiguous [in, out]: the fastest layout for small products
-        return w.t().contiguous()
-
-    w1o_t, w0x_t, w0h_t, wpox_t, wpoh_t = (ct(w) for w in (p.w1o, p.w0x, p.w0h, wpox, wpoh))
-    pre_t, gr_t = [ct(w) for w, _ in p.pre], [ct(w) for w, _ in p.gr]
-    cw_t = ct(spec.post_scale * p.post[0])  # [O, D]
-    last_b = p.gr[-1][1] if p.gr else p.b0
-    z = _filled(last_b, steps, batch) if p.noise is None else F.pad(p.noise, (0, hid)) + last_b
-    mid = [_filled(b, steps, batch) for b in [p.b0] + [b for _, b in p.gr[:-1]]] if p.gr else []
-    po = _filled(bpo, steps, batch)
-    pred = _filled(spec.scale * p.post[1], steps, batch)
-    h_all, lam_all = p.h0.new_empty(steps, batch, hid), p.h0.new_empty(steps, batch, hid)
-    y = p.h0.new_empty(steps, batch, n_o) if spec.output_gate else po
-    o_in = p.obs.clone() if mixed else (p.obs if real else None)
-    if real:  # f_pre and the input parts of g/r and p/o for all steps at once
-        a = torch.addmm(p.a1.flatten(0, 1), p.obs.flatten(0, 1), w1o_t).tanh_()
-        pre_rows = [a]
-        for w_t, (_, b) in zip(pre_t, p.pre, strict=True):
-            pre_rows.append(torch.addmm(b, pre_rows[-1], w_t).tanh_())
-        pre = [a.view(steps, batch, -1) for a in pre_rows]
-        (mid[0] if p.gr else z).flatten(0, 1).addmm_(pre_rows[-1], w0x_t)
-        po.flatten(0, 1).addmm_(pre_rows[-1], wpox_t)
-    else:
-        pre = [p.a1.clone()] + [_filled(b, steps, batch) for _, b in p.pre]
-    # per-step views, made once
-    pred_v, h_v, lam_v, y_v, po_v = (x.unbind(0) for x in (pred, h_all, lam_all, y, po))
-    s_v, r_v = z[..., :hid].unbind(0), z[..., hid:].unbind(0)
-    p_v, q_v = po[..., :n_o].unbind(0), po[..., n_o:].unbind(0)
-    pre_v = [x.unbind(0) for x in pre]
-    gr_out_v = [x.unbind(0) for x in [*mid, z]]  # output buffer of each g/r layer
+    v, steps = ws.views, act.shape[0]
+    # pre-fill everything that does not depend on the recurrence
+    ws.obs[: obs.shape[0]].copy_(_fm(obs))
+    _bmm_(ws.pre[0].copy_(w.b1), w.w1a, _fm(act))
+    for buf, (_, b) in zip(ws.pre[1:], w.pre, strict=True):
+        buf.copy_(b)
+    for buf, b in zip([*ws.mid, ws.z], w.biases, strict=True):
+        buf.copy_(b)
+    if noise is not None:
+        ws.z[:, :hid].add_(_fm(noise))
+    ws.po.copy_(w.bpo)
+    ws.pred.copy_(w.cb)
+    ws.h[0].copy_(h0.t())
+    first = ws.mid[0] if ws.mid else ws.z  # output of the first g/r layer
+    keep_v = None
     if mixed:
-        e_v, keep_v = o_in.unbind(0), p.keep.unbind(0)
+        keep = keep.view(steps, 1, -1)  # [T, 1, B]
+        torch.mul(ws.obs, 1 - keep, out=ws.e)
+        keep_v = keep.unbind(0)
+    elif real:  # f_pre and the input projections for all steps at once
+        _bmm_(ws.pre[0], w.w1o, ws.obs).tanh_()
+        for layer, (w_l, _) in enumerate(w.pre):
+            _bmm_(ws.pre[layer + 1], w_l, ws.pre[layer]).tanh_()
+        _bmm_(first, w.w0x, ws.pre[-1])
+        _bmm_(ws.po, w.wpox, ws.pre[-1])
     addcmul, lerp = torch.addcmul, torch.lerp
-    h = p.h0
+    pre_v, pred_v, h_v, lam_v, e_v = v["pre"], v["pred"], v["h"], v["lam"], v["e"]
+    gr_v, s_v, r_v, po_v, p_v, q_v, y_v = [*v["mid"], v["z"]], v["s"], v["r"], v["po"], v[
+        "p"], v["q"], v["y"]
+    pre_w = [w_l for w_l, _ in w.pre]
+    obs0 = ws.obs[0]
+    h = h_v[0]
     for t in range(steps):
         if real:
-            zt = gr_out_v[0][t].addmm_(h, w0h_t)
+            z = gr_v[0][t].addmm_(w.w0h, h)
         else:
             if t == 0:
-                e = p.obs[0]
+                e = e_v[0] if mixed else obs0
             else:
                 e = e_v[t].addcmul_(keep_v[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
-            x = pre_v[0][t].addmm_(e, w1o_t).tanh_()
-            for layer, w_t in enumerate(pre_t):
-                x = pre_v[layer + 1][t].addmm_(x, w_t).tanh_()
-            zt = gr_out_v[0][t].addmm_(x, w0x_t).addmm_(h, w0h_t)
-        for layer, w_t in enumerate(gr_t):  # deeper g/r layers, block-diagonal
-            zt = gr_out_v[layer + 1][t].addmm_(zt.tanh_(), w_t)
+            x = pre_v[0][t].addmm_(w.w1o, e).tanh_()
+            for layer, w_l in enumerate(pre_w):
+                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+            z = gr_v[0][t].addmm_(w.w0x, x).addmm_(w.w0h, h)
+        for layer, w_l in enumerate(w.gr):  # deeper g/r layers
+            z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
         if spec.gate == "retanh":
-            zt.tanh_()
+            z.tanh_()
             lam = torch.clamp(s_v[t], min=0, out=lam_v[t])
         else:
             r_v[t].tanh_()
@@ -217,173 +287,203 @@ def _forward(spec: _Spec, p: _Params) -> _Acts:
                 lam = torch.sigmoid(s_v[t], out=lam_v[t])
             else:
                 lam = lam_v[t].copy_(s_v[t] > 0)
-        h = lerp(h, r_v[t], lam, out=h_v[t])  # h + Lambda * (r - h)
+        h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
         if not real:
-            pot = po_v[t].addmm_(x, wpox_t).addmm_(h, wpoh_t).tanh_()
-            yt = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if spec.output_gate else pot
-            pred_v[t].add_(e).addmm_(yt, cw_t)
-    if real:  # nothing after h feeds back: the outputs for all steps at once
-        po.flatten(0, 1).addmm_(h_all.flatten(0, 1), wpoh_t).tanh_()
+            po = po_v[t].addmm_(w.wpox, x).addmm_(w.wpoh, h).tanh_()
+            y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if spec.output_gate else po
+            pred_v[t].add_(e).addmm_(w.cw, y)
+    if real:  # nothing after h_t feeds back: the outputs for all steps at once
+        _bmm_(ws.po, w.wpoh, ws.h[1:]).tanh_()
         if spec.output_gate:
-            torch.addcmul(po[..., :n_o], po[..., :n_o], po[..., n_o:], out=y)
-        pred.add_(p.obs).flatten(0, 1).addmm_(y.flatten(0, 1), cw_t)
-    return _Acts(pred, h_all, lam_all, o_in, pre, mid, z, po, y)
+            addcmul(ws.po[:, :hid], ws.po[:, :hid], ws.po[:, hid:], out=ws.y)
+        _bmm_(ws.pred.add_(ws.obs), w.cw, ws.y)
 
 
-class _Back(NamedTuple):
-    """Gradients w.r.t. pre-activations from :func:`_backward`, ``[T, B, *]`` each."""
-
-    d_o: Tensor  # dL/do_hat_{t+1}, total                     [T, B, D]
-    dz_po: Tensor  # p/o layer                                [T, B, nO]
-    dz_gr: list[Tensor]  # g/r layers, first to last          [T, B, 2H] each
-    dz_pre: list[Tensor]  # f_pre layers (empty for "real")   [T, B, W_l]
-    d_pre: list[Tensor]  # local derivatives 1 - a^2 of f_pre [T, B, W_l]
-    h_prev: Tensor  # h_{t-1}                                 [T, B, H]
-    dh0: Tensor  # dL/dh_0                                    [B, H]
+def _one_minus_square(ws: _Workspace, a: Tensor, out: Tensor) -> Tensor:
+    return torch.addcmul(ws.one, a, a, value=-1, out=out)  # 1 - a^2
 
 
-def _backward(spec: _Spec, p: _Params, acts: _Acts, g_pred: Tensor, g_lat: Tensor,
-              g_gates: Tensor) -> _Back:
-    """Backward through time; the local derivatives are computed for all steps first.
-
-    dL/dh_t is carried duplicated as ``[B, 2H]`` = [dh, dh], so that one elementwise product
-    with ``k_gr`` gives the gradients of both the g and the r pre-activation.
-    """
-    steps, hid = g_pred.shape[0], spec.hidden
-    real, mixed = spec.feed == "real", spec.feed == "mixed"
-    wpox, wpoh, _ = p.wpo
-    lam, n_o = acts.lam, acts.y.shape[-1]
-    ts, r = acts.z[..., :hid], acts.z[..., hid:]
+def _local_derivatives(spec: _Spec, ws: _Workspace, g_lat: Tensor | None,
+                       g_gates: Tensor | None) -> None:
+    """Fills the derivatives of every activation, for all steps at once."""
+    hid, one_minus_sq = spec.hidden, _one_minus_square
+    lam, ts, r = ws.lam, ws.z[:, :hid], ws.z[:, hid:]
     if spec.gate == "retanh":
-        d_gate = (1 - ts.square()).mul_(ts >= 0)
+        one_minus_sq(ws, ts, ws.d_gate).mul_(ts >= 0)
     elif spec.gate == "sigmoid":
-        d_gate = lam * (1 - lam)
+        torch.addcmul(lam, lam, lam, value=-1, out=ws.d_gate)  # Lambda (1 - Lambda)
     else:
-        d_gate = torch.ones_like(lam)  # straight-through
-    h_prev = torch.cat([p.h0[None], acts.h[:-1]])
-    k_gr = torch.cat([(r - h_prev).mul_(d_gate), (1 - r.square()).mul_(lam)], dim=-1)
-    g_gr = F.pad(g_gates * d_gate, (0, hid))  # gate_reg and gates gradient; the r half is zero
-    keep_old = (1 - lam).repeat(1, 1, 2)
-    g_lat2 = g_lat.repeat(1, 1, 2)
-    if spec.output_gate:  # y2 = p * (1 + q) with p = tanh(z_p), q = tanh(z_o / 2)
-        p_, q_ = acts.po[..., :n_o], acts.po[..., n_o:]
-        d_po = torch.cat([(1 + q_) * (1 - p_.square()), p_ * (1 - q_.square())], dim=-1)
+        ws.d_gate.fill_(1.0)  # straight-through
+    # dL/dh_t is carried duplicated, [dh; dh]: one product with k_gr gives [ds; dr]
+    torch.sub(r, ws.h[:-1], out=ws.k_gr[:, :hid]).mul_(ws.d_gate)
+    one_minus_sq(ws, r, ws.k_gr[:, hid:]).mul_(lam)
+    if g_gates is None:  # gate_reg (and gates) gradient on s; the r half stays zero
+        ws.g_gr.zero_()
     else:
-        d_po = 1 - acts.po.square()
-    d_mid = [1 - a.square() for a in acts.mid]
-    d_pre = [1 - a.square() for a in acts.pre]
-    cw2 = (spec.post_scale * p.post[0]).repeat(1, 2 if spec.output_gate else 1)  # [D, nO]
-    wpoh2, w0h2 = wpoh.repeat(1, 2), p.w0h.repeat(1, 2)
-    gr_w, pre_w = [w for w, _ in p.gr], [w for w, _ in p.pre]
-    dz_gr = [torch.empty_like(k_gr) for _ in range(len(gr_w) + 1)]
+        torch.mul(_fm(g_gates), ws.d_gate, out=ws.g_gr[:, :hid])
+    torch.sub(1, lam, out=ws.keep_old[:, :hid])
+    ws.keep_old[:, hid:] = ws.keep_old[:, :hid]
+    if g_lat is None:
+        ws.g_lat.zero_()
+    else:
+        ws.g_lat[:, :hid] = _fm(g_lat)
+        ws.g_lat[:, hid:] = _fm(g_lat)
+    if spec.output_gate:  # y2 = p (1 + q): dy2/dz_p = (1 + q)(1 - p^2), dy2/dz_q = p (1 - q^2)
+        p, q = ws.po[:, :hid], ws.po[:, hid:]
+        dp = one_minus_sq(ws, p, ws.d_po[:, :hid])
+        dp.addcmul_(dp, q)
+        one_minus_sq(ws, q, ws.d_po[:, hid:]).mul_(p)
+    else:
+        one_minus_sq(ws, ws.po, ws.d_po)
+    for a, d in zip([*ws.mid, *ws.pre], [*ws.d_mid, *ws.d_pre], strict=True):
+        one_minus_sq(ws, a, d)
+
+
+def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
+              g_pred: Tensor | None, g_lat: Tensor | None, g_gates: Tensor | None) -> None:
+    """Backward through time: gradients of every pre-activation into ``ws``."""
+    real, mixed = spec.feed == "real", spec.feed == "mixed"
+    ws.ensure_backward()
+    _local_derivatives(spec, ws, g_lat, g_gates)
+
+    def ct(x: Tensor) -> Tensor:
+        return x.t().contiguous()
+
+    heads = w.halve.shape[0]
+    cw2_t = ct(w.cw.repeat(1, heads))  # [nO, D]: dL/d[p; q] from dL/do_hat in one product
+    wpoh2_t, w0h2_t = ct(w.wpoh.repeat(1, 2)), ct(w.w0h.repeat(1, 2))  # dh duplicated
+    wpox_t, w0x_t, w1o_t = ct(w.wpox), ct(w.w0x), ct(w.w1o)
+    gr_t, pre_t = [ct(w_l) for w_l in w.gr], [ct(w_l) for w_l, _ in w.pre]
+    if g_pred is None:
+        ws.d_o.zero_()
+    else:
+        ws.d_o.copy_(_fm(g_pred))
+    v = ws.views
     if real:
-        d_o = g_pred
-        dz_po = torch.matmul(g_pred, cw2).mul_(d_po)
-        g_po_h = torch.matmul(dz_po, wpoh2).unbind(0)  # [T, B, 2H]
-        dz_pre = []
-    else:
-        d_o = g_pred.clone()
-        dz_po = torch.empty_like(d_po)
-        dz_pre = [torch.empty_like(a) for a in acts.pre]
-    do_v, dzpo_v, dpo_v = d_o.unbind(0), dz_po.unbind(0), d_po.unbind(0)
-    kgr_v, ggr_v, keep_old_v, glat_v = (x.unbind(0) for x in (k_gr, g_gr, keep_old, g_lat2))
-    dgr_v, dmid_v = [x.unbind(0) for x in dz_gr], [x.unbind(0) for x in d_mid]
-    dpre_v, dzpre_v = [x.unbind(0) for x in d_pre], [x.unbind(0) for x in dz_pre]
-    own_v = p.keep.unbind(0) if mixed else None
+        _bmm_(ws.dz_po.zero_(), cw2_t, ws.d_o).mul_(ws.d_po)
+        g_po_h = torch.matmul(wpoh2_t, ws.dz_po).unbind(0)  # [T, 2H, B]
+    do_v, dzpo_v, dpo_v, kgr_v, ggr_v = (v[k] for k in ("d_o", "dz_po", "d_po", "k_gr", "g_gr"))
+    keep_old_v, glat_v, dgr_v, dmid_v = v["keep_old"], v["g_lat"], v["dz_gr"], v["d_mid"]
+    dpre_v, dzpre_v = v["d_pre"], v["dz_pre"]
+    own_v = keep.view(keep.shape[0], 1, -1).unbind(0) if mixed else None
     addcmul, mm = torch.addcmul, torch.mm
-    dh, d_oin = g_lat2[-1].clone(), g_pred.new_empty(g_pred.shape[1:])
-    for t in range(steps - 1, -1, -1):
+    dh, d_oin = ws.dh, ws.d_oin
+    dh.copy_(glat_v[-1])
+    for t in range(len(do_v) - 1, -1, -1):
         if real:
             dh.add_(g_po_h[t])
         else:
-            if t < steps - 1:
+            if t < len(do_v) - 1:
                 if mixed:
                     do_v[t].addcmul_(own_v[t + 1], d_oin)
                 else:
                     do_v[t].add_(d_oin)
-            dzp = mm(do_v[t], cw2, out=dzpo_v[t]).mul_(dpo_v[t])
-            dh.addmm_(dzp, wpoh2)  # now dL/dh_t
-        dz = addcmul(ggr_v[t], dh, kgr_v[t], out=dgr_v[-1][t])  # [ds, dr] of the last layer
-        for layer in range(len(gr_w) - 1, -1, -1):
-            dz = mm(dz, gr_w[layer], out=dgr_v[layer][t]).mul_(dmid_v[layer][t])
+            dzp = mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
+            dh.addmm_(wpoh2_t, dzp)  # now dL/dh_t
+        dz = addcmul(ggr_v[t], dh, kgr_v[t], out=dgr_v[-1][t])  # [ds; dr] of the last layer
+        for layer in range(len(gr_t) - 1, -1, -1):
+            dz = mm(gr_t[layer], dz, out=dgr_v[layer][t]).mul_(dmid_v[layer][t])
         if t > 0:
             addcmul(glat_v[t - 1], dh, keep_old_v[t], out=dh)
         else:
             dh.mul_(keep_old_v[0])
-        dh.addmm_(dz, w0h2)  # now dL/dh_{t-1}
+        dh.addmm_(w0h2_t, dz)  # now dL/dh_{t-1} (so far)
         if not real:
-            dx = mm(dzp, wpox, out=dzpre_v[-1][t]).addmm_(dz, p.w0x).mul_(dpre_v[-1][t])
-            for layer in range(len(pre_w) - 1, -1, -1):
-                dx = mm(dx, pre_w[layer], out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
+            dx = mm(wpox_t, dzp, out=dzpre_v[-1][t]).addmm_(w0x_t, dz).mul_(dpre_v[-1][t])
+            for layer in range(len(pre_t) - 1, -1, -1):
+                dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
             if t > 0:
-                mm(dx, p.w1o, out=d_oin).add_(do_v[t])
-    return _Back(d_o, dz_po, dz_gr, dz_pre, d_pre, h_prev, dh[:, :hid])
+                mm(w1o_t, dx, out=d_oin).add_(do_v[t])
+    if real:  # f_pre backward for all steps at once
+        _bmm_(ws.dz_pre[-1].zero_(), wpox_t, ws.dz_po)
+        _bmm_(ws.dz_pre[-1], w0x_t, ws.dz_gr[0]).mul_(ws.d_pre[-1])
+        for layer in range(len(pre_t) - 1, -1, -1):
+            _bmm_(ws.dz_pre[layer].zero_(), pre_t[layer], ws.dz_pre[layer + 1])
+            ws.dz_pre[layer].mul_(ws.d_pre[layer])
 
 
-def _weight_grads(spec: _Spec, p: _Params, acts: _Acts, back: _Back) -> dict[str, Tensor]:
-    """Every weight gradient as one product over the T * B rows."""
-    def rows(x: Tensor) -> Tensor:
-        return x.flatten(0, 1)  # [T * B, width]
+def _outer(dz: Tensor, a: Tensor) -> Tensor:
+    return torch.bmm(dz, a.transpose(1, 2)).sum(0)  # sum_t dz[t] @ a[t]^T: [out, in]
 
-    d_o, dz_po, dz0 = rows(back.d_o), rows(back.dz_po), rows(back.dz_gr[0])
-    x = rows(acts.pre[-1])
-    dz_pre = [rows(d) for d in back.dz_pre]
-    if spec.feed == "real":  # f_pre backward for all steps at once
-        dz_pre = [torch.addmm(dz_po @ p.wpo[0], dz0, p.w0x).mul_(rows(back.d_pre[-1]))]
-        for layer in range(len(p.pre) - 1, -1, -1):
-            dz_pre.insert(0, (dz_pre[0] @ p.pre[layer][0]).mul_(rows(back.d_pre[layer])))
-    o_in = acts.o_in if acts.o_in is not None else torch.cat([p.obs[:1], acts.pred[:-1]])
-    grads = {"a1": dz_pre[0].view_as(p.a1), "w1o": dz_pre[0].t() @ rows(o_in),
-             "h0": back.dh0.clone()}
-    for i in range(len(p.pre)):
-        grads[f"pre{i}w"] = dz_pre[i + 1].t() @ rows(acts.pre[i])
-        grads[f"pre{i}b"] = dz_pre[i + 1].sum(0)
-    grads["w0x"], grads["w0h"], grads["b0"] = dz0.t() @ x, dz0.t() @ rows(back.h_prev), dz0.sum(0)
-    for i in range(len(p.gr)):
-        d = rows(back.dz_gr[i + 1])
-        grads[f"gr{i}w"], grads[f"gr{i}b"] = d.t() @ rows(acts.mid[i]), d.sum(0)
-    grads["wpox"], grads["wpoh"], grads["bpo"] = dz_po.t() @ x, dz_po.t() @ rows(acts.h), \
-        dz_po.sum(0)
-    grads["wpost"] = (d_o.t() @ rows(acts.y)).mul_(spec.post_scale)
-    grads["bpost"] = d_o.sum(0).mul_(spec.scale)
-    return grads
+
+def _param_grads(spec: _Spec, w: _Weights, ws: _Workspace, act: Tensor) -> list[Tensor]:
+    """Gradients of the parameters in ``_flat_params`` order (outside inference mode)."""
+    hid, heads = spec.hidden, w.halve.shape[0]
+    if spec.feed == "mixed":
+        o_in = ws.e
+    elif spec.feed == "real":
+        o_in = ws.obs
+    else:
+        o_in = torch.cat([ws.obs[:1], ws.pred[:-1]])
+    x, h = ws.pre[-1], ws.h[1:]
+
+    def bias(d: Tensor) -> Tensor:
+        return d.sum((0, 2))
+
+    d0 = ws.dz_pre[0]
+    out = [_outer(d0, torch.cat([o_in, _fm(act)], dim=1)), bias(d0)]  # [W1, D + A]
+    for d, a in zip(ws.dz_pre[1:], ws.pre[:-1], strict=True):
+        out += [_outer(d, a), bias(d)]
+    d0 = ws.dz_gr[0]
+    out += [_outer(d0, torch.cat([x, ws.h[:-1]], dim=1)).view(2, hid, -1), bias(d0).view(2, hid)]
+    for d, a in zip(ws.dz_gr[1:], ws.mid, strict=True):  # the diagonal blocks of block_diag
+        out += [torch.stack([_outer(d[:, :hid], a[:, :hid]), _outer(d[:, hid:], a[:, hid:])]),
+                bias(d).view(2, hid)]
+    g_po = _outer(ws.dz_po, torch.cat([x, h], dim=1)).view(heads, hid, -1)
+    out += [g_po.mul_(w.halve[:, None, None]),
+            bias(ws.dz_po).view(heads, hid).mul_(w.halve[:, None])]
+    out += [_outer(ws.d_o, ws.y).mul_(spec.post_scale), bias(ws.d_o).mul_(spec.scale)]
+    return out
+
+
+def _from_fm(x: Tensor) -> Tensor:
+    return _fm(x).clone(memory_format=torch.contiguous_format)  # [T, W, B] -> new [T, B, W]
 
 
 class _Sequence(torch.autograd.Function):
     """Forward and hand-written backward through time of the unrolled model (module docstring)."""
 
     @staticmethod
-    def forward(ctx, spec: _Spec, *flat: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        p = _Params.unflat(flat, spec.n_pre, spec.n_gr)
+    def forward(ctx, spec: _Spec, pool: _Pool, obs: Tensor, keep: Tensor | None, act: Tensor,
+                h0: Tensor, noise: Tensor | None, *params: Tensor):
+        ctx.set_materialize_grads(False)
         with torch.inference_mode():
-            acts = _forward(spec, p)
-        # outputs as normal tensors (buffers made in inference mode cannot leave the Function)
-        pred, h, lam = acts.pred.clone(), acts.h.clone(), acts.lam.clone()
-        ctx.spec, ctx.acts = spec, acts
-        ctx.none_at = [i for i, x in enumerate(flat) if x is None]
-        ctx.save_for_backward(*[x for x in flat if x is not None])
-        return pred, h, lam
+            w = _weights(spec, params, obs.shape[-1])
+            key, ws = _take(spec, pool, params, obs, act)
+            _forward(spec, w, ws, obs, keep, act, h0, noise)
+        ctx.spec, ctx.pool, ctx.key, ctx.ws, ctx.w = spec, pool, key, ws, w
+        ctx.save_for_backward(keep, act)
+        return _from_fm(ws.pred), _from_fm(ws.h[1:]), _from_fm(ws.lam)
 
     @staticmethod
-    def backward(ctx, g_pred: Tensor, g_lat: Tensor, g_gates: Tensor) -> tuple:
-        flat: list[Tensor | None] = list(ctx.saved_tensors)
-        for i in ctx.none_at:
-            flat.insert(i, None)
-        spec, acts = ctx.spec, ctx.acts
-        if acts is None:
+    def backward(ctx, g_pred: Tensor | None, g_lat: Tensor | None, g_gates: Tensor | None):
+        if ctx.ws is None:
             raise RuntimeError("GateL0RD fused path: a second backward through the same forward "
                                "is not supported; use impl='reference' for that")
-        p = _Params.unflat(flat, spec.n_pre, spec.n_gr)
+        spec, ws, w = ctx.spec, ctx.ws, ctx.w
+        keep, act = ctx.saved_tensors
         with torch.inference_mode():
-            grads = _weight_grads(spec, p, acts, _backward(spec, p, acts, g_pred, g_lat, g_gates))
-        # gradients as normal tensors, so that optimizers and clipping may change them in place
-        with torch.no_grad():
-            grads = {k: v.clone() for k, v in grads.items()}
-        ctx.acts = None  # free the activations now
-        return (None, *[grads.get(name) for name in _grad_names(spec.n_pre, spec.n_gr)])
+            _backward(spec, w, ws, keep, g_pred, g_lat, g_gates)
+        grads = _param_grads(spec, w, ws, act)
+        dh0 = ws.dh[: spec.hidden].t().clone()
+        ctx.pool.give(ctx.key, ws)
+        ctx.ws = ctx.w = None
+        return None, None, None, None, None, dh0, None, *grads
 
 
-def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: torch.nn.Linear, scale: float,
+def _take(spec: _Spec, pool: _Pool, params: Sequence[Tensor], obs: Tensor,
+          act: Tensor) -> tuple[tuple, _Workspace]:
+    """A free workspace for this call shape from ``pool``, or a new one."""
+    widths = [params[i].shape[0] for i in range(0, 2 * spec.n_pre, 2)]
+    steps, batch = act.shape[:2]
+    key = (spec, steps, batch, obs.shape[-1], tuple(widths), obs.dtype, obs.device)
+    ws = pool.take(key)
+    if ws is None:
+        ws = _Workspace(spec, steps, batch, widths, obs.shape[-1], obs)
+    return key, ws
+
+
+def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: float,
                  h0: Tensor, obs: Tensor, act: Tensor, own: Tensor | bool | None,
                  noise: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
     """Fast path of the unrolled model, time-major; equivalent to the loop in the module doc.
@@ -405,38 +505,22 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: torch.nn.Linear, sc
         pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``.
     """
     cell = core.cell
-    linears = f_pre.linears
-    d = obs.shape[-1]
-    w1 = linears[0].weight  # [W1, D + A]
-    a1 = F.linear(act, w1[:, d:], linears[0].bias)  # [T, B, W1]
-    keep = None
     if own is None:
-        feed = "real"
+        feed, keep = "real", None
     elif own is True:
-        feed = "own"
+        feed, keep, obs = "own", None, obs[:1]
     else:
         feed, keep = "mixed", own.to(obs.dtype)
-        obs = obs * (1 - keep)
-    hid = cell.hidden_size
-    w0 = cell.gr_weights[0].flatten(0, 1)  # [2H, I + H], a view
-    gr = [(torch.block_diag(w[0], w[1]), b.flatten()) for w, b in
-          zip(cell.gr_weights[1:], cell.gr_biases[1:], strict=True)]
-    # o = sigmoid(z_o) = (1 + tanh(z_o / 2)) / 2: the o rows enter halved
-    halve = cell.po_bias.new_tensor([1.0, 0.5][: cell.po_bias.shape[0]])[:, None]  # [nh, 1]
-    wpo = (cell.po_weight * halve[..., None]).flatten(0, 1)  # [nO, I + H]
-    params = _Params(
-        obs, keep, a1, h0, noise, w1[:, :d], [(m.weight, m.bias) for m in linears[1:]],
-        w0[:, :-hid], w0[:, -hid:], cell.gr_biases[0].flatten(), gr,
-        (wpo[:, :-hid], wpo[:, -hid:], (cell.po_bias * halve).flatten()),
-        (f_post.weight, f_post.bias))
-    spec = _Spec(feed, cell.gate, cell.output_gate, float(scale), hid, len(linears),
-                 cell.gate_layers)
-    flat = params.flat()
-    if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in flat):
-        return _Sequence.apply(spec, *flat)
+    spec = _Spec(feed, cell.gate, cell.output_gate, float(scale), cell.hidden_size,
+                 len(f_pre.linears), cell.gate_layers)
+    params = _flat_params(f_pre, cell, f_post)
+    if torch.is_grad_enabled() and (h0.requires_grad or any(p.requires_grad for p in params)):
+        return _Sequence.apply(spec, core._pool, obs, keep, act, h0, noise, *params)
     with torch.inference_mode():
-        acts = _forward(spec, params)
-    outputs = acts.pred, acts.h, acts.lam
-    if torch.is_inference_mode_enabled():
-        return outputs
-    return tuple(x.clone() for x in outputs)  # normal tensors for callers outside inference mode
+        w = _weights(spec, params, obs.shape[-1])
+        key, ws = _take(spec, core._pool, params, obs, act)
+        _forward(spec, w, ws, obs, keep, act, h0, noise)
+    # copies: the workspace goes back to the pool (and these are normal tensors out here)
+    outputs = _from_fm(ws.pred), _from_fm(ws.h[1:]), _from_fm(ws.lam)
+    core._pool.give(key, ws)
+    return outputs

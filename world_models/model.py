@@ -162,7 +162,7 @@ class WorldModel(nn.Module):
         pred, latent, gates, _ = self._unroll(h0, obs_tm[:steps], act_tm, own, 0, noise)
         if gates is None:
             gate_reg = obs.new_zeros(())
-        else:
+        else:  # the mean over the contiguous time-major tensor, then back to batch-first
             gate_reg = gate_penalty(gates, cfg.gate_penalty).mean()
             gates = gates.transpose(0, 1)
         return SequenceOutput(pred.transpose(0, 1), latent.transpose(0, 1), gates, gate_reg)

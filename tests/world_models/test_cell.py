@@ -249,3 +249,29 @@ def test_fused_equals_reference_cuda():
     torch.testing.assert_close(out_fused.pred_obs, out_ref.pred_obs)
     for name, grad in grads_ref.items():
         torch.testing.assert_close(grads_fused[name], grad, msg=name)
+
+
+def test_fused_workspaces_survive_interleaved_forwards_and_unused_outputs():
+    cfg = default_model_config("rrc", "gatelord", impl="reference", num_layers=2)
+    torch.manual_seed(0)
+    reference = build_model(cfg).double().train()
+    fused = build_model(dataclasses.replace(cfg, impl="fused")).double().train()
+    fused.load_state_dict(reference.state_dict())
+    gen = torch.Generator().manual_seed(7)
+    batches = [(torch.rand(5, 9, 4, generator=gen, dtype=torch.float64),
+                torch.rand(5, 8, 2, generator=gen, dtype=torch.float64)) for _ in range(3)]
+
+    def grads(model, gate_weight):
+        model.zero_grad(set_to_none=True)
+        outs = [model(o, a, teacher_prob=0.5, generator=torch.Generator().manual_seed(i))
+                for i, (o, a) in enumerate(batches)]  # three forwards before one backward
+        loss = sum((out.pred_obs - o[:, 1:]).square().mean()
+                   + (gate_weight * out.gate_reg if gate_weight else 0.0)
+                   for out, (o, _) in zip(outs, batches, strict=True))
+        loss.backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters()}
+
+    for gate_weight in (1.0, 0.0, 1.0):  # without gate_reg the gates get no gradient: none stale
+        expected, got = grads(reference, gate_weight), grads(fused, gate_weight)
+        for name in expected:
+            torch.testing.assert_close(got[name], expected[name], msg=name)
