@@ -23,18 +23,27 @@ from world_models.model import MODEL_TYPES, build_model
 def ms_per_step(task, model, env, steps: int, seed: int = 0) -> float:
     low = torch.as_tensor(env.action_space.low)
     high = torch.as_tensor(env.action_space.high)
-    opt = make_optimizer("icem", horizon=task.horizon, action_low=low, action_high=high,
-                         generator=torch.Generator().manual_seed(seed))
+    opt = make_optimizer(
+        "icem",
+        horizon=task.horizon,
+        action_low=low,
+        action_high=high,
+        generator=torch.Generator().manual_seed(seed),
+    )
     obs, _ = env.reset(seed=seed)
     obs_hist, act_hist = [torch.as_tensor(obs)], []
     times = []
     for t in range(steps + 1):
         start = time.perf_counter()
         with torch.no_grad():
-            state = model.observe(torch.stack(obs_hist), torch.stack(act_hist) if act_hist
-                                  else torch.zeros(0, task.act_dim))
+            state = model.observe(
+                torch.stack(obs_hist),
+                torch.stack(act_hist) if act_hist else torch.zeros(0, task.act_dim),
+            )
             o_t = obs_hist[-1]
-            result = opt.plan(lambda seqs: task.cost(model.rollout(o_t, seqs, state).obs))
+            result = opt.plan(
+                lambda seqs, o_t=o_t, state=state: task.cost(model.rollout(o_t, seqs, state).obs)
+            )
         if t > 0:  # the first step includes one-off warm-up
             times.append(time.perf_counter() - start)
         obs, *_ = env.step(result.action.numpy())
@@ -61,8 +70,10 @@ def main() -> None:
                 torch.manual_seed(0)
                 model = build_model(dataclasses.replace(config, impl=impl)).eval()
                 times[impl] = ms_per_step(task, model, env, args.steps)
-            print(f"{model_type}: {times['fused']:.1f} ms (reference per-step rollout "
-                  f"{times['reference']:.1f} ms, ratio {times['reference'] / times['fused']:.2f}x)")
+            print(
+                f"{model_type}: {times['fused']:.1f} ms (reference per-step rollout "
+                f"{times['reference']:.1f} ms, ratio {times['reference'] / times['fused']:.2f}x)"
+            )
 
 
 if __name__ == "__main__":

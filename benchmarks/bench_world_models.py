@@ -105,20 +105,27 @@ def _bench_compile(repeats: int) -> None:
         compile_s = time.perf_counter() - t0
         _time(step, 3)
         ms = statistics.median(_time(step, repeats)) * 1e3
-        print(f"  compiled {model_type:9s} {ms:7.2f} ms   (first step, compiling: "
-              f"{compile_s:.0f} s wall)")
+        print(
+            f"  compiled {model_type:9s} {ms:7.2f} ms   (first step, compiling: "
+            f"{compile_s:.0f} s wall)"
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--compile", action="store_true",
-                        help="also time torch.compile of the unrolled sequence (minutes)")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also time torch.compile of the unrolled sequence (minutes)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"B={B} T={T} RRC sizes, teacher_prob 0.5")
+    print(
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+        f"B={B} T={T} RRC sizes, teacher_prob 0.5"
+    )
     configs = {}
     for model_type in MODEL_TYPES:
         for impl in ("reference", "fused") if model_type == "gatelord" else ("",):
@@ -129,8 +136,10 @@ def main() -> None:
     for name, value in ms.items():
         print(f"  {name:20s} {value:7.2f} ms")
     print(f"ratio GateL0RD(fused) / GRU          = {ms['gatelord/fused'] / ms['gru']:.2f}")
-    print(f"ratio GateL0RD(reference) / (fused)  = "
-          f"{ms['gatelord/reference'] / ms['gatelord/fused']:.2f}")
+    print(
+        f"ratio GateL0RD(reference) / (fused)  = "
+        f"{ms['gatelord/reference'] / ms['gatelord/fused']:.2f}"
+    )
     print(f"rollout throughput, N={N} H={H}, eval, rollouts/s:")
     for model_type in MODEL_TYPES:
         print(f"  {model_type:9s} {_bench_rollout(model_type, args.repeats):9.0f}")
