@@ -9,10 +9,11 @@ export RERUN_DISABLE_ANALYTICS := 1
 MODELS := gatelord gru lstm elman
 CHECKPOINTS := $(foreach t,rrc shepherd,$(foreach m,$(MODELS),checkpoints/$(t)-$(m).pt))
 SEEDS := 0 1 2
-EPISODES ?= 20
+EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
-.PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning
+.PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
+	evaluate-checkpoints
 
 setup: $(STAMP)
 
@@ -49,6 +50,17 @@ checkpoints/shepherd-%.pt: | data/shepherd/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd --seed 0 \
 		--out runs/shepherd-$*-s0/model.pt
 	cp runs/shepherd-$*-s0/model.pt $@
+
+# Score every bundled checkpoint (supplement Tables 2 and 3) and print the Markdown table.
+evaluate-checkpoints: $(STAMP) data
+	mkdir -p results/eval
+	for m in $(MODELS); do \
+		$(GATELORD) -q evaluate --model checkpoints/rrc-$$m.pt --data data/rrc-time \
+			--gen-data data/rrc-random --json results/eval/rrc-$$m.json --plots results/eval/rrc-$$m; \
+		$(GATELORD) -q evaluate --model checkpoints/shepherd-$$m.pt --data data/shepherd \
+			--json results/eval/shepherd-$$m.json --plots results/eval/shepherd-$$m; \
+	done
+	$(PY) docs/eval_table.py results/eval/rrc-*.json results/eval/shepherd-*.json
 
 # Plan with every bundled checkpoint, the oracle and random actions on both tasks (3 seeds
 # x $(EPISODES) episodes each) and write results/planning/table.{md,csv,png}.
