@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="generate a dataset",
         description="Generate a balanced dataset with the paper's policies (supplement B.3, "
         "B.4): RRC D_time (action size grows linearly with t) or D_random, both with control in "
-        "half the sequences; Shepherd with the lever hit in 75%% and the sheep caught in 25%%.",
+        "half the sequences; Shepherd with the lever hit in 75% and the sheep caught in 25%.",
     )
     p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument(
@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="plan episodes with iCEM and a world model",
         description="Model-predictive control: at every step the model filters the real history, "
         "iCEM optimises action sequences on the model's predictions, and the env executes the "
-        "first action. Prints the success rate with a 95%% interval and ms per planning step.",
+        "first action. Prints the success rate with a 95% interval and ms per planning step.",
     )
     p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument(
@@ -427,7 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
         "table",
         help="success-rate tables from plan results",
         description="Aggregate `gatelord plan --json` files (one per seed) into a Markdown and a "
-        "CSV table: success rate mean +/- std over seeds and a pooled 95%% interval per task and "
+        "CSV table: success rate mean +/- std over seeds and a pooled 95% interval per task and "
         "model; --plot adds a PNG bar chart.",
     )
     p.add_argument("results", nargs="+", type=Path, help="results JSON files")
