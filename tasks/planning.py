@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -20,23 +19,15 @@ from typing import Any
 import torch
 
 from environments.oracle import OracleModel
-from planner import OPTIMIZERS, make_optimizer, run_episodes, summarize
+from planner import OPTIMIZERS, make_optimizer, run_episode, summarize
 from tasks.base import Task, get_task
+from world_models.evaluate import file_sha256
 
 logger = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 MODEL_KEYWORDS = ("oracle", "random")
 PLANNER_CHOICES = tuple(sorted(OPTIMIZERS))
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 hex digest of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]]:
@@ -132,28 +123,24 @@ def plan_task(
         from tasks.recording import EpisodeRecorder
 
         recorder = EpisodeRecorder(task, rerun)
-    episode_index = [0]
     on_step = None if recorder is None else (lambda step: recorder.log_step(step, env))
-
-    def episode_done(record):
-        if recorder is not None:
-            recorder.end_episode(record)
-            episode_index[0] += 1
-        if on_episode is not None:
-            on_episode(record)
-
     start = time.perf_counter()
     records = []
     try:
-        for s in seeds:
+        for index, s in enumerate(seeds):
             if recorder is not None:
                 # reset here only to draw the scene; run_episode resets with the same seed
                 env.reset(seed=s)
-                recorder.start_episode(episode_index[0], s, env)
-            records += run_episodes(
-                env, model, task, optimizer, seeds=[s], on_step=on_step,
-                on_episode=episode_done, record_predictions=recorder is not None,
+                recorder.start_episode(index, s, env)
+            record = run_episode(
+                env, model, task, optimizer, seed=s, on_step=on_step,
+                record_predictions=recorder is not None,
             )  # fmt: skip
+            records.append(record)
+            if recorder is not None:
+                recorder.end_episode(record)
+            if on_episode is not None:
+                on_episode(record)
     finally:
         if recorder is not None:
             recorder.close()

@@ -232,7 +232,8 @@ def _latent_stats(latent: Tensor, latent0: Tensor | None) -> dict[str, Any]:
     }
 
 
-def _file_sha256(path: Path) -> str:
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 hex digest of a file (recorded next to results)."""
     digest = hashlib.sha256()
     with Path(path).open("rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
@@ -287,7 +288,7 @@ def evaluate_model(
         "splits": {},
     }
     if checkpoint is not None:
-        result["checkpoint"] = {"path": str(checkpoint), "sha256": _file_sha256(checkpoint)}
+        result["checkpoint"] = {"path": str(checkpoint), "sha256": file_sha256(checkpoint)}
     for name, data in splits.items():
         scores = autoregressive_scores(model, data, batch_size=batch_size)
         filtered = predict(model, data, teacher_prob=1.0, batch_size=batch_size)
