@@ -5,7 +5,8 @@ Usage::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world_models.py [--repeats 15]
         [--rounds 3] [--compile]
 
-Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1e-4) with RRC
+Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1e-4; the same
+``make_optimizer`` / ``clip_and_step`` as ``gatelord train``: fused Adam, foreach norm) with RRC
 sizes, B=128, T=49, teacher_prob 0.5, training mode (gate noise on), gate_reg weight 1e-3.
 Each configuration is timed in ``--rounds`` interleaved rounds of ``--repeats`` steps after
 warm-up, as process CPU time (time spent waiting for a busy neighbour on the shared cores does
@@ -27,8 +28,10 @@ import torch
 import torch.nn.functional as F
 
 from world_models import MODEL_TYPES, build_model, default_model_config
+from world_models.train import clip_and_step, default_train_config, make_optimizer
 
 B, T, N, H = 128, 49, 256, 100
+TRAIN_CONFIG = default_train_config("rrc", "gatelord", lr=1e-3)  # Adam eps 1e-4, clip 0.1
 
 
 def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,7 +43,7 @@ def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _train_step_fn(model, forward=None):
     obs, act = _data()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-4)
+    opt = make_optimizer(model.parameters(), TRAIN_CONFIG)
     gen = torch.Generator().manual_seed(1)
     forward = forward or model
 
@@ -49,8 +52,7 @@ def _train_step_fn(model, forward=None):
         loss = F.mse_loss(out.pred_obs, obs[:, 1:]) + 1e-3 * out.gate_reg
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1)
-        opt.step()
+        clip_and_step(model.parameters(), opt, TRAIN_CONFIG.grad_clip)
 
     return step
 

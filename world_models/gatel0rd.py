@@ -130,12 +130,11 @@ class _Weights(NamedTuple):
     w1a: Tensor  # [W1, A] action part
     b1: Tensor  # [W1, 1]
     pre: list[tuple[Tensor, Tensor]]  # f_pre layers 2..: weight [out, in], bias [out, 1]
-    w0x: Tensor  # [2H, I] first g/r layer, input part (g rows, then r rows)
-    w0h: Tensor  # [2H, H] first g/r layer, latent part
+    wx: Tensor  # [2H + nO, I] input part of the first g/r layer (g rows, r rows) and of p/o
+    w0h: Tensor  # [2H, H] first g/r layer, latent part (for h_0; see wh)
     gr: list[Tensor]  # deeper g/r layers: block-diagonal [2H, 2H]
     biases: list[Tensor]  # [2H, 1] bias of each g/r layer
-    wpox: Tensor  # [nO, I] p/o input part; the o rows are halved (o = (1 + tanh(z / 2)) / 2)
-    wpoh: Tensor  # [nO, H] p/o latent part
+    wh: Tensor  # [nO + 2H, H] latent parts of p/o (o rows halved) and of the first g/r layer
     bpo: Tensor  # [nO, 1]
     halve: Tensor  # [nh] 1 for the p rows, 1/2 for the o rows
     cw: Tensor  # [D, O] f_post weight times post_scale
@@ -155,9 +154,9 @@ def _weights(spec: _Spec, params: Sequence[Tensor], obs_dim: int) -> _Weights:
     bpo = (po_b * halve[:, None]).flatten()[:, None]
     return _Weights(
         w1[:, :obs_dim].contiguous(), w1[:, obs_dim:].contiguous(), b1[:, None], pre,
-        w0[:, :inp].contiguous(), w0[:, inp:].contiguous(),
+        torch.cat([w0[:, :inp], wpo[:, :inp]]), w0[:, inp:].contiguous(),
         [torch.block_diag(w[0], w[1]) for w, _ in gr[1:]], [b.flatten()[:, None] for _, b in gr],
-        wpo[:, :inp].contiguous(), wpo[:, inp:].contiguous(), bpo, halve,
+        torch.cat([wpo[:, inp:], w0[:, inp:]]), bpo, halve,
         spec.post_scale * post_w, spec.scale * post_b[:, None])
 
 
@@ -177,18 +176,23 @@ class _Workspace:
         self.n_po = n_po = two if spec.output_gate else hid
         self.obs, self.e = new(obs_dim), new(obs_dim)  # real and fed ("mixed") observations
         self.pre = [new(w) for w in widths]  # f_pre activations
-        self.mid = [new(two) for _ in range(spec.n_gr - 1)]  # hidden g/r activations
-        self.z = new(two)  # last g/r layer: [tanh(s) (retanh) or s; r]
-        self.po = new(n_po)  # [p; q] with q = tanh(z_o / 2), so o = (1 + q) / 2
+        # [first g/r layer; p/o] per step, T + 1 rows: x_t enters the first g/r layer and p/o at
+        # t, h_t enters p/o at t and the first g/r layer at t + 1 - both pairs are adjacent in
+        # memory ("xin" and "hz" views), so each is one product per step; row T is scratch
+        self.xin = new(two + n_po, steps + 1)
+        first, self.po = self.xin[:steps, :two], self.xin[:steps, two:]  # po: [p; q]
+        self.mid = [first, *(new(two) for _ in range(spec.n_gr - 2))][: spec.n_gr - 1]
+        self.z = new(two) if self.mid else first  # last g/r layer: [tanh(s) (retanh) or s; r]
         self.y = new(hid) if spec.output_gate else self.po  # p (1 + q) = 2 y; p without o
         self.pred = new(obs_dim)  # o_hat_{t+1}
         self.h = new(hid, steps + 1)  # h_0 .. h_T
         self.lam = new(hid)  # Lambda_t
         self.views: dict = {}
-        self._add_views(("e", "z", "po", "y", "pred", "h", "lam"), ("pre", "mid"))
+        self._add_views(("e", "xin", "z", "po", "y", "pred", "h", "lam"), ("pre", "mid"))
         v = self.views
         v["s"], v["r"] = self.z[:, :hid].unbind(0), self.z[:, hid:].unbind(0)
         v["p"], v["q"] = self.po[:, :hid].unbind(0), self.po[:, hid:].unbind(0)
+        v["hz"] = _shifted(self.xin, two)
         self.has_backward = False
 
     def _new(self, width: int, steps: int | None = None) -> Tensor:
@@ -207,17 +211,27 @@ class _Workspace:
         new, two, hid = self._new, 2 * self.spec.hidden, self.spec.hidden
         self.d_gate = new(hid)
         self.k_gr, self.g_gr, self.keep_old, self.g_lat = (new(two) for _ in range(4))
-        self.d_po, self.dz_po = new(self.n_po), new(self.n_po)
+        self.d_po = new(self.n_po)
         self.d_mid = [new(two) for _ in self.mid]
         self.d_pre, self.dz_pre = [new(w) for w in self.widths], [new(w) for w in self.widths]
-        self.dz_gr = [new(two) for _ in range(self.spec.n_gr)]  # first .. last g/r layer
+        self.dxin = new(two + self.n_po, self.steps + 1)  # gradients in the layout of xin
+        self.dz_po = self.dxin[: self.steps, two:]
+        self.dz_gr = [self.dxin[: self.steps, :two], *(new(two) for _ in self.mid)]
         self.d_o = new(self.obs_dim)
         self.dh = self.like.new_zeros(two, self.batch)  # dL/dh carried as [dh; dh]
         self.d_oin = self.like.new_zeros(self.obs_dim, self.batch)
         self.one = self.like.new_ones(())
-        self._add_views(("k_gr", "g_gr", "keep_old", "g_lat", "d_po", "dz_po", "d_o"),
+        self._add_views(("k_gr", "g_gr", "keep_old", "g_lat", "d_po", "dxin", "dz_po", "d_o"),
                         ("d_mid", "d_pre", "dz_pre", "dz_gr"))
+        self.views["dhz"] = _shifted(self.dxin, two)
         self.has_backward = True
+
+
+def _shifted(buf: Tensor, offset: int) -> tuple[Tensor, ...]:
+    """Per-step views ``cat([buf[t, offset:], buf[t + 1, :offset]])`` of a contiguous buffer."""
+    rows, width, batch = buf.shape
+    flat = buf.view(-1)[offset * batch : (offset + (rows - 1) * width) * batch]
+    return flat.view(rows - 1, width, batch).unbind(0)
 
 
 def _fm(x: Tensor) -> Tensor:
@@ -243,31 +257,31 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
     if noise is not None:
         ws.z[:, :hid].add_(_fm(noise))
     ws.po.copy_(w.bpo)
-    ws.pred.copy_(w.cb)
+    ws.xin[steps].zero_()
     ws.h[0].copy_(h0.t())
-    first = ws.mid[0] if ws.mid else ws.z  # output of the first g/r layer
     keep_v = None
-    if mixed:
+    if mixed:  # e_t = (1 - keep_t) o_t + keep_t o_hat_t, with c b (f_post's bias) pre-added
         keep = keep.view(steps, 1, -1)  # [T, 1, B]
-        torch.mul(ws.obs, 1 - keep, out=ws.e)
+        torch.mul(ws.obs, 1 - keep, out=ws.e).addcmul_(keep, w.cb)
         keep_v = keep.unbind(0)
-    elif real:  # f_pre and the input projections for all steps at once
+    else:
+        ws.pred.copy_(w.cb)
+    if real:  # f_pre and the input projections for all steps at once
         _bmm_(ws.pre[0], w.w1o, ws.obs).tanh_()
         for layer, (w_l, _) in enumerate(w.pre):
             _bmm_(ws.pre[layer + 1], w_l, ws.pre[layer]).tanh_()
-        _bmm_(first, w.w0x, ws.pre[-1])
-        _bmm_(ws.po, w.wpox, ws.pre[-1])
-    addcmul, lerp = torch.addcmul, torch.lerp
+        _bmm_(ws.xin[:steps], w.wx, ws.pre[-1])
+    addcmul, addmm, lerp = torch.addcmul, torch.addmm, torch.lerp
     pre_v, pred_v, h_v, lam_v, e_v = v["pre"], v["pred"], v["h"], v["lam"], v["e"]
     gr_v, s_v, r_v, po_v, p_v, q_v, y_v = [*v["mid"], v["z"]], v["s"], v["r"], v["po"], v[
         "p"], v["q"], v["y"]
+    xin_v, hz_v = v["xin"], v["hz"]
     pre_w = [w_l for w_l, _ in w.pre]
     obs0 = ws.obs[0]
     h = h_v[0]
+    gr_v[0][0].addmm_(w.w0h, h)
     for t in range(steps):
-        if real:
-            z = gr_v[0][t].addmm_(w.w0h, h)
-        else:
+        if not real:
             if t == 0:
                 e = e_v[0] if mixed else obs0
             else:
@@ -275,7 +289,8 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
             x = pre_v[0][t].addmm_(w.w1o, e).tanh_()
             for layer, w_l in enumerate(pre_w):
                 x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
-            z = gr_v[0][t].addmm_(w.w0x, x).addmm_(w.w0h, h)
+            xin_v[t].addmm_(w.wx, x)  # input parts of the first g/r layer and of p/o
+        z = gr_v[0][t]
         for layer, w_l in enumerate(w.gr):  # deeper g/r layers
             z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
         if spec.gate == "retanh":
@@ -288,12 +303,18 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
             else:
                 lam = lam_v[t].copy_(s_v[t] > 0)
         h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
+        hz_v[t].addmm_(w.wh, h)  # latent parts of p/o at t and of the first g/r layer at t + 1
         if not real:
-            po = po_v[t].addmm_(w.wpox, x).addmm_(w.wpoh, h).tanh_()
+            po = po_v[t].tanh_()
             y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if spec.output_gate else po
-            pred_v[t].add_(e).addmm_(w.cw, y)
+            if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
+                addmm(e, w.cw, y, out=pred_v[t])
+            else:
+                pred_v[t].add_(e).addmm_(w.cw, y)
+    if mixed:
+        ws.pred.add_(w.cb)
     if real:  # nothing after h_t feeds back: the outputs for all steps at once
-        _bmm_(ws.po, w.wpoh, ws.h[1:]).tanh_()
+        ws.po.tanh_()
         if spec.output_gate:
             addcmul(ws.po[:, :hid], ws.po[:, :hid], ws.po[:, hid:], out=ws.y)
         _bmm_(ws.pred.add_(ws.obs), w.cw, ws.y)
@@ -351,8 +372,8 @@ def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
 
     heads = w.halve.shape[0]
     cw2_t = ct(w.cw.repeat(1, heads))  # [nO, D]: dL/d[p; q] from dL/do_hat in one product
-    wpoh2_t, w0h2_t = ct(w.wpoh.repeat(1, 2)), ct(w.w0h.repeat(1, 2))  # dh duplicated
-    wpox_t, w0x_t, w1o_t = ct(w.wpox), ct(w.w0x), ct(w.w1o)
+    wh2_t, w0h2_t = ct(w.wh.repeat(1, 2)), ct(w.w0h.repeat(1, 2))  # dh duplicated
+    wx_t, w1o_t = ct(w.wx), ct(w.w1o)
     gr_t, pre_t = [ct(w_l) for w_l in w.gr], [ct(w_l) for w_l, _ in w.pre]
     if g_pred is None:
         ws.d_o.zero_()
@@ -361,25 +382,19 @@ def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
     v = ws.views
     if real:
         _bmm_(ws.dz_po.zero_(), cw2_t, ws.d_o).mul_(ws.d_po)
-        g_po_h = torch.matmul(wpoh2_t, ws.dz_po).unbind(0)  # [T, 2H, B]
     do_v, dzpo_v, dpo_v, kgr_v, ggr_v = (v[k] for k in ("d_o", "dz_po", "d_po", "k_gr", "g_gr"))
+    dxin_v, dhz_v = v["dxin"], v["dhz"]
+    ws.dxin[-1].zero_()  # the first g/r layer's gradient at t = T
     keep_old_v, glat_v, dgr_v, dmid_v = v["keep_old"], v["g_lat"], v["dz_gr"], v["d_mid"]
     dpre_v, dzpre_v = v["d_pre"], v["dz_pre"]
     own_v = keep.view(keep.shape[0], 1, -1).unbind(0) if mixed else None
-    addcmul, mm = torch.addcmul, torch.mm
+    addcmul, addmm, mm = torch.addcmul, torch.addmm, torch.mm
     dh, d_oin = ws.dh, ws.d_oin
     dh.copy_(glat_v[-1])
     for t in range(len(do_v) - 1, -1, -1):
-        if real:
-            dh.add_(g_po_h[t])
-        else:
-            if t < len(do_v) - 1:
-                if mixed:
-                    do_v[t].addcmul_(own_v[t + 1], d_oin)
-                else:
-                    do_v[t].add_(d_oin)
-            dzp = mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
-            dh.addmm_(wpoh2_t, dzp)  # now dL/dh_t
+        if not real:  # do_v[t] is complete: dL/do_hat_{t+1}
+            mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
+        dh.addmm_(wh2_t, dhz_v[t])  # now dL/dh_t: via p/o at t and the g/r layer at t + 1
         dz = addcmul(ggr_v[t], dh, kgr_v[t], out=dgr_v[-1][t])  # [ds; dr] of the last layer
         for layer in range(len(gr_t) - 1, -1, -1):
             dz = mm(gr_t[layer], dz, out=dgr_v[layer][t]).mul_(dmid_v[layer][t])
@@ -387,16 +402,19 @@ def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
             addcmul(glat_v[t - 1], dh, keep_old_v[t], out=dh)
         else:
             dh.mul_(keep_old_v[0])
-        dh.addmm_(w0h2_t, dz)  # now dL/dh_{t-1} (so far)
         if not real:
-            dx = mm(wpox_t, dzp, out=dzpre_v[-1][t]).addmm_(w0x_t, dz).mul_(dpre_v[-1][t])
+            dx = mm(wx_t, dxin_v[t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
             for layer in range(len(pre_t) - 1, -1, -1):
                 dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
-            if t > 0:
-                mm(w1o_t, dx, out=d_oin).add_(do_v[t])
+            if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
+                addmm(do_v[t], w1o_t, dx, out=d_oin)
+                if mixed:
+                    do_v[t - 1].addcmul_(own_v[t], d_oin)
+                else:
+                    do_v[t - 1].add_(d_oin)
+    dh.addmm_(w0h2_t, dgr_v[0][0])  # dL/dh_0
     if real:  # f_pre backward for all steps at once
-        _bmm_(ws.dz_pre[-1].zero_(), wpox_t, ws.dz_po)
-        _bmm_(ws.dz_pre[-1], w0x_t, ws.dz_gr[0]).mul_(ws.d_pre[-1])
+        _bmm_(ws.dz_pre[-1].zero_(), wx_t, ws.dxin[:-1]).mul_(ws.d_pre[-1])
         for layer in range(len(pre_t) - 1, -1, -1):
             _bmm_(ws.dz_pre[layer].zero_(), pre_t[layer], ws.dz_pre[layer + 1])
             ws.dz_pre[layer].mul_(ws.d_pre[layer])

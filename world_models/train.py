@@ -24,13 +24,14 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import Tensor
 
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
@@ -39,7 +40,15 @@ from world_models.evaluate import autoregressive_scores
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TrainConfig", "TrainResult", "default_train_config", "resume_path", "train"]
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "clip_and_step",
+    "default_train_config",
+    "make_optimizer",
+    "resume_path",
+    "train",
+]
 
 _STATE_VERSION = 1
 _SCHEDULES = ("paper", "short", "custom")
@@ -279,11 +288,30 @@ def _train_epoch(
         loss = mse + config.gate_lambda * output.gate_reg
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        optimizer.step()
+        clip_and_step(model.parameters(), optimizer, config.grad_clip)
         sum_loss += loss.detach() * len(idx)
         sum_mse += mse.detach() * len(idx)
     return sum_loss.item() / len(data), sum_mse.item() / len(data)
+
+
+def make_optimizer(params: Iterable[Tensor], config: TrainConfig) -> torch.optim.Adam:
+    """Adam with the config's lr, betas and eps; the fused kernel on CPU and CUDA.
+
+    Fused and plain Adam compute the same update; the fused one is a single kernel over all
+    parameters instead of about ten small ops per parameter (it halves the optimizer's share of
+    a training step, see benchmarks/bench_world_models.py).
+    """
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") for p in params) or None
+    return torch.optim.Adam(params, lr=config.lr, betas=config.betas, eps=config.eps,
+                            fused=fused)
+
+
+def clip_and_step(params: Iterable[Tensor], optimizer: torch.optim.Optimizer,
+                  max_norm: float) -> None:
+    """Global grad-norm clipping (one foreach norm over all parameters), then the step."""
+    torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
+    optimizer.step()
 
 
 def _load_state(
@@ -356,9 +384,7 @@ def train(
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path, metrics_path = resume_path(out), out.parent / "metrics.jsonl"
     device = next(model.parameters()).device
-    optimizer = torch.optim.Adam(
-        model.parameters(), lr=config.lr, betas=config.betas, eps=config.eps
-    )
+    optimizer = make_optimizer(model.parameters(), config)
     batch_gen = torch.Generator().manual_seed(config.seed)
     model_gen = torch.Generator(device=device).manual_seed(config.seed + _MODEL_SEED_OFFSET)
     history: list[dict[str, Any]] = []
