@@ -67,6 +67,33 @@ def gate_penalty(gate: Tensor, kind: str = "l0") -> Tensor:
     raise ValueError(f"gate_penalty: kind must be one of {GATE_PENALTIES}, got {kind!r}")
 
 
+class _MeanHeavisideST(torch.autograd.Function):
+    """mean(Theta(x)) with the straight-through gradient 1 / numel.
+
+    One reduction forward; the gradient is an expanded scalar, so no x-sized temporaries.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        ctx.shape = x.shape
+        return x.sign().clamp_(min=0).sum() / x.numel()  # Theta(x) = max(0, sign(x))
+
+    @staticmethod
+    def backward(ctx, grad_output: Tensor) -> Tensor:
+        return (grad_output / math.prod(ctx.shape)).expand(ctx.shape)
+
+
+def mean_gate_penalty(gate: Tensor, kind: str = "l0") -> Tensor:
+    """``gate_penalty(gate, kind).mean()``: the gate_reg of the loss.
+
+    The "l0" case is one reduction with a constant straight-through gradient (the same values
+    and gradients as the element-wise form, without its temporaries).
+    """
+    if kind == "l0":
+        return _MeanHeavisideST.apply(gate)
+    return gate_penalty(gate, kind).mean()
+
+
 class GateL0RDCell(nn.Module):
     r"""GateL0RD cell: a latent state that changes only where its gate opens.
 

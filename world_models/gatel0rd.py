@@ -192,7 +192,7 @@ class _Workspace:
         v = self.views
         v["s"], v["r"] = self.z[:, :hid].unbind(0), self.z[:, hid:].unbind(0)
         v["p"], v["q"] = self.po[:, :hid].unbind(0), self.po[:, hid:].unbind(0)
-        v["hz"] = _shifted(self.xin, two)
+        v["hz"] = _shifted(self.xin, two).unbind(0)
         self.has_backward = False
 
     def _new(self, width: int, steps: int | None = None) -> Tensor:
@@ -223,15 +223,18 @@ class _Workspace:
         self.one = self.like.new_ones(())
         self._add_views(("k_gr", "g_gr", "keep_old", "g_lat", "d_po", "dxin", "dz_po", "d_o"),
                         ("d_mid", "d_pre", "dz_pre", "dz_gr"))
-        self.views["dhz"] = _shifted(self.dxin, two)
+        self.views["dhz"] = _shifted(self.dxin, two).unbind(0)
         self.has_backward = True
 
 
-def _shifted(buf: Tensor, offset: int) -> tuple[Tensor, ...]:
-    """Per-step views ``cat([buf[t, offset:], buf[t + 1, :offset]])`` of a contiguous buffer."""
+def _shifted(buf: Tensor, offset: int) -> Tensor:
+    """``[T, W, B]`` view whose step t is ``cat([buf[t, offset:], buf[t + 1, :offset]])``.
+
+    ``buf`` is a contiguous ``[T + 1, W, B]`` buffer; the pair is adjacent in its memory.
+    """
     rows, width, batch = buf.shape
     flat = buf.view(-1)[offset * batch : (offset + (rows - 1) * width) * batch]
-    return flat.view(rows - 1, width, batch).unbind(0)
+    return flat.view(rows - 1, width, batch)
 
 
 def _fm(x: Tensor) -> Tensor:
@@ -442,14 +445,20 @@ def _param_grads(spec: _Spec, w: _Weights, ws: _Workspace, act: Tensor) -> list[
     out = [_outer(d0, torch.cat([o_in, _fm(act)], dim=1)), bias(d0)]  # [W1, D + A]
     for d, a in zip(ws.dz_pre[1:], ws.pre[:-1], strict=True):
         out += [_outer(d, a), bias(d)]
-    d0 = ws.dz_gr[0]
-    out += [_outer(d0, torch.cat([x, ws.h[:-1]], dim=1)).view(2, hid, -1), bias(d0).view(2, hid)]
+    # the first g/r layer and p/o in their interleaved layout (_Workspace.xin): one product for
+    # their x parts; one for their h parts (h_t meets p/o at t and the g/r layer at t + 1)
+    two = 2 * hid
+    dxin = ws.dxin[:-1]
+    g_x, b_xin = _outer(dxin, x), bias(dxin)  # [2H + nO, I], [2H + nO]
+    g_h = _outer(_shifted(ws.dxin, two), h)  # [nO + 2H, H]: p/o rows, then g/r rows
+    g_h0 = torch.mm(ws.dz_gr[0][0], ws.h[0].t())  # the g/r layer at t = 0 meets h_0
+    out += [torch.cat([g_x[:two], g_h[-two:] + g_h0], dim=1).view(2, hid, -1),
+            b_xin[:two].view(2, hid)]
     for d, a in zip(ws.dz_gr[1:], ws.mid, strict=True):  # the diagonal blocks of block_diag
         out += [torch.stack([_outer(d[:, :hid], a[:, :hid]), _outer(d[:, hid:], a[:, hid:])]),
                 bias(d).view(2, hid)]
-    g_po = _outer(ws.dz_po, torch.cat([x, h], dim=1)).view(heads, hid, -1)
-    out += [g_po.mul_(w.halve[:, None, None]),
-            bias(ws.dz_po).view(heads, hid).mul_(w.halve[:, None])]
+    g_po = torch.cat([g_x[two:], g_h[:-two]], dim=1).view(heads, hid, -1)
+    out += [g_po.mul_(w.halve[:, None, None]), b_xin[two:].view(heads, hid).mul_(w.halve[:, None])]
     out += [_outer(ws.d_o, ws.y).mul_(spec.post_scale), bias(ws.d_o).mul_(spec.scale)]
     return out
 

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from world_models.cell import gate_penalty
+from world_models.cell import mean_gate_penalty
 from world_models.config import MODEL_TYPES, ModelConfig
 from world_models.gatel0rd import GateL0RDCore, fused_unroll
 from world_models.heads import apply_f_post, make_f_init, make_f_post, make_f_pre
@@ -157,13 +157,13 @@ class WorldModel(nn.Module):
         noise = None
         if self.training and self.core.noise_size and cfg.gate_noise_std > 0:
             noise = torch.randn((steps, b, self.core.noise_size), generator=generator,
-                                dtype=obs.dtype, device=obs.device) * cfg.gate_noise_std
+                                dtype=obs.dtype, device=obs.device).mul_(cfg.gate_noise_std)
         h0 = self._initial_state(obs[:, :k], actions[:, :k])
         pred, latent, gates, _ = self._unroll(h0, obs_tm[:steps], act_tm, own, 0, noise)
         if gates is None:
             gate_reg = obs.new_zeros(())
         else:  # the mean over the contiguous time-major tensor, then back to batch-first
-            gate_reg = gate_penalty(gates, cfg.gate_penalty).mean()
+            gate_reg = mean_gate_penalty(gates, cfg.gate_penalty)
             gates = gates.transpose(0, 1)
         return SequenceOutput(pred.transpose(0, 1), latent.transpose(0, 1), gates, gate_reg)
 

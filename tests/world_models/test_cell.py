@@ -11,7 +11,7 @@ import torch
 
 import world_models.cell
 from world_models import GateL0RDCell, build_model, default_model_config, gate_penalty
-from world_models.cell import retanh
+from world_models.cell import mean_gate_penalty, retanh
 
 
 def _set(param: torch.Tensor, values) -> None:
@@ -112,6 +112,19 @@ def test_l0_gradient_through_the_cell_reaches_g_bias():
     s = torch.tensor([0.5, -0.5, 1.0], dtype=torch.float64)
     expected = torch.where(s > 0, 1 - torch.tanh(s) ** 2, 0.0) / 3  # mean over 4 x 3, sum of 4
     torch.testing.assert_close(cell.gr_biases[0].grad[0], expected, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", ["l0", "l1", "l2"])
+def test_mean_gate_penalty_equals_mean_of_elementwise_penalty(kind):
+    gate = torch.tensor([[0.0, 0.3, -0.2], [0.9, 0.0, 1e-30]], dtype=torch.float64)
+    a, b = gate.clone().requires_grad_(), gate.clone().requires_grad_()
+    fast, plain = mean_gate_penalty(a, kind), gate_penalty(b, kind).mean()
+    torch.testing.assert_close(fast, plain, rtol=0, atol=0)
+    (3.0 * fast).backward()
+    (3.0 * plain).backward()
+    torch.testing.assert_close(a.grad, b.grad, rtol=0, atol=0)
+    if kind == "l0":  # 3 of 6 entries are > 0; the straight-through gradient is 3 / 6 everywhere
+        assert fast.item() == 0.5 and torch.all(a.grad == 0.5)
 
 
 @pytest.mark.parametrize("kind,fn", [("l1", torch.abs), ("l2", torch.square)])
