@@ -13,7 +13,7 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints
+	evaluate-checkpoints seeds
 
 setup: $(STAMP)
 
@@ -61,6 +61,19 @@ evaluate-checkpoints: $(STAMP) data
 			--json results/eval/shepherd-$$m.json --plots results/eval/shepherd-$$m; \
 	done
 	$(PY) docs/eval_table.py results/eval/rrc-*.json results/eval/shepherd-*.json
+
+# RRC, short schedule, seeds $(SEEDS) for every model (run with `make -j2 seeds`; seed 0 is the
+# bundled checkpoint's run): evaluate each and print mean ± std over seeds (README table).
+SEED_RUNS := $(foreach m,$(MODELS),$(foreach s,$(SEEDS),results/eval/seeds/rrc-$(m)-s$(s).json))
+seeds: $(SEED_RUNS)
+	$(PY) docs/seed_table.py $(SEED_RUNS)
+
+results/eval/seeds/rrc-%.json: runs/rrc-%/model.pt
+	$(GATELORD) -q evaluate --model $< --data data/rrc-time --gen-data data/rrc-random --json $@
+
+runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) train --task rrc --model $(word 1,$(subst -s, ,$*)) --data data/rrc-time \
+		--gen-data data/rrc-random --seed $(word 2,$(subst -s, ,$*)) --out $@
 
 # Plan with every bundled checkpoint, the oracle and random actions on both tasks (3 seeds
 # x $(EPISODES) episodes each) and write results/planning/table.{md,csv,png}.

@@ -21,13 +21,18 @@ operations per step. What keeps it low:
 - g and r, and p and o, run as one matrix product each (the cell stores them stacked:
   ``gr_weights[l]`` is ``[2, H, in]`` = ``[2H, in]``); deeper g/r layers use the block-diagonal.
   o = sigmoid(z) is computed as (1 + tanh(z / 2)) / 2 so that one tanh covers p and o.
+- The pre-activations of the first g/r layer and of p/o share one buffer, step after step
+  (``_Workspace.xin``: ``[z_t; po_t]``, then ``[z_{t+1}; po_{t+1}]``): x_t enters z_t and po_t,
+  h_t enters po_t and z_{t+1}, and both pairs are adjacent in memory, so each is one product
+  per step (and one product per weight gradient).
 - Every buffer is pre-filled before the loop with what does not depend on the recurrence (biases,
-  the gate noise, the action part of f_pre); the loop only adds products in place. With real
-  inputs only (teacher forcing, ``observe``) f_pre and every input projection run for all T at
-  once, and so does everything after h_t.
+  the gate noise, the action part of f_pre, the fed-back part of f_post's bias); the loop only
+  adds products in place. With real inputs only (teacher forcing, ``observe``) f_pre and every
+  input projection run for all T at once, and so does everything after h_t but the products
+  with h_t.
 - Training uses a hand-written backward through time (:class:`_Sequence`): local derivatives
-  for all steps at once, then about 16 small in-place operations per step, then each weight
-  gradient as one product over the T * B rows.
+  for all steps at once, then about 13 small in-place operations per step, then each weight
+  gradient as one batched product over the T steps.
 - Activations are stored feature-major, ``[T, W, B]``, so that the g and r halves (and p and o)
   of a fused product are contiguous blocks for the elementwise work.
 - The buffers and their per-step views live in a per-core pool of workspaces and are reused by
@@ -35,8 +40,9 @@ operations per step. What keeps it low:
   A workspace belongs to one forward until its backward has run, so interleaved forwards are
   safe. The loops run under ``torch.inference_mode``; eval mode draws no noise.
 
-What remains is about 17 small operations per step forward and 16 backward; their dispatch cost
-is the floor of this design (benchmarks/bench_world_models.py measures it).
+What remains is about 15 small operations per step forward (with scheduled sampling) and 13
+backward; their dispatch cost is the floor of this design (benchmarks/bench_world_models.py
+measures it).
 """
 
 from __future__ import annotations
