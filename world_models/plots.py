@@ -109,6 +109,9 @@ def plot_latents(
     return _save(fig, path)
 
 
+_X_LABELS = {"train_s": "training time [s]", "wall_s": "wall-clock time [s]", "epoch": "epoch"}
+
+
 def _series(history: Sequence[dict[str, Any]], x_key: str, y_key: str) -> tuple[np.ndarray, ...]:
     pairs = [(h[x_key], h[y_key]) for h in history if h.get(y_key) is not None]
     if not pairs:
@@ -169,8 +172,8 @@ def plot_generalization_vs_time(
         histories: label (e.g. "gatel0rd") -> one training history per seed.
         path: PNG to write.
         metric: history key to plot ("gen_mse" or "val_mse").
-        time_key: history key of the time axis: "train_s" (training only) or "wall_s"
-            (training plus evaluation).
+        time_key: history key of the x axis: "train_s" (training only), "wall_s" (training
+            plus evaluation) or "epoch" (independent of the machine's load).
 
     Returns:
         ``path``.
@@ -200,7 +203,7 @@ def plot_generalization_vs_time(
     if not drawn:
         raise ValueError(f"plot_generalization_vs_time: no history records {metric!r}")
     ax.set_yscale("log")
-    ax.set_xlabel("training time [s]" if time_key == "train_s" else f"{time_key} [s]")
+    ax.set_xlabel(_X_LABELS.get(time_key, time_key))
     ax.set_ylabel(metric)
     ax.legend(fontsize=8)
     return _save(fig, path)
