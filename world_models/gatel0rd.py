@@ -159,8 +159,8 @@ def _weights(spec: _Spec, params: Sequence[Tensor], obs_dim: int) -> _Weights:
     wpo = (po_w * halve[:, None, None]).flatten(0, 1)  # [nO, I + H]
     bpo = (po_b * halve[:, None]).flatten()[:, None]
     return _Weights(
-        w1[:, :obs_dim].contiguous(), w1[:, obs_dim:].contiguous(), b1[:, None], pre,
-        torch.cat([w0[:, :inp], wpo[:, :inp]]), w0[:, inp:].contiguous(),
+        w1[:, :obs_dim], w1[:, obs_dim:], b1[:, None], pre,
+        torch.cat([w0[:, :inp], wpo[:, :inp]]), w0[:, inp:],
         [torch.block_diag(w[0], w[1]) for w, _ in gr[1:]], [b.flatten()[:, None] for _, b in gr],
         torch.cat([wpo[:, inp:], w0[:, inp:]]), bpo, halve,
         spec.post_scale * post_w, spec.scale * post_b[:, None])
@@ -376,14 +376,15 @@ def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
     ws.ensure_backward()
     _local_derivatives(spec, ws, g_lat, g_gates)
 
-    def ct(x: Tensor) -> Tensor:
-        return x.t().contiguous()
+    def twice_t(x: Tensor) -> Tensor:  # [x, x]^T, for dL/dh carried as [dh; dh]
+        return torch.cat([x, x], dim=1).t()
 
     heads = w.halve.shape[0]
-    cw2_t = ct(w.cw.repeat(1, heads))  # [nO, D]: dL/d[p; q] from dL/do_hat in one product
-    wh2_t, w0h2_t = ct(w.wh.repeat(1, 2)), ct(w.w0h.repeat(1, 2))  # dh duplicated
-    wx_t, w1o_t = ct(w.wx), ct(w.w1o)
-    gr_t, pre_t = [ct(w_l) for w_l in w.gr], [ct(w_l) for w_l, _ in w.pre]
+    # transposed weights are views: the matrix products read them as transposed operands
+    cw2_t = twice_t(w.cw) if heads == 2 else w.cw.t()  # [nO, D]: dL/d[p; q] from dL/do_hat
+    wh2_t, w0h2_t = twice_t(w.wh), twice_t(w.w0h)
+    wx_t, w1o_t = w.wx.t(), w.w1o.t()
+    gr_t, pre_t = [w_l.t() for w_l in w.gr], [w_l.t() for w_l, _ in w.pre]
     if g_pred is None:
         ws.d_o.zero_()
     else:
