@@ -364,7 +364,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="seed for init, batches and sampling")
     p.add_argument("--out", required=True, type=Path, help="checkpoint .pt to write")
-    p.add_argument("--schedule", choices=("short", "paper"), default="short")
+    p.add_argument(
+        "--schedule",
+        choices=("short", "paper", "gap"),
+        default="short",
+        help="short: fits this machine (RRC 300 epochs, Shepherd 80; default); paper: the "
+        "supplement's epochs (RRC 5000, Shepherd 10000); gap: RRC only, the paper's settings cut "
+        "at the shortest length measured to show GateL0RD's generalisation gap over GRU",
+    )
     p.add_argument("--epochs", type=_positive_int, default=None, help="override the epochs")
     p.add_argument("--lr", type=float, default=None, help="override the learning rate")
     p.add_argument("--gate-lambda", type=float, default=None, help="override the L0 weight")

@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 _STATE_VERSION = 1
-_SCHEDULES = ("paper", "short", "custom")
+_SCHEDULES = ("paper", "short", "gap", "custom")
 _MODEL_SEED_OFFSET = 7919  # the model's generator (noise, sampling) is seeded with seed + this
 # Settings that may change when resuming: they do not alter the weights of the epochs run.
 _RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads"})
@@ -73,6 +73,11 @@ _PAPER = {
 # ~4 s/epoch. Every model type gets the same epochs so that runs compare epoch for epoch.
 _SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4}}
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
+# Gap: the cheapest RRC schedule measured to show the paper's generalisation gap (README,
+# "The generalisation gap"): the paper's settings (ss_decay 0.998), cut at GAP_EPOCHS.
+GAP_EPOCHS = 2000
+_GAP = {"rrc": {"epochs": GAP_EPOCHS, "eval_every": 50}}
+_PRESETS = {"paper": _PAPER, "short": _SHORT, "gap": _GAP}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -170,7 +175,9 @@ def default_train_config(
     ``"paper"``: RRC 5000 epochs (supplement B.3; the reported numbers come from 5k-10k epoch
     runs), Shepherd 10000 epochs, ss_decay 0.998, evaluation every 50 epochs. ``"short"``: RRC
     300 epochs, Shepherd 80, each about 10 minutes for the slowest model type (LSTM/GRU) with one
-    torch thread on two CPU cores (GateL0RD about half that). As 0.998 ** 300 is still 0.55, a
+    torch thread on two CPU cores (GateL0RD about half that). ``"gap"`` (RRC only): the paper's
+    settings cut at ``GAP_EPOCHS`` epochs, the shortest run measured to show GateL0RD's
+    generalisation gap over GRU (README). As 0.998 ** 300 is still 0.55, a
     short schedule compresses the scheduled-sampling decay: ``ss_decay = p_min ** (1 / (0.4 *
     epochs))``, so p reaches p_min at 40% of the run, as the paper's RRC schedule does
     (0.998 ** 1956 = 0.02 of 5000 epochs; supplement D.2, Fig. 18a). The decay is derived from
@@ -179,7 +186,7 @@ def default_train_config(
     Args:
         task: "rrc" or "shepherd".
         model_type: model type name (only the Clockwork RNN changes the RRC learning rate).
-        schedule: "short" or "paper".
+        schedule: "short", "paper" or "gap".
         **overrides: any :class:`TrainConfig` field.
 
     Returns:
@@ -192,9 +199,14 @@ def default_train_config(
         raise ValueError(
             f"default_train_config: task must be one of {sorted(_TASK_DEFAULTS)}, got {task!r}"
         )
-    if schedule not in ("short", "paper"):
+    if schedule not in _PRESETS:
         raise ValueError(
-            f"default_train_config: schedule must be 'short' or 'paper', got {schedule!r}"
+            f"default_train_config: schedule must be one of {sorted(_PRESETS)}, got {schedule!r}"
+        )
+    if task not in _PRESETS[schedule]:
+        raise ValueError(
+            f"default_train_config: schedule {schedule!r} is defined for "
+            f"{sorted(_PRESETS[schedule])} only, got task {task!r}"
         )
     if model_type not in MODEL_TYPES:
         raise ValueError(
@@ -205,7 +217,7 @@ def default_train_config(
         raise ValueError(f"default_train_config: unknown TrainConfig fields {unknown}")
     values: dict[str, Any] = dict(_TASK_DEFAULTS[task])
     values["lr"] = _LR_OVERRIDES.get((task, model_type), values["lr"])
-    values.update((_PAPER if schedule == "paper" else _SHORT)[task])
+    values.update(_PRESETS[schedule][task])
     values["schedule"] = schedule
     values.update(overrides)
     if schedule == "short" and "ss_decay" not in overrides and values["p_min"] > 0:

@@ -10,7 +10,13 @@ from world_models.config import default_model_config
 from world_models.data import SequenceData
 from world_models.evaluate import autoregressive_scores
 from world_models.model import build_model
-from world_models.train import TrainConfig, default_train_config, resume_path, train
+from world_models.train import (
+    GAP_EPOCHS,
+    TrainConfig,
+    default_train_config,
+    resume_path,
+    train,
+)
 
 
 def tiny_model(model_type: str = "gatelord", seed: int = 0, **overrides):
@@ -76,6 +82,10 @@ def test_teacher_prob_schedule():
         1e-3,
         "controlled",
     )
+    gap = default_train_config("rrc", "gru", schedule="gap")
+    assert (gap.epochs, gap.ss_decay, gap.schedule) == (GAP_EPOCHS, 0.998, "gap")
+    with pytest.raises(ValueError, match=r"schedule 'gap' is defined for \['rrc'\] only"):
+        default_train_config("shepherd", "gru", schedule="gap")
     assert default_train_config("rrc", "crnn").lr == 0.001
     assert default_train_config("rrc", "gru", ss_decay=0.99).ss_decay == 0.99
 
@@ -127,6 +137,14 @@ def test_same_seed_same_weights(tmp_path, splits):
     assert any(
         not torch.equal(x, y) for x, y in zip(first.parameters(), other.parameters(), strict=True)
     )
+
+
+def test_evaluation_cadence_and_planned_epochs_do_not_change_the_weights(tmp_path, splits):
+    # evaluation draws no random numbers, so a run cut at N epochs is the first N epochs of a
+    # longer run (the "gap" schedule is the paper schedule cut short)
+    _, short, _ = _run(tmp_path, splits, "a", epochs=4, eval_every=1)
+    _, long, _ = _run(tmp_path, splits, "b", epochs=4, eval_every=4)
+    _assert_same_weights(short, long)
 
 
 def test_resume_after_interrupt_matches_uninterrupted_run(tmp_path, splits):
