@@ -13,7 +13,7 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints seeds
+	evaluate-checkpoints seeds paper-checkpoint
 
 setup: $(STAMP)
 
@@ -45,6 +45,15 @@ checkpoints/rrc-%.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 	$(GATELORD) train --task rrc --model $* --data data/rrc-time --gen-data data/rrc-random \
 		--seed 0 --out runs/rrc-$*-s0/model.pt
 	cp runs/rrc-$*-s0/model.pt $@
+
+# GateL0RD trained with the paper's RRC schedule (5000 epochs; about 75 min here with one other
+# job on the cores), bundled as checkpoints/rrc-gatelord-paper.pt.
+paper-checkpoint: checkpoints/rrc-gatelord-paper.pt
+
+checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) train --task rrc --model $* --data data/rrc-time --gen-data data/rrc-random \
+		--seed 0 --schedule paper --out runs/rrc-$*-paper-s0/model.pt
+	cp runs/rrc-$*-paper-s0/model.pt $@
 
 checkpoints/shepherd-%.pt: | data/shepherd/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd --seed 0 \
