@@ -1,0 +1,29 @@
+"""The committed checkpoints load safely, belong to the task in their name and roll out."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from world_models.checkpoint import load_checkpoint
+
+CHECKPOINTS = sorted((Path(__file__).resolve().parents[1] / "checkpoints").glob("*.pt"))
+TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3)}
+
+
+def test_the_bundled_set_is_complete():
+    names = {p.stem for p in CHECKPOINTS}
+    expected = {f"{t}-{m}" for t in TASK_DIMS for m in ("gatelord", "gru", "lstm", "elman")}
+    assert expected | {"rrc-gatelord-paper"} == names
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)
+def test_bundled_checkpoint_loads_and_rolls_out(path):
+    task, model_type = path.stem.split("-")[:2]
+    obs_dim, act_dim = TASK_DIMS[task]
+    model, info = load_checkpoint(path, task=task, obs_dim=obs_dim, act_dim=act_dim)
+    assert info["model_type"] == model.config.model_type == model_type
+    k = model.config.init_steps
+    state = model.observe(torch.zeros(k, obs_dim), torch.zeros(k - 1, act_dim))
+    out = model.rollout(torch.zeros(obs_dim), torch.zeros(3, 5, act_dim), state)
+    assert out.obs.shape == (3, 5, obs_dim) and torch.isfinite(out.obs).all()
