@@ -275,6 +275,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
             elites=args.elites,
             rerun=args.rerun,
             on_episode=on_episode,
+            label=args.label,
         )
     lo, hi = results["success_ci95"]
     print(
@@ -427,6 +428,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
     p.add_argument("--json", type=Path, default=None, help="write results JSON here")
     p.add_argument("--rerun", type=Path, default=None, help="write a Rerun recording (.rrd)")
+    p.add_argument(
+        "--label",
+        default=None,
+        help="name of the model in `gatelord table` (default: its model type), e.g. to tell two "
+        "checkpoints of one type apart",
+    )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_plan)
 

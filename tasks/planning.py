@@ -69,6 +69,7 @@ def plan_task(
     elites: int | None = None,
     rerun: str | Path | None = None,
     on_episode: Callable[[Any], None] | None = None,
+    label: str | None = None,
 ) -> dict[str, Any]:
     """Plan ``episodes`` episodes of a task and return the results dict.
 
@@ -84,6 +85,8 @@ def plan_task(
         elites: number of elites (default 10).
         rerun: write a Rerun recording of every episode to this ``.rrd`` file.
         on_episode: called with each ``EpisodeRecord``.
+        label: name of this model in tables (default: the model type, or the keyword), e.g.
+            to tell two checkpoints of the same type apart.
 
     Raises:
         ValueError: bad settings, before any episode runs.
@@ -150,6 +153,7 @@ def plan_task(
         "kind": "plan",
         "task": task.name,
         **model_info,
+        "label": label or model_info["model"],
         "planner": planner,
         "planner_config": {"horizon": horizon, **overrides},
         "seed": seed,

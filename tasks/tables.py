@@ -54,14 +54,19 @@ def load_results(paths: list[str | Path]) -> list[dict[str, Any]]:
 
 
 def aggregate(results: list[dict[str, Any]]) -> list[Row]:
-    """Group results by (task, model, planner) and aggregate over seeds."""
+    """Group results by (task, label, planner) and aggregate over seeds.
+
+    The label is the one given to ``gatelord plan --label`` (files without one: the model).
+    """
     groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in results:
-        groups.setdefault((r["task"], r["model"], r.get("planner", "icem")), []).append(r)
+        label = r.get("label") or r["model"]
+        groups.setdefault((r["task"], label, r.get("planner", "icem")), []).append(r)
 
     def order(key):
         task, model, planner = key
-        rank = MODEL_ORDER.index(model) if model in MODEL_ORDER else len(MODEL_ORDER)
+        base = model.split("-")[0]  # "gatelord-paper" sorts with "gatelord"
+        rank = MODEL_ORDER.index(base) if base in MODEL_ORDER else len(MODEL_ORDER)
         return task, rank, model, planner
 
     rows = []
