@@ -85,7 +85,8 @@ runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--gen-data data/rrc-random --seed $(word 2,$(subst -s, ,$*)) --out $@
 
 # Plan with every bundled checkpoint, the oracle and random actions on both tasks (3 seeds
-# x $(EPISODES) episodes each) and write results/planning/table.{md,csv,png}.
+# x $(EPISODES) episodes each; RRC also with the paper-schedule GateL0RD) and write
+# results/planning/table.{md,csv,png}.
 reproduce-planning: $(STAMP)
 	mkdir -p results/planning
 	for task in rrc shepherd; do for seed in $(SEEDS); do \
@@ -94,6 +95,11 @@ reproduce-planning: $(STAMP)
 			$(GATELORD) -q plan --task $$task --model $$model --episodes $(EPISODES) --seed $$seed \
 				--json results/planning/$$task-$${name#$$task-}-s$$seed.json || exit 1; \
 		done; done; done
+	for seed in $(SEEDS); do \
+		$(GATELORD) -q plan --task rrc --model checkpoints/rrc-gatelord-paper.pt \
+			--label gatelord-paper --episodes $(EPISODES) --seed $$seed \
+			--json results/planning/rrc-gatelord-paper-s$$seed.json || exit 1; \
+	done
 	$(GATELORD) table results/planning/*-s*.json --out results/planning/table --plot
 
 test: $(STAMP)
