@@ -13,7 +13,7 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints seeds paper-checkpoint
+	evaluate-checkpoints seeds paper-checkpoint gap
 
 setup: $(STAMP)
 
@@ -83,6 +83,16 @@ results/eval/seeds/rrc-%.json: runs/rrc-%/model.pt
 runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 	$(GATELORD) train --task rrc --model $(word 1,$(subst -s, ,$*)) --data data/rrc-time \
 		--gen-data data/rrc-random --seed $(word 2,$(subst -s, ,$*)) --out $@
+
+# The generalisation gap (README): GateL0RD and GRU with `--schedule gap` (the paper's settings,
+# cut at 3000 epochs), then D_random MSE against epochs. About 45 min + 1.5 h here: `make -j2 gap`.
+gap: runs/rrc-gatelord-gap-s0/model.pt runs/rrc-gru-gap-s0/model.pt
+	$(PY) docs/plot_gap.py results/gap.png --x epoch gatelord=runs/rrc-gatelord-gap-s0 \
+		gru=runs/rrc-gru-gap-s0
+
+runs/rrc-%-gap-s0/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) train --task rrc --model $* --data data/rrc-time --gen-data data/rrc-random \
+		--seed 0 --schedule gap --out $@
 
 # Plan with every bundled checkpoint, the oracle and random actions on both tasks (3 seeds
 # x $(EPISODES) episodes each; RRC also with the paper-schedule GateL0RD) and write
