@@ -46,8 +46,8 @@ checkpoints/rrc-%.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --out runs/rrc-$*-s0/model.pt
 	cp runs/rrc-$*-s0/model.pt $@
 
-# GateL0RD trained with the paper's RRC schedule (5000 epochs; about 75 min here with one other
-# job on the cores), bundled as checkpoints/rrc-gatelord-paper.pt.
+# GateL0RD trained with the paper's RRC schedule (5000 epochs; 73 min here with one to three
+# other jobs on the cores), bundled as checkpoints/rrc-gatelord-paper.pt.
 paper-checkpoint: checkpoints/rrc-gatelord-paper.pt
 
 checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
