@@ -187,8 +187,11 @@ class _Workspace:
         # memory ("xin" and "hz" views), so each is one product per step; row T is scratch
         self.xin = new(two + n_po, steps + 1)
         first, self.po = self.xin[:steps, :two], self.xin[:steps, two:]  # po: [p; q]
-        self.mid = [first, *(new(two) for _ in range(spec.n_gr - 2))][: spec.n_gr - 1]
-        self.z = new(two) if self.mid else first  # last g/r layer: [tanh(s) (retanh) or s; r]
+        if spec.n_gr == 1:  # the first g/r layer is the last one
+            self.mid, self.z = [], first
+        else:  # hidden g/r activations, the first one in xin; z: the last layer
+            self.mid, self.z = [first, *(new(two) for _ in range(spec.n_gr - 2))], new(two)
+        # z = [tanh(s) (retanh) or s; r]
         self.y = new(hid) if spec.output_gate else self.po  # p (1 + q) = 2 y; p without o
         self.pred = new(obs_dim)  # o_hat_{t+1}
         self.h = new(hid, steps + 1)  # h_0 .. h_T

@@ -74,7 +74,8 @@ _PAPER = {
 _SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4}}
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
 # Gap: the cheapest RRC schedule measured to show the paper's generalisation gap (README,
-# "The generalisation gap"): the paper's settings (ss_decay 0.998), cut at GAP_EPOCHS.
+# "Bundled checkpoints and what they reach"): the paper's settings (ss_decay 0.998), cut at
+# GAP_EPOCHS.
 GAP_EPOCHS = 3000
 _GAP = {"rrc": {"epochs": GAP_EPOCHS, "eval_every": 50}}
 _PRESETS = {"paper": _PAPER, "short": _SHORT, "gap": _GAP}
