@@ -143,8 +143,20 @@ def test_evaluation_cadence_and_planned_epochs_do_not_change_the_weights(tmp_pat
     # evaluation draws no random numbers, so a run cut at N epochs is the first N epochs of a
     # longer run (the "gap" schedule is the paper schedule cut short)
     _, short, _ = _run(tmp_path, splits, "a", epochs=4, eval_every=1)
-    _, long, _ = _run(tmp_path, splits, "b", epochs=4, eval_every=4)
-    _assert_same_weights(short, long)
+    _, rare_eval, _ = _run(tmp_path, splits, "b", epochs=4, eval_every=4)
+    _assert_same_weights(short, rare_eval)
+    longer = tiny_model()
+
+    def stop_after_4(info):
+        if info["epoch"] == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            longer, splits[0], splits[1], tiny_config(epochs=6, eval_every=3),
+            out=tmp_path / "c" / "model.pt", task="toy", progress=stop_after_4,
+        )  # fmt: skip
+    _assert_same_weights(short, longer)
 
 
 def test_resume_after_interrupt_matches_uninterrupted_run(tmp_path, splits):
