@@ -22,6 +22,7 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q torch==2.13.0
 	$(VENV)/bin/pip install -q -e '.[dev]'
+	$(PY) -c "from world_models import fused_steps; print('fast-path loops:', fused_steps.backend())"
 	touch $(STAMP)
 
 # Main job: plan 20 Shepherd episodes with the bundled GateL0RD checkpoint, log them to Rerun.

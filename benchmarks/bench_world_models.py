@@ -27,7 +27,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from world_models import MODEL_TYPES, build_model, default_model_config
+from world_models import MODEL_TYPES, build_model, default_model_config, fused_steps
 from world_models.train import clip_and_step, default_train_config, make_optimizer
 
 B, T, N, H = 128, 49, 256, 100
@@ -41,17 +41,18 @@ def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return obs, act
 
 
-def _train_step_fn(model, forward=None):
+def _train_step_fn(model, forward=None, loops="auto"):
     obs, act = _data()
     opt = make_optimizer(model.parameters(), TRAIN_CONFIG)
     gen = torch.Generator().manual_seed(1)
     forward = forward or model
 
     def step() -> None:
-        out = forward(obs, act, teacher_prob=0.5, generator=gen)
-        loss = F.mse_loss(out.pred_obs, obs[:, 1:]) + 1e-3 * out.gate_reg
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        with fused_steps.use(loops):
+            out = forward(obs, act, teacher_prob=0.5, generator=gen)
+            loss = F.mse_loss(out.pred_obs, obs[:, 1:]) + 1e-3 * out.gate_reg
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
         clip_and_step(model.parameters(), opt, TRAIN_CONFIG.grad_clip)
 
     return step
@@ -67,11 +68,12 @@ def _time(fn, repeats: int) -> list[float]:
     return out
 
 
-def _bench_train(configs: dict[str, object], repeats: int, rounds: int) -> dict[str, float]:
+def _bench_train(configs: dict[str, tuple[object, str]], repeats: int,
+                 rounds: int) -> dict[str, float]:
     steps = {}
-    for name, cfg in configs.items():
+    for name, (cfg, loops) in configs.items():
         torch.manual_seed(0)
-        steps[name] = _train_step_fn(build_model(cfg).train())
+        steps[name] = _train_step_fn(build_model(cfg).train(), loops=loops)
         _time(steps[name], 3)  # warm-up
     samples: dict[str, list[float]] = {name: [] for name in configs}
     for _ in range(rounds):
@@ -128,11 +130,15 @@ def main() -> None:
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
         f"B={B} T={T} RRC sizes, teacher_prob 0.5"
     )
-    configs = {}
-    for model_type in MODEL_TYPES:
-        for impl in ("reference", "fused") if model_type == "gatelord" else ("",):
-            name = f"{model_type}/{impl}" if impl else model_type
-            configs[name] = default_model_config("rrc", model_type, impl=impl or "fused")
+    loops = fused_steps.backend()
+    print(f"fast path's time loops: {loops}")
+    configs = {"gatelord/reference": (default_model_config("rrc", "gatelord", impl="reference"),
+                                      loops)}
+    configs["gatelord/fused"] = (default_model_config("rrc", "gatelord"), loops)
+    if loops == "native":
+        configs["gatelord/fused-python"] = (default_model_config("rrc", "gatelord"), "python")
+    for model_type in MODEL_TYPES[1:]:
+        configs[model_type] = (default_model_config("rrc", model_type), loops)
     ms = _bench_train(configs, args.repeats, args.rounds)
     print("training step (forward + backward + clip + Adam), median ms:")
     for name, value in ms.items():
@@ -142,6 +148,9 @@ def main() -> None:
         f"ratio GateL0RD(reference) / (fused)  = "
         f"{ms['gatelord/reference'] / ms['gatelord/fused']:.2f}"
     )
+    if "gatelord/fused-python" in ms:
+        print(f"ratio GateL0RD(fused, Python loops) / (fused, compiled loops) = "
+              f"{ms['gatelord/fused-python'] / ms['gatelord/fused']:.2f}")
     print(f"rollout throughput, N={N} H={H}, eval, rollouts/s:")
     for model_type in MODEL_TYPES:
         print(f"  {model_type:9s} {_bench_rollout(model_type, args.repeats):9.0f}")

@@ -40,9 +40,10 @@ operations per step. What keeps it low:
   A workspace belongs to one forward until its backward has run, so interleaved forwards are
   safe. The loops run under ``torch.inference_mode``; eval mode draws no noise.
 
-What remains is about 15 small operations per step forward (with scheduled sampling) and 13
-backward; their dispatch cost is the floor of this design (benchmarks/bench_world_models.py
-measures it).
+- The time loops themselves (about 15 small operations per step forward with scheduled sampling,
+  13 backward) are :mod:`world_models.fused_steps`: Python, and the same operations compiled
+  (C++, built on first use), which saves the interpreter's share of each operation; their
+  dispatch cost is the floor of this design (benchmarks/bench_world_models.py measures it).
 """
 
 from __future__ import annotations
@@ -55,10 +56,12 @@ import torch
 from torch import Tensor, nn
 
 from world_models.cell import GateL0RDCell
+from world_models.fused_steps import GATES, MIXED, OWN, REAL, loops
 from world_models.heads import TanhMLP
 from world_models.rnn import CoreStep, RecurrentCore
 
 _POOL_KEYS, _POOL_PER_KEY = 4, 2
+_FEEDS = {"real": REAL, "mixed": MIXED, "own": OWN}
 
 
 class _Pool:
@@ -258,7 +261,7 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
              act: Tensor, h0: Tensor, noise: Tensor | None) -> None:
     """Runs the unrolled model (module docstring), writing every activation into ``ws``."""
     hid, real, mixed = spec.hidden, spec.feed == "real", spec.feed == "mixed"
-    v, steps = ws.views, act.shape[0]
+    steps = act.shape[0]
     # pre-fill everything that does not depend on the recurrence
     ws.obs[: obs.shape[0]].copy_(_fm(obs))
     _bmm_(ws.pre[0].copy_(w.b1), w.w1a, _fm(act))
@@ -271,11 +274,9 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
     ws.po.copy_(w.bpo)
     ws.xin[steps].zero_()
     ws.h[0].copy_(h0.t())
-    keep_v = None
     if mixed:  # e_t = (1 - keep_t) o_t + keep_t o_hat_t, with c b (f_post's bias) pre-added
         keep = keep.view(steps, 1, -1)  # [T, 1, B]
         torch.mul(ws.obs, 1 - keep, out=ws.e).addcmul_(keep, w.cb)
-        keep_v = keep.unbind(0)
     else:
         ws.pred.copy_(w.cb)
     if real:  # f_pre and the input projections for all steps at once
@@ -283,52 +284,20 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
         for layer, (w_l, _) in enumerate(w.pre):
             _bmm_(ws.pre[layer + 1], w_l, ws.pre[layer]).tanh_()
         _bmm_(ws.xin[:steps], w.wx, ws.pre[-1])
-    addcmul, addmm, lerp = torch.addcmul, torch.addmm, torch.lerp
-    pre_v, pred_v, h_v, lam_v, e_v = v["pre"], v["pred"], v["h"], v["lam"], v["e"]
-    gr_v, s_v, r_v, po_v, p_v, q_v, y_v = [*v["mid"], v["z"]], v["s"], v["r"], v["po"], v[
-        "p"], v["q"], v["y"]
-    xin_v, hz_v = v["xin"], v["hz"]
-    pre_w = [w_l for w_l, _ in w.pre]
-    obs0 = ws.obs[0]
-    h = h_v[0]
-    gr_v[0][0].addmm_(w.w0h, h)
-    for t in range(steps):
-        if not real:
-            if t == 0:
-                e = e_v[0] if mixed else obs0
-            else:
-                e = e_v[t].addcmul_(keep_v[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
-            x = pre_v[0][t].addmm_(w.w1o, e).tanh_()
-            for layer, w_l in enumerate(pre_w):
-                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
-            xin_v[t].addmm_(w.wx, x)  # input parts of the first g/r layer and of p/o
-        z = gr_v[0][t]
-        for layer, w_l in enumerate(w.gr):  # deeper g/r layers
-            z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
-        if spec.gate == "retanh":
-            z.tanh_()
-            lam = torch.clamp(s_v[t], min=0, out=lam_v[t])
-        else:
-            r_v[t].tanh_()
-            if spec.gate == "sigmoid":
-                lam = torch.sigmoid(s_v[t], out=lam_v[t])
-            else:
-                lam = lam_v[t].copy_(s_v[t] > 0)
-        h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
-        hz_v[t].addmm_(w.wh, h)  # latent parts of p/o at t and of the first g/r layer at t + 1
-        if not real:
-            po = po_v[t].tanh_()
-            y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if spec.output_gate else po
-            if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
-                addmm(e, w.cw, y, out=pred_v[t])
-            else:
-                pred_v[t].add_(e).addmm_(w.cw, y)
+    v = ws.views
+    gr_v = [*v["mid"], v["z"]]
+    gr_v[0][0].addmm_(w.w0h, ws.h[0])  # h_0 enters the first g/r layer at t = 0
+    loops().forward_steps(
+        _FEEDS[spec.feed], GATES.index(spec.gate), spec.output_gate,
+        ws.like if keep is None else keep, ws.obs[0], w.w1o, [w_l for w_l, _ in w.pre], w.wx,
+        w.gr, w.wh, w.cw, v["e"], v["pre"], v["xin"], gr_v, v["s"], v["r"], v["lam"], v["h"],
+        v["hz"], v["po"], v["p"], v["q"], v["y"], v["pred"])
     if mixed:
         ws.pred.add_(w.cb)
     if real:  # nothing after h_t feeds back: the outputs for all steps at once
         ws.po.tanh_()
         if spec.output_gate:
-            addcmul(ws.po[:, :hid], ws.po[:, :hid], ws.po[:, hid:], out=ws.y)
+            torch.addcmul(ws.po[:, :hid], ws.po[:, :hid], ws.po[:, hid:], out=ws.y)
         _bmm_(ws.pred.add_(ws.obs), w.cw, ws.y)
 
 
@@ -395,37 +364,14 @@ def _backward(spec: _Spec, w: _Weights, ws: _Workspace, keep: Tensor | None,
     v = ws.views
     if real:
         _bmm_(ws.dz_po.zero_(), cw2_t, ws.d_o).mul_(ws.d_po)
-    do_v, dzpo_v, dpo_v, kgr_v, ggr_v = (v[k] for k in ("d_o", "dz_po", "d_po", "k_gr", "g_gr"))
-    dxin_v, dhz_v = v["dxin"], v["dhz"]
     ws.dxin[-1].zero_()  # the first g/r layer's gradient at t = T
-    keep_old_v, glat_v, dgr_v, dmid_v = v["keep_old"], v["g_lat"], v["dz_gr"], v["d_mid"]
-    dpre_v, dzpre_v = v["d_pre"], v["dz_pre"]
-    own_v = keep.view(keep.shape[0], 1, -1).unbind(0) if mixed else None
-    addcmul, addmm, mm = torch.addcmul, torch.addmm, torch.mm
-    dh, d_oin = ws.dh, ws.d_oin
-    dh.copy_(glat_v[-1])
-    for t in range(len(do_v) - 1, -1, -1):
-        if not real:  # do_v[t] is complete: dL/do_hat_{t+1}
-            mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
-        dh.addmm_(wh2_t, dhz_v[t])  # now dL/dh_t: via p/o at t and the g/r layer at t + 1
-        dz = addcmul(ggr_v[t], dh, kgr_v[t], out=dgr_v[-1][t])  # [ds; dr] of the last layer
-        for layer in range(len(gr_t) - 1, -1, -1):
-            dz = mm(gr_t[layer], dz, out=dgr_v[layer][t]).mul_(dmid_v[layer][t])
-        if t > 0:
-            addcmul(glat_v[t - 1], dh, keep_old_v[t], out=dh)
-        else:
-            dh.mul_(keep_old_v[0])
-        if not real:
-            dx = mm(wx_t, dxin_v[t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
-            for layer in range(len(pre_t) - 1, -1, -1):
-                dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
-            if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
-                addmm(do_v[t], w1o_t, dx, out=d_oin)
-                if mixed:
-                    do_v[t - 1].addcmul_(own_v[t], d_oin)
-                else:
-                    do_v[t - 1].add_(d_oin)
-    dh.addmm_(w0h2_t, dgr_v[0][0])  # dL/dh_0
+    ws.dh.copy_(v["g_lat"][-1])
+    keep = keep.view(keep.shape[0], 1, -1) if mixed else ws.like  # [T, 1, B]
+    loops().backward_steps(
+        _FEEDS[spec.feed], keep, cw2_t, wh2_t, gr_t, wx_t, pre_t, w1o_t, ws.dh, ws.d_oin,
+        v["d_o"], v["dz_po"], v["d_po"], v["dhz"], v["g_gr"], v["k_gr"], v["dz_gr"], v["d_mid"],
+        v["g_lat"], v["keep_old"], v["dxin"], v["dz_pre"], v["d_pre"])
+    ws.dh.addmm_(w0h2_t, ws.dz_gr[0][0])  # dL/dh_0
     if real:  # f_pre backward for all steps at once
         _bmm_(ws.dz_pre[-1].zero_(), wx_t, ws.dxin[:-1]).mul_(ws.d_pre[-1])
         for layer in range(len(pre_t) - 1, -1, -1):

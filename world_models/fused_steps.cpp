@@ -1,0 +1,112 @@
+// The time loops of GateL0RD's fast path, compiled: the same ATen operations in the same order
+// as forward_steps / backward_steps in fused_steps.py (the readable version, and the fallback),
+// so both give bit-identical results. Only the Python interpreter's cost per operation goes.
+// Arguments are documented in fused_steps.py; lists are per-step views made once per workspace.
+#include <torch/extension.h>
+
+#include <vector>
+
+using at::Tensor;
+using Steps = std::vector<Tensor>;        // one view per time step
+using Layers = std::vector<Steps>;        // per layer, per step
+
+namespace {
+
+enum Feed : int64_t { kReal = 0, kMixed = 1, kOwn = 2 };
+enum Gate : int64_t { kRetanh = 0, kSigmoid = 1, kHeaviside = 2 };
+
+void forward_steps(int64_t feed, int64_t gate, bool output_gate, const Tensor& keep,
+                   const Tensor& obs0, const Tensor& w1o, Steps& pre_w, const Tensor& wx,
+                   Steps& gr_w, const Tensor& wh, const Tensor& cw, Steps& e_v,
+                   Layers& pre_v, Steps& xin_v, Layers& gr_v, Steps& s_v,
+                   Steps& r_v, Steps& lam_v, Steps& h_v, Steps& hz_v,
+                   Steps& po_v, Steps& p_v, Steps& q_v, Steps& y_v,
+                   Steps& pred_v) {
+  const bool real = feed == kReal, mixed = feed == kMixed;
+  const auto steps = static_cast<int64_t>(lam_v.size());
+  Tensor h = h_v[0], e, x, z, y;
+  for (int64_t t = 0; t < steps; ++t) {
+    if (!real) {
+      if (t == 0) {
+        e = mixed ? e_v[0] : obs0;
+      } else {
+        e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
+      }
+      x = pre_v[0][t].addmm_(w1o, e).tanh_();
+      for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
+      xin_v[t].addmm_(wx, x);
+    }
+    z = gr_v[0][t];
+    for (size_t l = 0; l < gr_w.size(); ++l) z = gr_v[l + 1][t].addmm_(gr_w[l], z.tanh_());
+    Tensor lam = lam_v[t];
+    if (gate == kRetanh) {
+      z.tanh_();
+      at::clamp_min_out(lam, s_v[t], 0);
+    } else {
+      r_v[t].tanh_();
+      if (gate == kSigmoid) {
+        at::sigmoid_out(lam, s_v[t]);
+      } else {
+        lam.copy_(s_v[t] > 0);
+      }
+    }
+    h = at::lerp_out(h_v[t + 1], h, r_v[t], lam);
+    hz_v[t].addmm_(wh, h);
+    if (!real) {
+      Tensor po = po_v[t].tanh_();
+      y = output_gate ? at::addcmul_out(y_v[t], p_v[t], p_v[t], q_v[t]) : po;
+      if (mixed) {
+        at::addmm_out(pred_v[t], e, cw, y);
+      } else {
+        pred_v[t].add_(e).addmm_(cw, y);
+      }
+    }
+  }
+}
+
+void backward_steps(int64_t feed, const Tensor& keep, const Tensor& cw2_t, const Tensor& wh2_t,
+                    Steps& gr_t, const Tensor& wx_t, Steps& pre_t,
+                    const Tensor& w1o_t, Tensor dh, Tensor d_oin,
+                    Steps& do_v, Steps& dzpo_v, Steps& dpo_v,
+                    Steps& dhz_v, Steps& ggr_v, Steps& kgr_v,
+                    Layers& dgr_v, Layers& dmid_v, Steps& glat_v,
+                    Steps& keep_old_v, Steps& dxin_v, Layers& dzpre_v,
+                    Layers& dpre_v) {
+  const bool real = feed == kReal, mixed = feed == kMixed;
+  const auto steps = static_cast<int64_t>(do_v.size());
+  Tensor dz, dx;
+  for (int64_t t = steps - 1; t >= 0; --t) {
+    if (!real) at::mm_out(dzpo_v[t], cw2_t, do_v[t]).mul_(dpo_v[t]);
+    dh.addmm_(wh2_t, dhz_v[t]);
+    dz = at::addcmul_out(dgr_v.back()[t], ggr_v[t], dh, kgr_v[t]);
+    for (auto l = static_cast<int64_t>(gr_t.size()) - 1; l >= 0; --l) {
+      dz = at::mm_out(dgr_v[l][t], gr_t[l], dz).mul_(dmid_v[l][t]);
+    }
+    if (t > 0) {
+      at::addcmul_out(dh, glat_v[t - 1], dh, keep_old_v[t]);
+    } else {
+      dh.mul_(keep_old_v[0]);
+    }
+    if (!real) {
+      dx = at::mm_out(dzpre_v.back()[t], wx_t, dxin_v[t]).mul_(dpre_v.back()[t]);
+      for (auto l = static_cast<int64_t>(pre_t.size()) - 1; l >= 0; --l) {
+        dx = at::mm_out(dzpre_v[l][t], pre_t[l], dx).mul_(dpre_v[l][t]);
+      }
+      if (t > 0) {
+        at::addmm_out(d_oin, do_v[t], w1o_t, dx);
+        if (mixed) {
+          do_v[t - 1].addcmul_(keep.select(0, t), d_oin);
+        } else {
+          do_v[t - 1].add_(d_oin);
+        }
+      }
+    }
+  }
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward_steps", &forward_steps, "GateL0RD fast path: the forward time loop");
+  m.def("backward_steps", &backward_steps, "GateL0RD fast path: the backward time loop");
+}

@@ -1,0 +1,178 @@
+"""The time loops of GateL0RD's fast path (:mod:`world_models.gatel0rd`), in Python and compiled.
+
+Training cannot batch over time, so the fast path's cost is ~28 small ATen operations per time
+step (forward and backward), and in Python each costs about as much again in the interpreter as
+in ATen. :func:`forward_steps` and :func:`backward_steps` here are the loops as Python; the file
+``fused_steps.cpp`` beside this one is the same operations in the same order in C++, built with
+``torch.utils.cpp_extension`` on first use (about 30 s, once per machine; cached under
+``~/.cache/gatelord``). Both give bit-identical results (tests/world_models/test_cell.py).
+
+The environment variable ``GATELORD_STEPS`` picks the loops: ``auto`` (default: compiled where a
+C++ compiler is available, else Python with a warning), ``native`` (compiled or an error) or
+``python``.
+
+Arguments: the buffers are the per-step views of :class:`~world_models.gatel0rd._Workspace`
+(``x_v[t]`` is step t of buffer ``x``; ``*_v`` lists of lists are per layer, then per step); the
+weights are those of :class:`~world_models.gatel0rd._Weights` (``*_t``: transposed views, ``2``:
+stacked twice for dL/dh carried as ``[dh; dh]``). ``keep`` ``[T, 1, B]`` is 1 where the own
+prediction is fed back (``feed == MIXED``; any tensor otherwise).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import sys
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import Tensor
+
+REAL, MIXED, OWN = 0, 1, 2  # feed: real inputs only, scheduled sampling, own after step 0
+GATES = ("retanh", "sigmoid", "heaviside")
+BACKENDS = ("auto", "native", "python")
+_SOURCE = Path(__file__).with_name("fused_steps.cpp")
+
+
+def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: Tensor,
+                  w1o: Tensor, pre_w: list[Tensor], wx: Tensor, gr_w: list[Tensor], wh: Tensor,
+                  cw: Tensor, e_v, pre_v, xin_v, gr_v, s_v, r_v, lam_v, h_v, hz_v, po_v, p_v,
+                  q_v, y_v, pred_v) -> None:
+    """The forward loop: f_pre (unless real inputs), cell, f_post (unless real), per step."""
+    real, mixed = feed == REAL, feed == MIXED
+    addcmul, addmm, lerp = torch.addcmul, torch.addmm, torch.lerp
+    h = h_v[0]
+    for t in range(len(lam_v)):
+        if not real:
+            if t == 0:
+                e = e_v[0] if mixed else obs0
+            else:  # e_t holds (1 - keep_t) o_t + c b already
+                e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
+            x = pre_v[0][t].addmm_(w1o, e).tanh_()
+            for layer, w_l in enumerate(pre_w):
+                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+            xin_v[t].addmm_(wx, x)  # input parts of the first g/r layer and of p/o
+        z = gr_v[0][t]
+        for layer, w_l in enumerate(gr_w):  # deeper g/r layers
+            z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
+        if gate == 0:  # retanh: Lambda = max(0, tanh(s))
+            z.tanh_()
+            lam = torch.clamp_min(s_v[t], 0, out=lam_v[t])
+        else:
+            r_v[t].tanh_()
+            if gate == 1:
+                lam = torch.sigmoid(s_v[t], out=lam_v[t])
+            else:
+                lam = lam_v[t].copy_(s_v[t] > 0)
+        h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
+        hz_v[t].addmm_(wh, h)  # latent parts of p/o at t and of the first g/r layer at t + 1
+        if not real:
+            po = po_v[t].tanh_()
+            y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if output_gate else po
+            if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
+                addmm(e, cw, y, out=pred_v[t])
+            else:
+                pred_v[t].add_(e).addmm_(cw, y)
+
+
+def backward_steps(feed: int, keep: Tensor, cw2_t: Tensor, wh2_t: Tensor, gr_t: list[Tensor],
+                   wx_t: Tensor, pre_t: list[Tensor], w1o_t: Tensor, dh: Tensor, d_oin: Tensor,
+                   do_v, dzpo_v, dpo_v, dhz_v, ggr_v, kgr_v, dgr_v, dmid_v, glat_v, keep_old_v,
+                   dxin_v, dzpre_v, dpre_v) -> None:
+    """The backward loop, t = T - 1 .. 0: gradients of the pre-activations, dL/dh in ``dh``."""
+    real, mixed = feed == REAL, feed == MIXED
+    addcmul, addmm, mm = torch.addcmul, torch.addmm, torch.mm
+    for t in range(len(do_v) - 1, -1, -1):
+        if not real:  # do_v[t] is complete: dL/do_hat_{t+1}
+            mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
+        dh.addmm_(wh2_t, dhz_v[t])  # now dL/dh_t: via p/o at t and the g/r layer at t + 1
+        dz = addcmul(ggr_v[t], dh, kgr_v[t], out=dgr_v[-1][t])  # [ds; dr] of the last layer
+        for layer in range(len(gr_t) - 1, -1, -1):
+            dz = mm(gr_t[layer], dz, out=dgr_v[layer][t]).mul_(dmid_v[layer][t])
+        if t > 0:
+            addcmul(glat_v[t - 1], dh, keep_old_v[t], out=dh)
+        else:
+            dh.mul_(keep_old_v[0])
+        if not real:
+            dx = mm(wx_t, dxin_v[t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
+            for layer in range(len(pre_t) - 1, -1, -1):
+                dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
+            if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
+                addmm(do_v[t], w1o_t, dx, out=d_oin)
+                if mixed:
+                    do_v[t - 1].addcmul_(keep[t], d_oin)
+                else:
+                    do_v[t - 1].add_(d_oin)
+
+
+_native: ModuleType | None = None
+_native_error: Exception | None = None
+_chosen: str | None = None  # set by use()
+
+
+@contextlib.contextmanager
+def use(choice: str) -> Iterator[None]:
+    """Runs the block with the loops ``choice`` (one of ``BACKENDS``), whatever the environment."""
+    global _chosen
+    if choice not in BACKENDS:
+        raise ValueError(f"loops {choice!r}: expected one of {', '.join(BACKENDS)}")
+    before, _chosen = _chosen, choice
+    try:
+        yield
+    finally:
+        _chosen = before
+
+
+def backend() -> str:
+    """The loops in use: ``GATELORD_STEPS`` (``auto`` resolved to ``native`` or ``python``)."""
+    choice = _chosen or os.environ.get("GATELORD_STEPS", "auto")
+    if choice not in BACKENDS:
+        raise ValueError(f"GATELORD_STEPS={choice!r}: expected one of {', '.join(BACKENDS)}")
+    if choice == "python":
+        return "python"
+    module = _load_native()
+    if module is None:
+        if choice == "native":
+            raise RuntimeError(f"GATELORD_STEPS=native: the compiled loops did not build "
+                               f"({_native_error})") from _native_error
+        return "python"
+    return "native"
+
+
+def loops() -> ModuleType:
+    """The module with ``forward_steps`` and ``backward_steps`` of :func:`backend`."""
+    return _native if backend() == "native" else sys.modules[__name__]
+
+
+def _load_native() -> ModuleType | None:
+    """The compiled loops, built on the first call of a process if not cached; None if no build."""
+    global _native, _native_error
+    if _native is not None or _native_error is not None:
+        return _native
+    from torch.utils import cpp_extension
+
+    source = _SOURCE.read_bytes()
+    tag = hashlib.sha256(source + torch.__version__.encode()).hexdigest()[:12]
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    build = cache / "gatelord" / f"fused_steps-{tag}"
+    try:
+        if shutil.which("ninja") is None:  # the pip package's binary, outside an active venv
+            import ninja
+
+            os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
+        build.mkdir(parents=True, exist_ok=True)
+        if not any(build.glob("*.so")):
+            print("gatelord: compiling the fast path's time loops (once, about 30 s)",
+                  file=sys.stderr, flush=True)
+        _native = cpp_extension.load(f"gatelord_fused_steps_{tag}", [str(_SOURCE)],
+                                     extra_cflags=["-O2"], build_directory=str(build))
+    except Exception as error:  # no compiler, no ninja, read-only home, ...: Python loops
+        _native_error = error
+        warnings.warn(f"gatelord: the compiled time loops did not build, using the Python "
+                      f"loops (about 1.4x slower training): {error}", stacklevel=2)
+    return _native
