@@ -5,7 +5,7 @@ step (forward and backward), and in Python each costs about as much again in the
 in ATen. :func:`forward_steps` and :func:`backward_steps` here are the loops as Python; the file
 ``fused_steps.cpp`` beside this one is the same operations in the same order in C++, built with
 ``torch.utils.cpp_extension`` on first use (about 30 s, once per machine; cached under
-``~/.cache/gatelord``). Both give bit-identical results (tests/world_models/test_cell.py).
+``~/.cache/gatelord``). Both give bit-identical results (tests/world_models/test_fused_steps.py).
 
 The environment variable ``GATELORD_STEPS`` picks the loops: ``auto`` (default: compiled where a
 C++ compiler is available, else Python with a warning), ``native`` (compiled or an error) or
@@ -174,5 +174,5 @@ def _load_native() -> ModuleType | None:
     except Exception as error:  # no compiler, no ninja, read-only home, ...: Python loops
         _native_error = error
         warnings.warn(f"gatelord: the compiled time loops did not build, using the Python "
-                      f"loops (about 1.4x slower training): {error}", stacklevel=2)
+                      f"loops (training steps 1.2-1.4x slower): {error}", stacklevel=2)
     return _native
