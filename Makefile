@@ -86,7 +86,8 @@ runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--gen-data data/rrc-random --seed $(word 2,$(subst -s, ,$*)) --out $@
 
 # The generalisation gap (README): GateL0RD and GRU with `--schedule gap` (the paper's settings,
-# cut at 3000 epochs), then D_random MSE against epochs. About 45 min + 1.5 h here: `make -j2 gap`.
+# cut at 3000 epochs), then D_random MSE against epochs. GateL0RD 21.5-45 min, GRU 1.5 h here:
+# `make -j2 gap`.
 gap: runs/rrc-gatelord-gap-s0/model.pt runs/rrc-gru-gap-s0/model.pt
 	$(PY) docs/plot_gap.py results/gap.png --x epoch gatelord=runs/rrc-gatelord-gap-s0 \
 		gru=runs/rrc-gru-gap-s0

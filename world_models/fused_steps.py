@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 REAL, MIXED, OWN = 0, 1, 2  # feed: real inputs only, scheduled sampling, own after step 0
-GATES = ("retanh", "sigmoid", "heaviside")
+RETANH, SIGMOID, HEAVISIDE = 0, 1, 2  # gate; both as the enums of fused_steps.cpp
 BACKENDS = ("auto", "native", "python")
 _SOURCE = Path(__file__).with_name("fused_steps.cpp")
 
@@ -60,14 +60,14 @@ def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: T
         z = gr_v[0][t]
         for layer, w_l in enumerate(gr_w):  # deeper g/r layers
             z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
-        if gate == 0:  # retanh: Lambda = max(0, tanh(s))
+        if gate == RETANH:  # Lambda = max(0, tanh(s))
             z.tanh_()
             lam = torch.clamp_min(s_v[t], 0, out=lam_v[t])
         else:
             r_v[t].tanh_()
-            if gate == 1:
+            if gate == SIGMOID:
                 lam = torch.sigmoid(s_v[t], out=lam_v[t])
-            else:
+            else:  # HEAVISIDE
                 lam = lam_v[t].copy_(s_v[t] > 0)
         h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
         hz_v[t].addmm_(wh, h)  # latent parts of p/o at t and of the first g/r layer at t + 1

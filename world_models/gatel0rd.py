@@ -56,12 +56,13 @@ import torch
 from torch import Tensor, nn
 
 from world_models.cell import GateL0RDCell
-from world_models.fused_steps import GATES, MIXED, OWN, REAL, loops
+from world_models.fused_steps import HEAVISIDE, MIXED, OWN, REAL, RETANH, SIGMOID, loops
 from world_models.heads import TanhMLP
 from world_models.rnn import CoreStep, RecurrentCore
 
 _POOL_KEYS, _POOL_PER_KEY = 4, 2
 _FEEDS = {"real": REAL, "mixed": MIXED, "own": OWN}
+_GATES = {"retanh": RETANH, "sigmoid": SIGMOID, "heaviside": HEAVISIDE}
 
 
 class _Pool:
@@ -288,7 +289,7 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
     gr_v = [*v["mid"], v["z"]]
     gr_v[0][0].addmm_(w.w0h, ws.h[0])  # h_0 enters the first g/r layer at t = 0
     loops().forward_steps(
-        _FEEDS[spec.feed], GATES.index(spec.gate), spec.output_gate,
+        _FEEDS[spec.feed], _GATES[spec.gate], spec.output_gate,
         ws.like if keep is None else keep, ws.obs[0], w.w1o, [w_l for w_l, _ in w.pre], w.wx,
         w.gr, w.wh, w.cw, v["e"], v["pre"], v["xin"], gr_v, v["s"], v["r"], v["lam"], v["h"],
         v["hz"], v["po"], v["p"], v["q"], v["y"], v["pred"])
