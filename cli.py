@@ -64,11 +64,13 @@ def _set_threads(n: int) -> None:
 # --- generate -------------------------------------------------------------------------------
 def cmd_generate(args: argparse.Namespace) -> int:
     """Generate a balanced dataset folder (train/val/test .npz + meta.json)."""
-    from environments.datasets import GenerateConfig, generate_dataset
+    from environments.datasets import DEFAULT_POLICY, POLICIES, GenerateConfig, generate_dataset
 
-    if args.task == "shepherd" and args.dataset not in (None, "random"):
-        raise UserError(f"--dataset for shepherd must be 'random', got {args.dataset!r}")
-    policy = args.dataset or ("time" if args.task == "rrc" else "random")
+    if args.dataset is not None and args.dataset not in POLICIES[args.task]:
+        raise UserError(
+            f"--dataset for {args.task} must be one of {POLICIES[args.task]}, got {args.dataset!r}"
+        )
+    policy = args.dataset or DEFAULT_POLICY[args.task]
     try:
         config = GenerateConfig(
             task=args.task,
@@ -295,7 +297,7 @@ def cmd_table(args: argparse.Namespace) -> int:
     """Aggregate plan results into Markdown/CSV (and PNG) success-rate tables."""
     from tasks.tables import write_tables
 
-    written = write_tables(args.results, args.out, with_plot=args.plot)
+    written = write_tables(args.results, args.out, with_plot=args.plot, reference=args.reference)
     print(written["md"].read_text(), end="")
     for kind, path in written.items():
         logger.info("wrote %s table %s", kind, path)
@@ -320,14 +322,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="generate a dataset",
         description="Generate a balanced dataset with the paper's policies (supplement B.3, "
         "B.4): RRC D_time (action size grows linearly with t) or D_random, both with control in "
-        "half the sequences; Shepherd with the lever hit in 75% and the sheep caught in 25%.",
+        "half the sequences; Shepherd as the authors' released generator: every sequence starts "
+        "with the cage carried, grasps come in phases, four equal parts (gate never opened; "
+        "opened between 30%% and 70%% of the steps, agent starting left / right; sheep caught), "
+        "so the lever is hit in 75%% and the sheep caught in 25%%.",
     )
     p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument(
         "--dataset",
-        choices=("time", "random"),
+        choices=("time", "random", "released"),
         default=None,
-        help="RRC policy: 'time' (D_time, default) or 'random' (D_random); Shepherd: 'random'",
+        help="RRC policy: 'time' (D_time, default) or 'random' (D_random); Shepherd: "
+        "'released' (default, as the authors' generator) or 'random' (this toolkit's first "
+        "version: i.i.d. actions, cage not carried at the start)",
     )
     p.add_argument("--out", required=True, type=Path, help="dataset folder to write")
     p.add_argument(
@@ -442,7 +449,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="success-rate tables from plan results",
         description="Aggregate `gatelord plan --json` files (one per seed) into a Markdown and a "
         "CSV table: success rate mean +/- std over seeds and a pooled 95% interval per task and "
-        "model; --plot adds a PNG bar chart.",
+        "model; --plot adds a PNG bar chart. The column 'p (Fisher, vs ref)' is the p-value of "
+        "a two-sided Fisher exact test of the row's pooled successes/failures against the "
+        "reference row of the same task (shown as 'ref'; in the CSV: columns successes, "
+        "reference, p_value, empty on the reference row). The reference is, per task, the row "
+        "with the highest pooled success rate (the oracle, when present) unless --reference "
+        "names one.",
     )
     p.add_argument("results", nargs="+", type=Path, help="results JSON files")
     p.add_argument(
@@ -452,6 +464,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="output prefix: writes PREFIX.md, PREFIX.csv (default results/planning)",
     )
     p.add_argument("--plot", action="store_true", help="also write PREFIX.png")
+    p.add_argument(
+        "--reference",
+        default=None,
+        metavar="MODEL",
+        help="model (as in the table's model column, e.g. gatelord or gru; MODEL/PLANNER where "
+        "one model has rows for several planners) that every other row of each task is tested "
+        "against (default: per task, the row with the highest pooled success rate); an unknown "
+        "name is an error that lists the available ones",
+    )
     p.set_defaults(func=cmd_table)
 
     return parser

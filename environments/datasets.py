@@ -36,11 +36,25 @@ logger = logging.getLogger(__name__)
 SPLITS = ("train", "val", "test")
 FORMAT_VERSION = 1
 TASKS = ("rrc", "shepherd")
-POLICIES = {"rrc": ("time", "random"), "shepherd": ("random",)}
+POLICIES = {"rrc": ("time", "random"), "shepherd": ("released", "random")}
+DEFAULT_POLICY = {"rrc": "time", "shepherd": "released"}
 DEFAULT_SIZES = {"rrc": (6400, 6400, 6400), "shepherd": (12800, 6400, 12800)}
 DEFAULT_STEPS = {"rrc": 50, "shepherd": 100}
 EVENTS = {"rrc": ("controlled",), "shepherd": ("gate_open", "cage_carried", "caught", "visible")}
 OBS_DIMS = {"rrc": (rrc.OBS_DIM, rrc.ACT_DIM), "shepherd": (shp.OBS_DIM, shp.ACT_DIM)}
+# Shepherd policy "released" (the default; the authors' released generator, DESIGN.md 5): four
+# equal parts, every sequence starting with the cage carried.
+SHEPHERD_PARTS = ("closed-left", "open-left", "open-right", "caught-right")
+SHEPHERD_CAGE_OFFSET = 0.05  # the cage starts within +/- this of the agent (per axis)
+SHEPHERD_GRASP_FLIP_PROB = 0.1  # per step: the sign f_t of a[2] = 0.5 u + 0.5 f_t flips
+SHEPHERD_BIAS_ON_PROB = 0.02  # per step, right-start parts: the up / the left bias switches on
+SHEPHERD_OPEN_WINDOW = (0.3, 0.7)  # "open" parts: gate closed at 0.3 T, open at 0.7 T
+# Start distributions of the released code (before clipping to the field): left x = -5 + 8 u,
+# right x = 1 + 2 u, both y = -2 + 2 u.
+SHEPHERD_START_X = {"left": (-5.0, 3.0), "right": (1.0, 3.0)}
+SHEPHERD_START_Y = (-2.0, 0.0)
+# Shepherd policy "random" (the first version of this module; kept to reproduce old datasets):
+# i.i.d. actions, the cage not carried at the start, categories lever 75% / caught 25%.
 SHEPHERD_BIASED_FRACTION = 0.75  # sequences whose moves favour up and left (towards the lever)
 SHEPHERD_BIAS_PROB = 0.5  # per step of a biased sequence: chance of an up-left move
 SHEPHERD_LEVER_FRACTION = 0.75
@@ -59,8 +73,11 @@ class GenerateConfig:
 
     task: str
     """``"rrc"`` or ``"shepherd"``."""
-    policy: str = "random"
-    """RRC: ``"time"`` (D_time, action size grows with t) or ``"random"`` (D_random)."""
+    policy: str | None = None
+    """RRC: ``"time"`` (D_time, action size grows with t, the default) or ``"random"``
+    (D_random). Shepherd: ``"released"`` (the default: four parts as the authors' released
+    generator, cage carried at the start, grasps in phases) or ``"random"`` (this module's first,
+    i.i.d. version)."""
     sizes: tuple[int, int, int] | None = None
     """Sequences in (train, val, test); None takes the paper's sizes."""
     seed: int = 0
@@ -76,6 +93,8 @@ class GenerateConfig:
     def __post_init__(self):
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        if self.policy is None:
+            object.__setattr__(self, "policy", DEFAULT_POLICY[self.task])
         if self.policy not in POLICIES[self.task]:
             raise ValueError(
                 f"policy for task {self.task!r} must be one of {POLICIES[self.task]}, "
@@ -102,7 +121,10 @@ def spec_hash(config: GenerateConfig) -> str:
     spec = dict(task=config.task, policy=config.policy, steps=config.steps,
                 constant_speed=config.constant_speed, constants=constants,
                 shepherd=[SHEPHERD_BIASED_FRACTION, SHEPHERD_BIAS_PROB,
-                          SHEPHERD_LEVER_FRACTION, SHEPHERD_CAUGHT_FRACTION])  # fmt: skip
+                          SHEPHERD_LEVER_FRACTION, SHEPHERD_CAUGHT_FRACTION],
+                released=[SHEPHERD_PARTS, SHEPHERD_CAGE_OFFSET, SHEPHERD_GRASP_FLIP_PROB,
+                          SHEPHERD_BIAS_ON_PROB, SHEPHERD_OPEN_WINDOW, SHEPHERD_START_X,
+                          SHEPHERD_START_Y])  # fmt: skip
     return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -170,23 +192,122 @@ def sample_shepherd_initial(
     return shp.ShepherdState(agent, cage, sheep, speed, wall, false, false, false)
 
 
-def _simulate_shepherd(config: GenerateConfig, c: int, g: torch.Generator):
+def _simulate_shepherd(
+    config: GenerateConfig,
+    c: int,
+    g: torch.Generator,
+    *,
+    state: shp.ShepherdState | None = None,
+    policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
+):
+    """Simulate C sequences; without ``state`` / ``policy`` the first version's i.i.d. data."""
     sim = shp.ShepherdSimulator()
-    actions = shepherd_actions(c, config.steps, g)
-    state = sample_shepherd_initial(c, g, config.constant_speed)
+    if policy is None:
+        actions = shepherd_actions(c, config.steps, g)
+        state = sample_shepherd_initial(c, g, config.constant_speed)
+
+        fixed = iter(actions.unbind(1))
+
+        def policy(_gate_open: torch.Tensor) -> torch.Tensor:
+            return next(fixed)
 
     def record(s):
         return s.gate_open, s.carried, s.caught, sim.visible(s)
 
-    obs, events = [sim.observe(state)], [record(state)]
-    for t in range(config.steps):
-        state = sim.step(state, actions[:, t])
+    obs, events, taken = [sim.observe(state)], [record(state)], []
+    for _ in range(config.steps):
+        taken.append(policy(state.gate_open))
+        state = sim.step(state, taken[-1])
         obs.append(sim.observe(state))
         events.append(record(state))
-    out = {"obs": torch.stack(obs, 1), "actions": actions}
+    out = {"obs": torch.stack(obs, 1), "actions": torch.stack(taken, 1)}
     for i, name in enumerate(EVENTS["shepherd"]):
         out[name] = torch.stack([e[i] for e in events], 1)
     return out
+
+
+def sample_shepherd_released_initial(
+    c: int, side: str, g: torch.Generator, constant_speed: bool = False
+) -> shp.ShepherdState:
+    """Start states of the released generator: agent left or right, holding the cage.
+
+    The agent is drawn as in the released code (x = -5 + 8 u on the ``"left"``, 1 + 2 u on the
+    ``"right"``; y = -2 + 2 u) and clipped to the field (the released code clipped only after
+    the first step); the cage lies within +/- ``SHEPHERD_CAGE_OFFSET`` of it, clipped, carried.
+    Sheep, wall and speed as in :func:`sample_shepherd_initial`.
+    """
+    (x0, x1), (y0, y1) = SHEPHERD_START_X[side], SHEPHERD_START_Y
+    u = torch.rand(c, 2, generator=g)
+    agent = clip_field(torch.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], -1))
+    offset = (torch.rand(c, 2, generator=g) * 2.0 - 1.0) * SHEPHERD_CAGE_OFFSET
+    cage = clip_field(agent + offset)
+    rest = sample_shepherd_initial(c, g, constant_speed)
+    return rest._replace(agent=agent, cage=cage, carried=torch.ones(c, dtype=torch.bool))
+
+
+def clip_field(p: torch.Tensor) -> torch.Tensor:
+    """Positions ``[C, 2]`` clipped to the agent's field."""
+    (fx0, fx1), (fy0, fy1) = shp.FIELD
+    return torch.stack([p[:, 0].clamp(fx0, fx1), p[:, 1].clamp(fy0, fy1)], dim=-1)
+
+
+class ReleasedPolicy:
+    """The released generator's random actions for C sequences, one step at a time.
+
+    ``a[0:2] ~ U[-1, 1]``; the grasp ``a[2] = 0.5 u + 0.5 f_t`` with u ~ U[-1, 1] and a sign f_t
+    (from +1) that flips with probability ``SHEPHERD_GRASP_FLIP_PROB`` before each step, so the
+    cage is carried and dropped in phases of ~10 steps. With ``biased`` (the right-start
+    parts) an up and a left bias each switch on at their own random step (probability
+    ``SHEPHERD_BIAS_ON_PROB`` per step; the switching step itself is not biased) and then act
+    until the gate is open: ``a_y <- 0.5 a_y + 0.5``, ``a_x <- 0.5 a_x - 0.5``.
+    """
+
+    def __init__(self, c: int, biased: bool, g: torch.Generator):
+        self.c, self.biased, self.g = c, biased, g
+        self.sign = torch.ones(c)
+        self.up = torch.zeros(c, dtype=torch.bool)
+        self.left = torch.zeros(c, dtype=torch.bool)
+
+    def __call__(self, gate_open: torch.Tensor) -> torch.Tensor:
+        """Actions ``[C, 3]`` for the next step, given the gate as it is now."""
+        c, g = self.c, self.g
+        a = torch.rand(c, 3, generator=g) * 2.0 - 1.0
+        flip = torch.rand(c, generator=g) < SHEPHERD_GRASP_FLIP_PROB
+        self.sign = torch.where(flip, -self.sign, self.sign)
+        a[:, 2] = 0.5 * a[:, 2] + 0.5 * self.sign
+        if self.biased:
+            switch = torch.rand(c, 2, generator=g) < SHEPHERD_BIAS_ON_PROB
+            push_up, push_left = self.up & ~gate_open, self.left & ~gate_open
+            a[:, 1] = torch.where(push_up, 0.5 * a[:, 1] + 0.5, a[:, 1])
+            a[:, 0] = torch.where(push_left, 0.5 * a[:, 0] - 0.5, a[:, 0])
+            self.up, self.left = self.up | switch[:, 0], self.left | switch[:, 1]
+        return a
+
+
+def shepherd_part_accepted(part: str, chunk: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[C]`` bool: which simulated sequences belong to the released generator's ``part``.
+
+    closed-left: the gate never opens; open-left / open-right: closed at step 0.3 T, open at
+    0.7 T (30 and 70 of 100; open-right also: sheep not caught); caught-right: caught by T.
+    """
+    gate, caught = chunk["gate_open"], chunk["caught"]
+    steps = gate.shape[1] - 1
+    t_closed, t_open = (round(f * steps) for f in SHEPHERD_OPEN_WINDOW)
+    in_window = ~gate[:, t_closed] & gate[:, t_open]
+    return {
+        "closed-left": ~gate[:, -1],
+        "open-left": in_window,
+        "open-right": in_window & ~caught[:, -1],
+        "caught-right": caught[:, -1],
+    }[part]
+
+
+def _simulate_shepherd_part(config: GenerateConfig, part: str, c: int, g: torch.Generator):
+    """C sequences of the released generator's ``part`` (before the acceptance test)."""
+    side = part.split("-")[1]
+    state = sample_shepherd_released_initial(c, side, g, config.constant_speed)
+    policy = ReleasedPolicy(c, biased=side == "right", g=g)
+    return _simulate_shepherd(config, c, g, state=state, policy=policy)
 
 
 def _category(task: str, chunk: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -200,12 +321,34 @@ def _category(task: str, chunk: dict[str, torch.Tensor]) -> torch.Tensor:
     return chunk["gate_open"][:, -1].long() + chunk["caught"][:, -1].long()
 
 
-def _quotas(task: str, size: int) -> list[int]:
+def _quotas(config: GenerateConfig, size: int) -> list[int]:
+    task = config.task
+    if task == "shepherd" and config.policy == "released":
+        n = len(SHEPHERD_PARTS)
+        return [size // n + (k < size % n) for k in range(n)]
     if task == "rrc":
         return [size - size // 2, size // 2]
     caught = round(SHEPHERD_CAUGHT_FRACTION * size)
     lever = round(SHEPHERD_LEVER_FRACTION * size)
     return [size - lever, lever - caught, caught]
+
+
+def _draw_chunk(
+    config: GenerateConfig, have: list[int], quotas: list[int], g: torch.Generator
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Simulate one chunk and give each sequence its category (-1: belongs to none).
+
+    The released Shepherd generator simulates the first part whose quota is still open; the
+    other policies simulate one distribution and sort it into categories.
+    """
+    if config.task == "shepherd" and config.policy == "released":
+        k = next(k for k, (h, q) in enumerate(zip(have, quotas, strict=True)) if h < q)
+        chunk = _simulate_shepherd_part(config, SHEPHERD_PARTS[k], config.chunk, g)
+        accepted = shepherd_part_accepted(SHEPHERD_PARTS[k], chunk)
+        return chunk, torch.where(accepted, k, -1)
+    simulate = _simulate_rrc if config.task == "rrc" else _simulate_shepherd
+    chunk = simulate(config, config.chunk, g)
+    return chunk, _category(config.task, chunk)
 
 
 def generate_split(
@@ -218,15 +361,13 @@ def generate_split(
         [S, T+1], in random order.
     """
     g = torch.Generator().manual_seed(seed)
-    simulate = _simulate_rrc if config.task == "rrc" else _simulate_shepherd
-    quotas = _quotas(config.task, size)
+    quotas = _quotas(config, size)
     kept: list[list[dict[str, torch.Tensor]]] = [[] for _ in quotas]
     have = [0] * len(quotas)
     candidates = 0
     while any(h < q for h, q in zip(have, quotas, strict=True)):
-        chunk = simulate(config, config.chunk, g)
+        chunk, category = _draw_chunk(config, have, quotas, g)
         candidates += config.chunk
-        category = _category(config.task, chunk)
         for k, quota in enumerate(quotas):
             idx = torch.nonzero(category == k).flatten()[: quota - have[k]]
             if len(idx):
@@ -247,10 +388,14 @@ def split_statistics(task: str, arrays: dict[str, np.ndarray]) -> dict[str, floa
     """Balance and event statistics of one split (stored in ``meta.json``)."""
     if task == "rrc":
         return {"controlled_fraction": float(arrays["controlled"][:, -1].mean())}
+    carried = arrays["cage_carried"]
     return {
         "lever_fraction": float(arrays["gate_open"][:, -1].mean()),
         "caught_fraction": float(arrays["caught"][:, -1].mean()),
         "occluded_fraction": float((~arrays["visible"]).any(axis=1).mean()),
+        "carried_at_start_fraction": float(carried[:, 0].mean()),
+        "carried_any_fraction": float(carried.any(axis=1).mean()),
+        "carried_step_fraction": float(carried.mean()),
     }
 
 

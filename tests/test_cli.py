@@ -71,7 +71,7 @@ def test_generate_plan_table_end_to_end(tmp_path, capsys):
         (["plan", "--task", "rrc", "--model", "oracle", "--horizon", "1"], "horizon must be >= 2"),
         (["plan", "--task", "rrc", "--model", "oracle", "--population", "4"], "population (4)"),
         (["plan", "--task", "rrc", "--model", "nope.pt"], "does not exist"),
-        (["generate", "--task", "shepherd", "--dataset", "time", "--out", "x"], "must be 'random'"),
+        (["generate", "--task", "shepherd", "--dataset", "time", "--out", "x"], "got 'time'"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(argv, msg, capsys):

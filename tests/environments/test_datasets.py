@@ -4,14 +4,19 @@ import numpy as np
 import pytest
 import torch
 
+from environments import shepherd as shp
 from environments.datasets import (
+    SHEPHERD_PARTS,
     DatasetError,
     GenerateConfig,
+    ReleasedPolicy,
     generate_dataset,
     generate_split,
     load_dataset,
     load_split,
     rrc_actions,
+    sample_shepherd_released_initial,
+    shepherd_part_accepted,
 )
 
 
@@ -41,8 +46,8 @@ def test_d_time_action_magnitude_grows_linearly_with_t():
     assert rnd.min() >= -1 and rnd.max() <= 1
 
 
-def test_shepherd_split_lever_75_caught_25():
-    cfg = GenerateConfig(task="shepherd", sizes=(800, 10, 10))
+def test_shepherd_first_version_split_lever_75_caught_25():
+    cfg = GenerateConfig(task="shepherd", policy="random", sizes=(800, 10, 10))
     a = generate_split(cfg, 800, seed=2)
     assert abs(a["gate_open"][:, -1].mean() - 0.75) <= 0.02
     assert abs(a["caught"][:, -1].mean() - 0.25) <= 0.02
@@ -50,6 +55,107 @@ def test_shepherd_split_lever_75_caught_25():
     # masked exactly where the sheep is not visible
     masked = (a["obs"][:, :, 2] == 0.0) & (a["obs"][:, :, 3] == 1.5)
     np.testing.assert_array_equal(masked, ~a["visible"])
+
+
+def test_shepherd_default_is_the_released_generator():
+    assert GenerateConfig(task="shepherd").policy == "released"
+    assert GenerateConfig(task="rrc").policy == "time"
+    with pytest.raises(ValueError, match="'released', 'random'.*got 'time'"):
+        GenerateConfig(task="shepherd", policy="time")
+
+
+def test_shepherd_released_split_four_parts_cage_carried_at_start():
+    a = generate_split(GenerateConfig(task="shepherd", sizes=(800, 10, 10)), 800, seed=2)
+    gate, caught, carried = a["gate_open"], a["caught"], a["cage_carried"]
+    # every sequence starts with the cage carried, within 0.05 of the agent (arena units)
+    assert carried[:, 0].all()
+    obs0 = a["obs"][:, 0]
+    dx = np.abs(obs0[:, 4] - obs0[:, 0]) * 2.0  # observation x = (x - 1) / 2
+    dy = np.abs(obs0[:, 5] - obs0[:, 1])
+    assert dx.max() <= 0.05 + 1e-6 and dy.max() <= 0.05 + 1e-6
+    assert dx.max() > 0.04  # the offset is drawn, not zero
+    # four equal parts: gate never opened (1/4); gate opened between step 30 and 70 in the two
+    # "open" parts (>= 1/2); sheep caught in (at least) the last part
+    assert (~gate[:, -1]).sum() == 200 and gate[:, -1].sum() == 600
+    in_window = ~gate[:, 30] & gate[:, 70]
+    assert in_window.sum() >= 400
+    assert (in_window & ~caught[:, -1]).sum() >= 200
+    assert 200 <= caught[:, -1].sum() <= 240
+    assert not (caught[:, -1] & ~gate[:, -1]).any()
+    # the grasp comes in phases: the cage is dropped and carried again within sequences
+    assert (carried[:, :-1] & ~carried[:, 1:]).any(axis=1).all()  # every sequence drops it
+    masked = (a["obs"][:, :, 2] == 0.0) & (a["obs"][:, :, 3] == 1.5)
+    np.testing.assert_array_equal(masked, ~a["visible"])
+
+
+def test_shepherd_part_acceptance_rules_on_hand_made_events():
+    t = 100  # 101 states
+    gate = torch.zeros(5, t + 1, dtype=torch.bool)
+    gate[1, 31:] = True  # opened at step 31: in the window
+    gate[2, 30:] = True  # open at step 30 already: not in the window
+    gate[3, 70:] = True  # open exactly at 70: in the window
+    gate[4, 71:] = True  # opened after 70: not in the window, but opened
+    caught = torch.zeros_like(gate)
+    caught[3, 90:] = True
+    chunk = {"gate_open": gate, "caught": caught}
+    acc = {p: shepherd_part_accepted(p, chunk).tolist() for p in SHEPHERD_PARTS}
+    assert acc["closed-left"] == [True, False, False, False, False]
+    assert acc["open-left"] == [False, True, False, True, False]
+    assert acc["open-right"] == [False, True, False, False, False]
+    assert acc["caught-right"] == [False, False, False, True, False]
+
+
+def test_shepherd_released_start_distribution():
+    g = torch.Generator().manual_seed(0)
+    n = 40000
+    right = sample_shepherd_released_initial(n, "right", g)
+    left = sample_shepherd_released_initial(n, "left", g)
+    (fx0, fx1), (fy0, fy1) = shp.FIELD
+    # right: x = 1 + 2u, clipped at 2.95 (2.5%)
+    assert right.agent[:, 0].min() >= 1.0 and right.agent[:, 0].max() == fx1
+    assert abs((right.agent[:, 0] == fx1).float().mean() - 0.025) < 0.004
+    # left: x = -5 + 8u: clipped at -0.95 for u < 0.50625; y = -2 + 2u clipped at -0.95 (52.5%)
+    assert abs((left.agent[:, 0] == fx0).float().mean() - 0.50625) < 0.01
+    assert abs((left.agent[:, 1] == fy0).float().mean() - 0.525) < 0.01
+    assert abs((left.agent[:, 1] == fy1).float().mean() - 0.025) < 0.004
+    for s in (left, right):
+        assert s.carried.all() and not s.gate_open.any() and not s.caught.any()
+        assert (s.cage - s.agent).abs().max() <= 0.05 + 1e-6
+        assert s.cage[:, 0].min() >= fx0 and s.cage[:, 1].max() <= fy1
+        assert s.speed.min() >= shp.SHEEP_SPEED[0] and s.speed.max() < shp.SHEEP_SPEED[1]
+
+
+def test_released_grasp_sign_flips_with_probability_0_1():
+    n, steps = 20000, 60
+    policy = ReleasedPolicy(n, biased=False, g=torch.Generator().manual_seed(1))
+    closed = torch.zeros(n, dtype=torch.bool)
+    a = torch.stack([policy(closed) for _ in range(steps)], 1)  # [N, T, 3]
+    sign = torch.where(a[..., 2] > 0, 1.0, -1.0)
+    # a[2] = 0.5 u + 0.5 f: within 0.5 of +-0.5, its sign is f
+    assert ((a[..., 2] - 0.5 * sign).abs() <= 0.5).all()
+    flips = (sign[:, 1:] != sign[:, :-1]).float().mean()
+    assert abs(flips - 0.1) < 0.004
+    assert abs((sign[:, 0] > 0).float().mean() - 0.9) < 0.01  # f starts at +1, may flip first
+    assert a[..., :2].abs().max() <= 1.0 and abs(a[..., :2].mean()) < 0.01  # unbiased moves
+
+
+def test_released_bias_switches_on_with_probability_0_02_until_the_gate_opens():
+    n, steps = 20000, 51
+    policy = ReleasedPolicy(n, biased=True, g=torch.Generator().manual_seed(2))
+    closed = torch.zeros(n, dtype=torch.bool)
+    a = torch.stack([policy(closed) for _ in range(steps)], 1)
+    # active at step t iff switched on at a step before t: P = 1 - 0.98 ** t; then
+    # a_y = 0.5 a_y + 0.5 (mean 0.5) and a_x = 0.5 a_x - 0.5 (mean -0.5)
+    for t in (0, 10, 50):
+        expected = 0.5 * (1 - 0.98**t)
+        assert abs(a[:, t, 1].mean() - expected) < 0.015, t
+        assert abs(a[:, t, 0].mean() + expected) < 0.015, t
+    # a biased a_y lies in [0, 1]: a_y < 0 only without the bias, 0.5 * 0.98 ** 50 = 0.182
+    assert abs((a[:, 50, 1] < 0).float().mean() - 0.5 * 0.98**50) < 0.01
+    # once the gate is open, no bias
+    opened = torch.ones(n, dtype=torch.bool)
+    b = torch.stack([policy(opened) for _ in range(10)], 1)
+    assert abs(b[..., :2].mean()) < 0.01
 
 
 def test_generate_writes_complete_dataset_and_loads(tmp_path):
