@@ -55,6 +55,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _epoch_list(text: str) -> tuple[int, ...]:
+    try:
+        epochs = tuple(int(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected epochs like 80,300, got {text!r}") from None
+    if not epochs or min(epochs) < 1:
+        raise argparse.ArgumentTypeError(f"epochs must be >= 1, got {text!r}")
+    return epochs
+
+
 def _set_threads(n: int) -> None:
     import torch
 
@@ -144,6 +154,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             ("lr", args.lr),
             ("gate_lambda", args.gate_lambda),
             ("ss_decay", args.ss_decay),
+            ("snapshots", args.snapshots),
         )
         if v is not None
     }
@@ -292,6 +303,45 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- diagnose -------------------------------------------------------------------------------
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    """Plan episodes, replay every best plan on the ground truth, give per-episode verdicts."""
+    from tasks.diagnose import diagnose_task, summary_line, verdict_table
+    from tasks.planning import write_json
+
+    _set_threads(args.threads)
+    bar = _progress_bar(args.episodes, f"diagnose {args.task} {Path(args.model).stem}", "ep")
+    counts: dict[str, int] = {}
+
+    def on_episode(episode: dict) -> None:
+        counts[episode["verdict"]] = counts.get(episode["verdict"], 0) + 1
+        bar.update(1)
+        bar.set_postfix({name: n for name, n in sorted(counts.items())})
+
+    with bar:
+        results = diagnose_task(
+            args.task,
+            args.model,
+            planner=args.planner,
+            episodes=args.episodes,
+            seed=args.seed,
+            population=args.population,
+            horizon=args.horizon,
+            iterations=args.iterations,
+            elites=args.elites,
+            threshold=args.threshold,
+            rerun=args.rerun,
+            on_episode=on_episode,
+        )
+    print(summary_line(results))
+    print(verdict_table(results), end="")
+    if args.json:
+        logger.info("diagnosis written to %s", write_json(results, args.json))
+    if args.rerun:
+        logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
+    return 0
+
+
 # --- table ----------------------------------------------------------------------------------
 def cmd_table(args: argparse.Namespace) -> int:
     """Aggregate plan results into Markdown/CSV (and PNG) success-rate tables."""
@@ -374,11 +424,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="checkpoint .pt to write")
     p.add_argument(
         "--schedule",
-        choices=("short", "paper", "gap"),
+        choices=("short", "paper", "gap", "plan"),
         default="short",
         help="short: fits this machine (RRC 300 epochs, Shepherd 80; default); paper: the "
         "supplement's epochs (RRC 5000, Shepherd 10000); gap: RRC only, the paper's settings cut "
-        "at the shortest length measured to show GateL0RD's generalisation gap over GRU",
+        "at the shortest length measured to show GateL0RD's generalisation gap over GRU; plan: "
+        "Shepherd only, 1000 epochs with p at p_min from epoch 400 (models that plan, README)",
+    )
+    p.add_argument(
+        "--snapshots",
+        type=_epoch_list,
+        default=None,
+        help="comma-separated epochs (multiples of the evaluation interval) at which the best "
+        "checkpoint so far is also kept as OUT.eN.pt, e.g. 80,300",
     )
     p.add_argument("--epochs", type=_positive_int, default=None, help="override the epochs")
     p.add_argument("--lr", type=float, default=None, help="override the learning rate")
@@ -443,6 +501,51 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser(
+        "diagnose",
+        help="tell model errors from planner errors in planning episodes",
+        description="Plan episodes as `gatelord plan` does and, at every MPC step, replay the "
+        "executed plan's best sequence in the ground-truth simulator from the true state: "
+        "imagined vs real cost, imagined vs real success, where the predicted observations "
+        "diverge. Failed episodes get a verdict: 'model error' (an imagined success that "
+        "really fails, the predictions diverging by then), 'planner error' (the oracle with "
+        "the same budget finds a really succeeding plan from the true state at t = 0 or at "
+        "the step of lowest imagined cost, where the model's best does not look like "
+        "success), 'both' or 'unclear'. Prints a summary line and a Markdown table.",
+    )
+    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--model", required=True, help="'oracle' or a checkpoint .pt")
+    p.add_argument("--episodes", type=_positive_int, default=5, help="episodes (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="base seed (episode i: seed*1000+i)")
+    p.add_argument(
+        "--planner",
+        choices=sorted(name for name in OPTIMIZERS if name != "random"),
+        default="icem",
+        help="optimizer (default icem)",
+    )
+    p.add_argument("--population", type=_positive_int, default=None, help="N (default 256)")
+    p.add_argument(
+        "--horizon", type=int, default=None, help="planning horizon (default: RRC 50, Shepherd 100)"
+    )
+    p.add_argument("--iterations", type=_positive_int, default=None, help="iterations (3)")
+    p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=0.05,
+        help="max |predicted - real| over the observation dims, in observation units, above "
+        "which a plan step counts as diverged (default 0.05)",
+    )
+    p.add_argument("--json", type=Path, default=None, help="write the diagnosis JSON here")
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        default=None,
+        help="write a Rerun recording (.rrd) with the imagined and the real best plan per step",
+    )
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser(
         "table",

@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields
@@ -51,10 +52,10 @@ __all__ = [
 ]
 
 _STATE_VERSION = 1
-_SCHEDULES = ("paper", "short", "gap", "custom")
+_SCHEDULES = ("paper", "short", "gap", "plan", "custom")
 _MODEL_SEED_OFFSET = 7919  # the model's generator (noise, sampling) is seeded with seed + this
 # Settings that may change when resuming: they do not alter the weights of the epochs run.
-_RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads"})
+_RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads", "snapshots"})
 
 # Per task, from supplement B.3/B.4 and Table 1 (the Clockwork RNN's RRC rate is from D.6).
 _TASK_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -78,7 +79,15 @@ _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 4
 # GAP_EPOCHS.
 GAP_EPOCHS = 3000
 _GAP = {"rrc": {"epochs": GAP_EPOCHS, "eval_every": 50}}
-_PRESETS = {"paper": _PAPER, "short": _SHORT, "gap": _GAP}
+# Plan (Shepherd only): a schedule for models that plan (issue 9; README "Planning results").
+# The decay does not depend on the length (p reaches p_min = 0.05 at epoch PLAN_SS_EPOCHS), so
+# a run cut at N epochs, or a snapshot of a longer run at N, is the same model.
+PLAN_EPOCHS, PLAN_SS_EPOCHS = 1000, 400
+_PLAN = {
+    "shepherd": {"epochs": PLAN_EPOCHS, "eval_every": 10,
+                 "ss_decay": 0.05 ** (1.0 / PLAN_SS_EPOCHS)},
+}  # fmt: skip
+_PRESETS = {"paper": _PAPER, "short": _SHORT, "gap": _GAP, "plan": _PLAN}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -112,7 +121,10 @@ class TrainConfig:
     num_threads: int | None = 1
     """torch intra-op threads during training; None leaves the current setting."""
     schedule: str = "custom"
-    """Name of the schedule the config came from: "paper", "short" or "custom"."""
+    """Name of the schedule the config came from: "paper", "short", "gap", "plan", "custom"."""
+    snapshots: tuple[int, ...] = ()
+    """Epoch counts at which the best checkpoint so far is also copied to ``model.eN.pt``
+    (what a run cut at N epochs keeps); must be multiples of ``eval_every``."""
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "eval_every", "seed"):
@@ -142,6 +154,14 @@ class TrainConfig:
                 f"TrainConfig: schedule must be one of {_SCHEDULES}, got {self.schedule!r}"
             )
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        snaps = tuple(int(n) for n in self.snapshots)
+        bad = [n for n in snaps if n < 1 or n % self.eval_every]
+        if bad:
+            raise ValueError(
+                f"TrainConfig: snapshots must be epochs >= 1 that are multiples of eval_every "
+                f"({self.eval_every}), got {bad}"
+            )
+        object.__setattr__(self, "snapshots", tuple(sorted(set(snaps))))
 
     def teacher_prob(self, epoch: int) -> float:
         """Scheduled-sampling probability p_i = max(ss_decay ** i, p_min) of epoch index i."""
@@ -151,6 +171,7 @@ class TrainConfig:
         """Returns the config as a JSON-able dict."""
         values = asdict(self)
         values["betas"] = list(self.betas)
+        values["snapshots"] = list(self.snapshots)
         return values
 
     @classmethod
@@ -163,8 +184,9 @@ class TrainConfig:
                 f"TrainConfig.from_dict: unknown keys {unknown}, known: {sorted(known)}"
             )
         values = dict(values)
-        if "betas" in values:
-            values["betas"] = tuple(values["betas"])
+        for key in ("betas", "snapshots"):
+            if key in values:
+                values[key] = tuple(values[key])
         return cls(**values)
 
 
@@ -249,6 +271,11 @@ class TrainResult:
     """Path of ``metrics.jsonl``."""
 
 
+def snapshot_path(out: Path, epochs: int) -> Path:
+    """Best checkpoint after ``epochs``: ``run/model.pt`` -> ``run/model.e300.pt``."""
+    return Path(out).with_suffix(f".e{epochs}.pt")
+
+
 def resume_path(out: Path) -> Path:
     """Resume file of the checkpoint ``out``: ``run/model.pt`` -> ``run/model.state.pt``."""
     return Path(out).with_suffix(".state.pt")
@@ -316,12 +343,12 @@ def make_optimizer(params: Iterable[Tensor], config: TrainConfig) -> torch.optim
     """
     params = list(params)
     fused = all(p.device.type in ("cpu", "cuda") for p in params) or None
-    return torch.optim.Adam(params, lr=config.lr, betas=config.betas, eps=config.eps,
-                            fused=fused)
+    return torch.optim.Adam(params, lr=config.lr, betas=config.betas, eps=config.eps, fused=fused)
 
 
-def clip_and_step(params: Iterable[Tensor], optimizer: torch.optim.Optimizer,
-                  max_norm: float) -> None:
+def clip_and_step(
+    params: Iterable[Tensor], optimizer: torch.optim.Optimizer, max_norm: float
+) -> None:
     """Global grad-norm clipping (one foreach norm over all parameters), then the step."""
     torch.nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
     optimizer.step()
@@ -464,6 +491,9 @@ def train(
         }  # fmt: skip
         _atomic_replace(state_path, lambda tmp: torch.save(state, tmp))
         _write_metrics(metrics_path, history)
+        if epoch_done in config.snapshots:
+            snap = snapshot_path(out, epoch_done)
+            _atomic_replace(snap, lambda tmp: shutil.copyfile(out, tmp))
         logger.info(
             "epoch %d/%d loss %.3g val_mse %.3g gen_mse %s gate_open %s p %.3f (%.2f s/epoch)",
             epoch_done, config.epochs, loss, val_mse, _fmt(gen_mse), _fmt(gate_rate), p,

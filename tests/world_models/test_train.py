@@ -12,9 +12,12 @@ from world_models.evaluate import autoregressive_scores
 from world_models.model import build_model
 from world_models.train import (
     GAP_EPOCHS,
+    PLAN_EPOCHS,
+    PLAN_SS_EPOCHS,
     TrainConfig,
     default_train_config,
     resume_path,
+    snapshot_path,
     train,
 )
 
@@ -86,6 +89,16 @@ def test_teacher_prob_schedule():
     assert (gap.epochs, gap.ss_decay, gap.schedule) == (GAP_EPOCHS, 0.998, "gap")
     with pytest.raises(ValueError, match=r"schedule 'gap' is defined for \['rrc'\] only"):
         default_train_config("shepherd", "gru", schedule="gap")
+    plan = default_train_config("shepherd", "gatelord", schedule="plan")
+    assert (plan.epochs, plan.eval_every, plan.p_min, plan.lr) == (1000, 10, 0.05, 0.001)
+    assert (PLAN_EPOCHS, PLAN_SS_EPOCHS) == (1000, 400)
+    assert plan.teacher_prob(399) > 0.05 and plan.teacher_prob(400) == pytest.approx(0.05)
+    # the decay does not follow the epochs: a cut plan run is the same run
+    assert default_train_config("shepherd", "gru", schedule="plan", epochs=80).ss_decay == (
+        plan.ss_decay
+    )
+    with pytest.raises(ValueError, match=r"schedule 'plan' is defined for \['shepherd'\] only"):
+        default_train_config("rrc", "gru", schedule="plan")
     assert default_train_config("rrc", "crnn").lr == 0.001
     assert default_train_config("rrc", "gru", ss_decay=0.99).ss_decay == 0.99
 
@@ -101,8 +114,22 @@ def test_config_validation():
         default_train_config("rrc", "transformer")
     with pytest.raises(ValueError, match="unknown TrainConfig fields"):
         default_train_config("rrc", "gru", learning_rate=1.0)
-    cfg = tiny_config()
+    cfg = tiny_config(snapshots=(4, 2))
+    assert cfg.snapshots == (2, 4)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match=r"multiples of eval_every \(2\), got \[3\]"):
+        tiny_config(snapshots=(3, 4))
+
+
+def test_snapshots_are_the_best_checkpoint_of_the_cut_run(tmp_path, splits):
+    long, _, _ = _run(tmp_path, splits, "long", epochs=6, eval_every=2, snapshots=(2, 4))
+    cut, _, _ = _run(tmp_path, splits, "cut", epochs=4, eval_every=2)
+    assert not snapshot_path(long.checkpoint, 6).exists()
+    assert snapshot_path(long.checkpoint, 4).name == "model.e4.pt"
+    snap, _ = load_checkpoint(snapshot_path(long.checkpoint, 4))
+    best_of_cut, _ = load_checkpoint(cut.checkpoint)
+    _assert_same_weights(snap, best_of_cut)
+    assert snapshot_path(long.checkpoint, 2).is_file()
 
 
 @pytest.mark.parametrize("model_type", ["gatelord", "gru"])
