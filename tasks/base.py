@@ -36,6 +36,14 @@ class Task:
         success_key: the ``info`` flag that means success.
         description: one line for ``--help`` and tables.
         visuals: how to draw the task (Rerun logs), or None.
+        obs_parts: object name -> ``(start, stop)`` observation indices, in observation order
+            (e.g. ``agent``, ``sheep``, ``cage``, ``wall``); ``gatelord diagnose`` names the part
+            where predicted and real observations first diverge.
+        obs_success: ``(obs [N, H, obs_dim], act [N, H, act_dim]) -> [N, H]`` bool, whether
+            (predicted) observations after these actions show the goal reached at each step;
+            see :meth:`predicts_success`.
+        state_success: ``(simulator, state) -> [N]`` bool, success read from a ground-truth
+            simulator state (as ``info[success_key]`` of the env); see :meth:`true_success`.
     """
 
     name: str
@@ -48,6 +56,11 @@ class Task:
     success_key: str
     description: str
     visuals: Visuals | None = field(default=None, repr=False)
+    obs_parts: dict[str, tuple[int, int]] = field(default_factory=dict, repr=False)
+    obs_success: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = field(
+        default=None, repr=False
+    )
+    state_success: Callable[[Any, Any], torch.Tensor] | None = field(default=None, repr=False)
 
     def make_env(self, planning: bool = True, render_mode: str | None = None) -> gym.Env:
         """The task's env; ``planning=True`` gives the planning variant (radii x1.5)."""
@@ -70,6 +83,52 @@ class Task:
     def success(self, info: dict[str, Any]) -> bool:
         """Whether the episode has reached the goal."""
         return bool(info[self.success_key])
+
+    def predicts_success(self, obs: torch.Tensor, action_seqs: torch.Tensor) -> torch.Tensor:
+        """Whether observations show the goal reached, per step (the planning variant's radii).
+
+        This reads success from observations only, so it applies to a model's predictions as
+        well as to real observations; hidden state that the observation lacks is inferred from
+        the actions where the task needs it (Shepherd: whether the cage is held).
+
+        Args:
+            obs: ``[N, H, obs_dim]`` observations ``o_{t+1} .. o_{t+H}``.
+            action_seqs: ``[N, H, act_dim]`` the actions that led to them.
+
+        Returns:
+            ``[N, H]`` bool.
+
+        Raises:
+            ValueError: If the shapes are wrong or the task defines no ``obs_success``.
+        """
+        if self.obs_success is None:
+            raise ValueError(f"{self.name}.predicts_success: the task defines no obs_success")
+        if obs.dim() != 3 or obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"{self.name}.predicts_success: obs must be [N, H, obs_dim={self.obs_dim}], "
+                f"got {tuple(obs.shape)}"
+            )
+        if action_seqs.shape != (*obs.shape[:2], self.act_dim):
+            raise ValueError(
+                f"{self.name}.predicts_success: action_seqs must be "
+                f"[N, H, act_dim={self.act_dim}] = {(*obs.shape[:2], self.act_dim)}, "
+                f"got {tuple(action_seqs.shape)}"
+            )
+        return self.obs_success(obs, action_seqs)
+
+    def true_success(self, simulator: Any, state: Any) -> torch.Tensor:
+        """``[N]`` bool: success in a ground-truth simulator state (what the env's info says).
+
+        Args:
+            simulator: the env's ``simulator()`` (its thresholds, e.g. the goal radius).
+            state: a batch-N state of that simulator.
+
+        Raises:
+            ValueError: If the task defines no ``state_success``.
+        """
+        if self.state_success is None:
+            raise ValueError(f"{self.name}.true_success: the task defines no state_success")
+        return self.state_success(simulator, state)
 
 
 Color = tuple[int, int, int]

@@ -12,7 +12,11 @@ Per episode ``e`` the recording holds, under ``episode_{e:03d}/``:
 * ``env/{flag}`` - the hidden flags from ``info`` (0/1), e.g. ``controlled``, ``gate_open``;
 * ``model/gates_open`` and ``model/latent/h{i}`` - for models with gates / latent states
   (GateL0RD): the number of gates open and each latent dimension after the real input of the
-  step, as time series.
+  step, as time series;
+* with ``gatelord diagnose`` (:meth:`EpisodeRecorder.log_replay`): ``world/plan/real/{object}``
+  - the best plan replayed in the ground-truth simulator from the true state, drawn darker over
+  the imagined ``world/plan/best/{object}`` - and ``diagnose/{imagined_cost, real_cost,
+  diverge_step}`` as time series (``diverge_step`` is -1 where the two do not diverge).
 
 Time lines: ``step`` (env step within the episode) and ``env_step`` (across episodes).
 """
@@ -132,6 +136,34 @@ class EpisodeRecorder:
             latent = pred.latent[0, 0].detach().cpu().numpy()  # [L]
             for i, h in enumerate(latent):
                 self.rec.log(f"{root}/model/latent/h{i}", rr.Scalars(float(h)))
+
+    def log_replay(
+        self, t: int, obs: np.ndarray, real_obs: np.ndarray, scalars: dict[str, float]
+    ) -> None:
+        """Log the real replay of step ``t``'s best plan next to its imagined trajectory.
+
+        Call after :meth:`log_step` of the same step.
+
+        Args:
+            t: MPC step index.
+            obs: ``[obs_dim]`` the observation the plan starts from (``o_t``).
+            real_obs: ``[H, obs_dim]`` the ground truth's observations for the best plan.
+            scalars: name -> value, logged as ``diagnose/{name}``.
+        """
+        rr, v = self._rr, self.task.visuals
+        self._time(t + 1)
+        root = self._root
+        start = v.positions(obs[None])  # {obj: [1, 2]}
+        for name, traj in v.positions(real_obs).items():  # {obj: [H, 2]}
+            strip = np.concatenate([start[name], traj], axis=0)
+            strip = strip[np.isfinite(strip).all(-1)]
+            dark = tuple(int(c * 0.55) for c in v.colors[name])
+            self.rec.log(
+                f"{root}/world/plan/real/{name}",
+                rr.LineStrips2D([strip], colors=[dark], radii=0.01, labels=[f"{name} (real)"]),
+            )
+        for key, value in scalars.items():
+            self.rec.log(f"{root}/diagnose/{key}", rr.Scalars(float(value)))
 
     def end_episode(self, record: Any) -> None:
         """Log the outcome of the episode (a ``planner.EpisodeRecord``)."""

@@ -27,6 +27,20 @@ def step_cost(pred_obs: torch.Tensor) -> torch.Tensor:
     return (pred_obs[..., 2:4] - pred_obs.new_tensor(GOAL_OBS)).norm(dim=-1)
 
 
+OBS_PARTS = {"agent": (0, 2), "robot": (2, 4)}
+PLANNING_GOAL_RADIUS = rrc.GOAL_RADIUS * rrc.PLANNING_SCALE  # 0.15 arena units
+
+
+def obs_success(obs: torch.Tensor, action_seqs: torch.Tensor) -> torch.Tensor:
+    """``[N, H]`` bool: the observed robot is within the planning goal radius 0.15 of the goal."""
+    return (obs[..., 2:4] - obs.new_tensor(GOAL_OBS)).norm(dim=-1) < PLANNING_GOAL_RADIUS
+
+
+def state_success(simulator: rrc.RRCSimulator, state: rrc.RRCState) -> torch.Tensor:
+    """``[N]`` bool: the robot is within the simulator's goal radius (as ``info["success"]``)."""
+    return simulator.goal_distance(state) < simulator.goal_radius
+
+
 def scene(env) -> Scene:
     """Rooms, computer and goal area of the (planning) env."""
     base = env.unwrapped
@@ -73,6 +87,9 @@ def make_task() -> Task:
         success_key="success",
         description="Robot Remote Control: steer the robot into the goal area via the computer",
         visuals=VISUALS,
+        obs_parts=OBS_PARTS,
+        obs_success=obs_success,
+        state_success=state_success,
     )
 
 

@@ -36,6 +36,36 @@ def step_cost(pred_obs: torch.Tensor) -> torch.Tensor:
     return torch.clamp(ABOVE_GATE_PENALTY * above + dist, max=MAX_STEP_COST)
 
 
+OBS_PARTS = {"agent": (0, 2), "sheep": (2, 4), "cage": (4, 6), "wall": (6, 7)}
+PLANNING_CAGE_RADIUS = shp.CAGE_RADIUS * shp.PLANNING_SCALE  # 0.15 arena units
+
+
+def _world_torch(p: torch.Tensor) -> torch.Tensor:
+    """Observation coordinates ``[..., 2]`` -> arena units ``[..., 2]``."""
+    return torch.stack([p[..., 0] * 2.0 + 1.0, p[..., 1]], dim=-1)
+
+
+def obs_success(obs: torch.Tensor, action_seqs: torch.Tensor) -> torch.Tensor:
+    """``[N, H]`` bool: the observations show the sheep caught (planning cage radius 0.15).
+
+    Caught, as in the env: the sheep has left the stable (observed y < 0, which a masked sheep
+    at y = 1.5 never has), it is within the cage radius of the cage (arena units), and the cage
+    is not held. Whether the cage is held is hidden; it is read from the action: held after a
+    step iff ``a[2] > 0`` and the agent is within the cage radius of the cage (a carried cage
+    moves with the agent, so it stays within that radius).
+    """
+    agent, sheep, cage = (_world_torch(obs[..., i : i + 2]) for i in (0, 2, 4))  # [N, H, 2]
+    released = obs[..., 3] < 0.0
+    near = (cage - sheep).norm(dim=-1) < PLANNING_CAGE_RADIUS
+    held = (action_seqs[..., 2] > 0) & ((agent - cage).norm(dim=-1) < PLANNING_CAGE_RADIUS)
+    return released & near & ~held
+
+
+def state_success(simulator, state: shp.ShepherdState) -> torch.Tensor:
+    """``[N]`` bool: the sheep is caught in the simulator state."""
+    return state.caught
+
+
 def scene(env) -> Scene:
     """Field, stable, this episode's wall, gate and lever."""
     base = env.unwrapped
@@ -91,6 +121,9 @@ def make_task() -> Task:
         success_key="caught",
         description="Shepherd: open the gate and catch the hidden sheep in the cage",
         visuals=VISUALS,
+        obs_parts=OBS_PARTS,
+        obs_success=obs_success,
+        state_success=state_success,
     )
 
 
