@@ -89,6 +89,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
             seed=args.seed,
             steps=args.steps,
             constant_speed=args.constant_speed,
+            action_beta=args.action_beta,
         )
     except ValueError as err:
         raise UserError(str(err)) from None
@@ -399,6 +400,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--constant-speed",
         action="store_true",
         help="Shepherd: constant sheep speed 0.025 (the released code) instead of U[0.015, 0.035)",
+    )
+    p.add_argument(
+        "--action-beta",
+        type=float,
+        default=0.0,
+        help="Shepherd: 0 (default) keeps the released generator's i.i.d. actions; > 0 draws half "
+        "of every part's sequences from colored noise with this exponent (iCEM plans with 3), "
+        "so that the data show the smooth moves and long carry phases of planned actions",
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_generate)

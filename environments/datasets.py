@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import colorednoise
 import numpy as np
 import torch
 
@@ -53,6 +54,10 @@ SHEPHERD_OPEN_WINDOW = (0.3, 0.7)  # "open" parts: gate closed at 0.3 T, open at
 # right x = 1 + 2 u, both y = -2 + 2 u.
 SHEPHERD_START_X = {"left": (-5.0, 3.0), "right": (1.0, 3.0)}
 SHEPHERD_START_Y = (-2.0, 0.0)
+# Beyond the released generator (``action_beta > 0``): this fraction of every part's sequences
+# takes its actions from colored noise, as iCEM samples them, with this std before clipping.
+SHEPHERD_COLORED_FRACTION = 0.5
+SHEPHERD_COLORED_STD = 0.6
 # Shepherd policy "random" (the first version of this module; kept to reproduce old datasets):
 # i.i.d. actions, the cage not carried at the start, categories lever 75% / caught 25%.
 SHEPHERD_BIASED_FRACTION = 0.75  # sequences whose moves favour up and left (towards the lever)
@@ -88,6 +93,13 @@ class GenerateConfig:
     """Candidate sequences simulated per batch."""
     constant_speed: bool = False
     """Shepherd: use the released code's constant sheep speed 0.025."""
+    action_beta: float = 0.0
+    """Shepherd ``released`` only. 0 (default): the released generator's i.i.d. actions. > 0:
+    ``SHEPHERD_COLORED_FRACTION`` of every part's sequences draw all three action dims from
+    colored noise with power spectrum 1 / f**action_beta over time (iCEM uses beta = 3), std
+    ``SHEPHERD_COLORED_STD``, clipped to [-1, 1], the grasp's sign flipped so that it starts
+    positive - smooth, persistent moves, the cage carried until the grasp first turns negative,
+    as in a plan - with the parts' biases and acceptance rules unchanged."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -112,6 +124,13 @@ class GenerateConfig:
         object.__setattr__(self, "steps", steps)
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk}")
+        if not (math.isfinite(self.action_beta) and self.action_beta >= 0):
+            raise ValueError(f"action_beta must be a finite number >= 0, got {self.action_beta!r}")
+        if self.action_beta > 0 and (self.task, self.policy) != ("shepherd", "released"):
+            raise ValueError(
+                f"action_beta applies to the Shepherd 'released' policy only, got task "
+                f"{self.task!r}, policy {self.policy!r}"
+            )
 
 
 def spec_hash(config: GenerateConfig) -> str:
@@ -120,6 +139,8 @@ def spec_hash(config: GenerateConfig) -> str:
     constants = {k: v for k, v in vars(module).items() if k.isupper()}
     spec = dict(task=config.task, policy=config.policy, steps=config.steps,
                 constant_speed=config.constant_speed, constants=constants,
+                action_beta=config.action_beta,
+                colored=[SHEPHERD_COLORED_FRACTION, SHEPHERD_COLORED_STD],
                 shepherd=[SHEPHERD_BIASED_FRACTION, SHEPHERD_BIAS_PROB,
                           SHEPHERD_LEVER_FRACTION, SHEPHERD_CAUGHT_FRACTION],
                 released=[SHEPHERD_PARTS, SHEPHERD_CAGE_OFFSET, SHEPHERD_GRASP_FLIP_PROB,
@@ -262,11 +283,18 @@ class ReleasedPolicy:
     until the gate is open: ``a_y <- 0.5 a_y + 0.5``, ``a_x <- 0.5 a_x - 0.5``.
     """
 
-    def __init__(self, c: int, biased: bool, g: torch.Generator):
+    def __init__(
+        self, c: int, biased: bool, g: torch.Generator, *, beta: float = 0.0, steps: int = 0
+    ):
         self.c, self.biased, self.g = c, biased, g
         self.sign = torch.ones(c)
         self.up = torch.zeros(c, dtype=torch.bool)
         self.left = torch.zeros(c, dtype=torch.bool)
+        self.t = 0
+        self.colored = self.noise = None
+        if beta > 0:  # GenerateConfig.action_beta: part of the sequences from colored noise
+            self.colored = torch.rand(c, generator=g) < SHEPHERD_COLORED_FRACTION
+            self.noise = _colored_actions(beta, c, steps, g)  # [C, T, 3]
 
     def __call__(self, gate_open: torch.Tensor) -> torch.Tensor:
         """Actions ``[C, 3]`` for the next step, given the gate as it is now."""
@@ -275,6 +303,9 @@ class ReleasedPolicy:
         flip = torch.rand(c, generator=g) < SHEPHERD_GRASP_FLIP_PROB
         self.sign = torch.where(flip, -self.sign, self.sign)
         a[:, 2] = 0.5 * a[:, 2] + 0.5 * self.sign
+        if self.colored is not None:
+            a = torch.where(self.colored[:, None], self.noise[:, self.t], a)
+        self.t += 1
         if self.biased:
             switch = torch.rand(c, 2, generator=g) < SHEPHERD_BIAS_ON_PROB
             push_up, push_left = self.up & ~gate_open, self.left & ~gate_open
@@ -282,6 +313,16 @@ class ReleasedPolicy:
             a[:, 0] = torch.where(push_left, 0.5 * a[:, 0] - 0.5, a[:, 0])
             self.up, self.left = self.up | switch[:, 0], self.left | switch[:, 1]
         return a
+
+
+def _colored_actions(beta: float, c: int, steps: int, g: torch.Generator) -> torch.Tensor:
+    """``[C, T, 3]`` colored noise (1 / f**beta over time), std SHEPHERD_COLORED_STD, clipped."""
+    rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=g)))
+    with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
+        noise = colorednoise.powerlaw_psd_gaussian(beta, size=(c, 3, steps), random_state=rng)
+    noise = torch.from_numpy(np.ascontiguousarray(noise.transpose(0, 2, 1))).float()
+    noise[..., 2] *= noise[:, :1, 2].sign()  # keep the cage at first: carry, then drop (a plan)
+    return (SHEPHERD_COLORED_STD * noise).clamp(-1.0, 1.0)
 
 
 def shepherd_part_accepted(part: str, chunk: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -306,7 +347,9 @@ def _simulate_shepherd_part(config: GenerateConfig, part: str, c: int, g: torch.
     """C sequences of the released generator's ``part`` (before the acceptance test)."""
     side = part.split("-")[1]
     state = sample_shepherd_released_initial(c, side, g, config.constant_speed)
-    policy = ReleasedPolicy(c, biased=side == "right", g=g)
+    policy = ReleasedPolicy(
+        c, biased=side == "right", g=g, beta=config.action_beta, steps=config.steps
+    )
     return _simulate_shepherd(config, c, g, state=state, policy=policy)
 
 

@@ -1,0 +1,61 @@
+"""Error of the predicted sheep after its reappearance, per Shepherd checkpoint.
+
+Usage: python docs/sheep_error.py --data data/shepherd [--size N] CHECKPOINT.pt ...
+
+Fully autoregressive predictions (as in planning) on the test split; scored at the predicted
+steps where the real sheep has left the stable (visible, y < 0) and is not yet caught, in arena
+units: the mean Euclidean error of the sheep position, the mean |x error| (the real x never
+changes), and the same for the first 5 steps after the reappearance. The planning cost is the
+cage-sheep distance, so this is the error the planner inherits.
+"""
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from environments.datasets import load_split
+from world_models.checkpoint import load_checkpoint
+from world_models.data import SequenceData
+from world_models.evaluate import predict
+
+
+def sheep_errors(checkpoint: Path, data: SequenceData) -> dict[str, float]:
+    model, _ = load_checkpoint(checkpoint, task="shepherd")
+    pred = predict(model, data).pred_obs  # [S, T, 7]
+    true = data.obs[:, 1:]
+    scale = torch.tensor([2.0, 1.0])  # observation x = (x - 1) / 2
+    err = (pred[..., 2:4] - true[..., 2:4]) * scale
+    released = data.events["visible"][:, 1:] & (true[..., 3] < 0.0) & ~data.events["caught"][:, 1:]
+    first = released & (released.long().cumsum(1) <= 5)
+    dist = err.norm(dim=-1)
+    return {
+        "steps": int(released.sum()),
+        "sheep_error": float(dist[released].mean()),
+        "sheep_x_error": float(err[..., 0].abs()[released].mean()),
+        "first5_error": float(dist[first].mean()),
+        "first5_x_error": float(err[..., 0].abs()[first].mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", nargs="+", type=Path)
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--size", type=int, default=3200, help="first N test sequences")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    data = SequenceData.from_arrays(load_split(args.data, "test"))
+    data = data.subset(slice(0, args.size))
+    print("| checkpoint | released steps | sheep error | x error | first 5 steps | x, first 5 |")
+    print("|---|---|---|---|---|---|")
+    for ckpt in args.checkpoints:
+        e = sheep_errors(ckpt, data)
+        print(
+            f"| {ckpt} | {e['steps']} | {e['sheep_error']:.3f} | {e['sheep_x_error']:.3f} | "
+            f"{e['first5_error']:.3f} | {e['first5_x_error']:.3f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
