@@ -85,8 +85,9 @@ class ModelConfig:
     crnn_periods: tuple[int, ...] = (1, 4, 8)
     """Clock periods T_i of the Clockwork RNN modules (one module per period)."""
     impl: str = "fused"
-    """GateL0RD: "reference" (the readable cell looped in Python) or "fused" (the fast path on the
-    same parameters, :mod:`world_models.gatel0rd`). The baselines have one path either way."""
+    """"reference" (the readable cell looped in Python; for the baselines PyTorch's cells) or
+    "fused" (the fast path on the same parameters: :mod:`world_models.gatel0rd` for GateL0RD,
+    :mod:`world_models.fused_rnn` for GRU, LSTM and Elman). The Clockwork RNN has one path."""
 
     def __post_init__(self) -> None:
         _choice("model_type", self.model_type, MODEL_TYPES)

@@ -1,6 +1,7 @@
-// The time loops of GateL0RD's fast path, compiled: the same ATen operations in the same order
-// as forward_steps / backward_steps in fused_steps.py (the readable version, and the fallback),
-// so both give bit-identical results. Only the Python interpreter's cost per operation goes.
+// The time loops of the fast paths (GateL0RD's and the baselines'), compiled: the same ATen
+// operations in the same order as forward_steps / backward_steps and rnn_forward_steps /
+// rnn_backward_steps in fused_steps.py (the readable version, and the fallback), so both give
+// bit-identical results. Only the Python interpreter's cost per operation goes.
 // Arguments are documented in fused_steps.py; lists are per-step views made once per workspace.
 #include <torch/extension.h>
 
@@ -104,9 +105,128 @@ void backward_steps(int64_t feed, const Tensor& keep, const Tensor& cw2_t, const
   }
 }
 
+// ---- the baselines' loops (rnn_forward_steps / rnn_backward_steps in fused_steps.py)
+using Cells = std::vector<Layers>;  // per layer, per slot, per step
+
+enum Kind : int64_t { kGru = 0, kLstm = 1, kElman = 2 };
+enum Slot : size_t {  // the slots of fused_steps.py, same numbers
+  kPx = 0, kPh = 1, kHid = 2,
+  kRz = 3, kNew = 4, kR = 5, kZ = 6, kHn = 7,
+  kSig = 3, kCand = 4, kGateO = 5, kGateI = 6, kGateF = 7, kC = 8, kTc = 9,
+  kDp = 0, kDpx = 1, kDph = 2, kK = 3, kGh = 4,
+  kZ4 = 5, kKc = 5, kF3 = 6, kGc = 7,
+};
+
+void rnn_forward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Tensor& obs0,
+                       const Tensor& w1o, Steps& pre_w, Steps& wx, Steps& wh,
+                       const Tensor& cw, Steps& e_v, Layers& pre_v, Cells& cell_v,
+                       Steps& pred_v) {
+  const bool real = feed == kReal, mixed = feed == kMixed;
+  const auto steps = static_cast<int64_t>(cell_v[0][kPx].size());
+  Tensor x = obs0, e = obs0;
+  for (int64_t t = 0; t < steps; ++t) {
+    if (!real) {
+      if (t == 0) {
+        e = mixed ? e_v[0] : obs0;
+      } else {
+        e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
+      }
+      x = pre_v[0][t].addmm_(w1o, e).tanh_();
+      for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
+    }
+    for (size_t layer = 0; layer < cell_v.size(); ++layer) {
+      Layers& v = cell_v[layer];
+      if (layer > 0 || !real) v[kPx][t].addmm_(wx[layer], x);
+      v[kPh][t].addmm_(wh[layer], v[kHid][t]);
+      if (kind == kGru) {
+        v[kRz][t].sigmoid_();
+        Tensor n = v[kNew][t].addcmul_(v[kR][t], v[kHn][t]).tanh_();
+        x = at::lerp_out(v[kHid][t + 1], n, v[kHid][t], v[kZ][t]);
+      } else if (kind == kLstm) {
+        v[kSig][t].sigmoid_();
+        Tensor g = v[kCand][t].tanh_();
+        Tensor c = at::mul_out(v[kC][t + 1], v[kGateI][t], g).addcmul_(v[kGateF][t], v[kC][t]);
+        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], at::tanh_out(v[kTc][t], c));
+      } else {
+        x = v[kPh][t].tanh_();
+      }
+    }
+    if (!real) {
+      if (mixed) {
+        at::addmm_out(pred_v[t], e, cw, x);
+      } else {
+        pred_v[t].add_(e).addmm_(cw, x);
+      }
+    }
+  }
+}
+
+void rnn_backward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Tensor& cw_t,
+                        Steps& wh_t, Steps& wx_t, Steps& pre_t, const Tensor& w1o_t,
+                        Layers& carry, Tensor d_oin, Steps& do_v, Layers& dzpre_v,
+                        Layers& dpre_v, Cells& grad_v) {
+  const bool real = feed == kReal, mixed = feed == kMixed;
+  const auto steps = static_cast<int64_t>(do_v.size());
+  const auto layers = static_cast<int64_t>(grad_v.size());
+  Tensor dx;
+  for (int64_t t = steps - 1; t >= 0; --t) {
+    if (!real) carry.back()[0].addmm_(cw_t, do_v[t]);
+    for (int64_t layer = layers - 1; layer >= 0; --layer) {
+      Layers& v = grad_v[layer];
+      Tensor& d = carry[layer][0];
+      if (kind == kGru) {
+        at::mul_out(v[kDp][t], d, v[kK][t]);
+        if (t > 0) {
+          at::addcmul_out(d, v[kGh][t - 1], d, v[kZ4][t]);
+        } else {
+          d.mul_(v[kZ4][0]);
+        }
+        d.addmm_(wh_t[layer], v[kDph][t]);
+      } else if (kind == kLstm) {
+        Tensor& low = carry[layer][1];
+        Tensor& dc = carry[layer][2];
+        at::addcmul_out(low, dc, low, v[kKc][t]);
+        at::mul_out(v[kDp][t], d, v[kK][t]);
+        if (t > 0) {
+          at::addcmul_out(dc, v[kGc][t - 1], low, v[kF3][t]);
+          at::addmm_out(d, v[kGh][t - 1], wh_t[layer], v[kDp][t]);
+        } else {
+          at::mul_out(dc, low, v[kF3][0]);
+          at::mm_out(d, wh_t[layer], v[kDp][t]);
+        }
+      } else {
+        at::mul_out(v[kDp][t], d, v[kK][t]);
+        if (t > 0) {
+          at::addmm_out(d, v[kGh][t - 1], wh_t[layer], v[kDp][t]);
+        } else {
+          at::mm_out(d, wh_t[layer], v[kDp][t]);
+        }
+      }
+      if (layer > 0) {
+        carry[layer - 1][0].addmm_(wx_t[layer], v[kDpx][t]);
+      } else if (!real) {
+        dx = at::mm_out(dzpre_v.back()[t], wx_t[0], v[kDpx][t]).mul_(dpre_v.back()[t]);
+        for (auto l = static_cast<int64_t>(pre_t.size()) - 1; l >= 0; --l) {
+          dx = at::mm_out(dzpre_v[l][t], pre_t[l], dx).mul_(dpre_v[l][t]);
+        }
+        if (t > 0) {
+          at::addmm_out(d_oin, do_v[t], w1o_t, dx);
+          if (mixed) {
+            do_v[t - 1].addcmul_(keep.select(0, t), d_oin);
+          } else {
+            do_v[t - 1].add_(d_oin);
+          }
+        }
+      }
+    }
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward_steps", &forward_steps, "GateL0RD fast path: the forward time loop");
   m.def("backward_steps", &backward_steps, "GateL0RD fast path: the backward time loop");
+  m.def("rnn_forward_steps", &rnn_forward_steps, "baselines' fast path: the forward time loop");
+  m.def("rnn_backward_steps", &rnn_backward_steps, "baselines' fast path: the backward loop");
 }

@@ -1,8 +1,10 @@
-"""The time loops of GateL0RD's fast path (:mod:`world_models.gatel0rd`), in Python and compiled.
+"""The time loops of the fast paths, in Python and compiled.
 
-Training cannot batch over time, so the fast path's cost is ~28 small ATen operations per time
-step (forward and backward), and in Python each costs about as much again in the interpreter as
-in ATen. :func:`forward_steps` and :func:`backward_steps` here are the loops as Python; the file
+GateL0RD's (:mod:`world_models.gatel0rd`) are :func:`forward_steps` and :func:`backward_steps`,
+the baselines' (GRU, LSTM, Elman stacks, :mod:`world_models.fused_rnn`) :func:`rnn_forward_steps`
+and :func:`rnn_backward_steps`. Training cannot batch over time, so a fast path's cost is ~25-30
+small ATen operations per time step (forward and backward), and in Python each costs about as
+much again in the interpreter as in ATen. The functions here are the loops as Python; the file
 ``fused_steps.cpp`` beside this one is the same operations in the same order in C++, built with
 ``torch.utils.cpp_extension`` on first use (about 30 s, once per machine; cached under
 ``~/.cache/gatelord``). Both give bit-identical results (tests/world_models/test_fused_steps.py).
@@ -14,8 +16,10 @@ C++ compiler is available, else Python with a warning), ``native`` (compiled or 
 Arguments: the buffers are the per-step views of :class:`~world_models.gatel0rd._Workspace`
 (``x_v[t]`` is step t of buffer ``x``; ``*_v`` lists of lists are per layer, then per step); the
 weights are those of :class:`~world_models.gatel0rd._Weights` (``*_t``: transposed views, ``2``:
-stacked twice for dL/dh carried as ``[dh; dh]``). ``keep`` ``[T, 1, B]`` is 1 where the own
-prediction is fed back (``feed == MIXED``; any tensor otherwise).
+stacked twice for dL/dh carried as ``[dh; dh]``), and likewise for the baselines'
+:class:`~world_models.fused_rnn._Workspace` and ``_Weights`` (``cell_v`` / ``grad_v``: per layer,
+per slot below, per step; ``*_t`` stacked as often as dL/dh is carried). ``keep`` ``[T, 1, B]``
+is 1 where the own prediction is fed back (``feed == MIXED``; any tensor otherwise).
 """
 
 from __future__ import annotations
@@ -110,6 +114,111 @@ def backward_steps(feed: int, keep: Tensor, cw2_t: Tensor, wh2_t: Tensor, gr_t: 
                     do_v[t - 1].add_(d_oin)
 
 
+# The baselines' loops (:mod:`world_models.fused_rnn`): cell kinds, and the slots of the
+# per-layer views ``cell_v[layer][slot][t]`` (forward) and ``grad_v[layer][slot][t]`` (backward).
+GRU, LSTM, ELMAN = 0, 1, 2  # as the enums of fused_steps.cpp
+PX, PH, HID = 0, 1, 2  # every kind: x rows and h rows of the pre-activations a_t; h_0 .. h_T
+RZ, NEW, R, Z, HN = 3, 4, 5, 6, 7  # GRU: [r; z], n (in the row of a_in), r, z, a_hn
+SIG, CAND, GATE_O, GATE_I, GATE_F, C, TC = 3, 4, 5, 6, 7, 8, 9  # LSTM: [o; i; f], g, o, i, f,
+# c_0 .. c_T, tanh(c_t)
+DP, DPX, DPH, K, GH = 0, 1, 2, 3, 4  # every kind: dL/da_t, its x and h rows, dL/da per dL/dh
+Z4, KC, F3, GC = 5, 5, 6, 7  # GRU: [z; z; z; z]; LSTM: o (1 - tanh(c)^2), [f; f; f], dL/dc in
+
+
+def rnn_forward_steps(kind: int, feed: int, keep: Tensor, obs0: Tensor, w1o: Tensor,
+                      pre_w: list[Tensor], wx: list[Tensor], wh: list[Tensor], cw: Tensor, e_v,
+                      pre_v, cell_v, pred_v) -> None:
+    """The baselines' forward loop: f_pre (unless real inputs), the stacked cells, f_post.
+
+    With real inputs the caller runs one layer per call (its x part pre-computed), else all.
+    """
+    real, mixed = feed == REAL, feed == MIXED
+    addmm, lerp, mul = torch.addmm, torch.lerp, torch.mul
+    x = e = obs0
+    for t in range(len(cell_v[0][PX])):
+        if not real:
+            if t == 0:
+                e = e_v[0] if mixed else obs0
+            else:  # e_t holds (1 - keep_t) o_t + c b already
+                e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
+            x = pre_v[0][t].addmm_(w1o, e).tanh_()
+            for layer, w_l in enumerate(pre_w):
+                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+        for layer, v in enumerate(cell_v):
+            if layer > 0 or not real:
+                v[PX][t].addmm_(wx[layer], x)  # the input part of a_t
+            v[PH][t].addmm_(wh[layer], v[HID][t])  # the recurrent part
+            if kind == GRU:  # h' = n + z (h - n), n = tanh(a_in + r a_hn)
+                v[RZ][t].sigmoid_()
+                n = v[NEW][t].addcmul_(v[R][t], v[HN][t]).tanh_()
+                x = lerp(n, v[HID][t], v[Z][t], out=v[HID][t + 1])
+            elif kind == LSTM:  # c' = i g + f c, h' = o tanh(c')
+                v[SIG][t].sigmoid_()
+                g = v[CAND][t].tanh_()
+                c = mul(v[GATE_I][t], g, out=v[C][t + 1]).addcmul_(v[GATE_F][t], v[C][t])
+                x = mul(v[GATE_O][t], torch.tanh(c, out=v[TC][t]), out=v[HID][t + 1])
+            else:  # ELMAN: h' = tanh(a), a_t is stored where h_{t+1} goes
+                x = v[PH][t].tanh_()
+        if not real:
+            if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
+                addmm(e, cw, x, out=pred_v[t])
+            else:
+                pred_v[t].add_(e).addmm_(cw, x)
+
+
+def rnn_backward_steps(kind: int, feed: int, keep: Tensor, cw_t: Tensor, wh_t: list[Tensor],
+                       wx_t: list[Tensor], pre_t: list[Tensor], w1o_t: Tensor, carry, d_oin: Tensor,
+                       do_v, dzpre_v, dpre_v, grad_v) -> None:
+    """The baselines' backward loop, t = T - 1 .. 0, top layer first.
+
+    ``carry[layer]`` holds dL/dh_{t+1} stacked as the rows of dL/da need it (GRU, LSTM: four
+    times; Elman: once), for the LSTM also ``[dh; dc; dc; dc]``'s lower part (a view) and
+    dL/dc_{t+1} three times; on return, the gradients of h_0 (and c_0).
+    """
+    real, mixed = feed == REAL, feed == MIXED
+    addcmul, addmm, mm, mul = torch.addcmul, torch.addmm, torch.mm, torch.mul
+    for t in range(len(do_v) - 1, -1, -1):
+        if not real:  # do_v[t] is complete: dL/do_hat_{t+1} reaches the top layer's h_{t+1}
+            carry[-1][0].addmm_(cw_t, do_v[t])
+        for layer in range(len(grad_v) - 1, -1, -1):
+            v, d = grad_v[layer], carry[layer][0]
+            if kind == GRU:  # d = [dh; dh; dh; dh]
+                mul(d, v[K][t], out=v[DP][t])
+                if t > 0:
+                    addcmul(v[GH][t - 1], d, v[Z4][t], out=d)
+                else:
+                    d.mul_(v[Z4][0])
+                d.addmm_(wh_t[layer], v[DPH][t])
+            elif kind == LSTM:  # d = [dh; dh; dh; dh] -> [dh; dc; dc; dc] -> dL/dh_t
+                low, dc = carry[layer][1], carry[layer][2]
+                addcmul(dc, low, v[KC][t], out=low)
+                mul(d, v[K][t], out=v[DP][t])
+                if t > 0:
+                    addcmul(v[GC][t - 1], low, v[F3][t], out=dc)
+                    addmm(v[GH][t - 1], wh_t[layer], v[DP][t], out=d)
+                else:
+                    mul(low, v[F3][0], out=dc)
+                    mm(wh_t[layer], v[DP][t], out=d)
+            else:  # ELMAN
+                mul(d, v[K][t], out=v[DP][t])
+                if t > 0:
+                    addmm(v[GH][t - 1], wh_t[layer], v[DP][t], out=d)
+                else:
+                    mm(wh_t[layer], v[DP][t], out=d)
+            if layer > 0:  # the layer below's h_{t+1} is this layer's input
+                carry[layer - 1][0].addmm_(wx_t[layer], v[DPX][t])
+            elif not real:
+                dx = mm(wx_t[0], v[DPX][t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
+                for pre in range(len(pre_t) - 1, -1, -1):
+                    dx = mm(pre_t[pre], dx, out=dzpre_v[pre][t]).mul_(dpre_v[pre][t])
+                if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
+                    addmm(do_v[t], w1o_t, dx, out=d_oin)
+                    if mixed:
+                        do_v[t - 1].addcmul_(keep[t], d_oin)
+                    else:
+                        do_v[t - 1].add_(d_oin)
+
+
 _native: ModuleType | None = None
 _native_error: Exception | None = None
 _chosen: str | None = None  # set by use()
@@ -174,5 +283,5 @@ def _load_native() -> ModuleType | None:
     except Exception as error:  # no compiler, no ninja, read-only home, ...: Python loops
         _native_error = error
         warnings.warn(f"gatelord: the compiled time loops did not build, using the Python "
-                      f"loops (training steps 1.2-1.4x slower): {error}", stacklevel=2)
+                      f"loops (training steps 1.1-1.5x slower): {error}", stacklevel=2)
     return _native

@@ -48,7 +48,6 @@ operations per step. What keeps it low:
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -58,35 +57,10 @@ from torch import Tensor, nn
 from world_models.cell import GateL0RDCell
 from world_models.fused_steps import HEAVISIDE, MIXED, OWN, REAL, RETANH, SIGMOID, loops
 from world_models.heads import TanhMLP
-from world_models.rnn import CoreStep, RecurrentCore
+from world_models.rnn import CoreStep, RecurrentCore, WorkspacePool
 
-_POOL_KEYS, _POOL_PER_KEY = 4, 2
 _FEEDS = {"real": REAL, "mixed": MIXED, "own": OWN}
 _GATES = {"retanh": RETANH, "sigmoid": SIGMOID, "heaviside": HEAVISIDE}
-
-
-class _Pool:
-    """Free workspaces by call shape; one in use belongs to its forward until its backward."""
-
-    def __init__(self) -> None:
-        self._free: dict[tuple, list[_Workspace]] = {}
-        self._lock = threading.Lock()
-
-    def take(self, key: tuple) -> _Workspace | None:
-        with self._lock:
-            free = self._free.get(key)
-            return free.pop() if free else None
-
-    def give(self, key: tuple, ws: _Workspace) -> None:
-        with self._lock:
-            if key not in self._free and len(self._free) >= _POOL_KEYS:
-                self._free.clear()  # many shapes (evaluation batches, say): start over
-            free = self._free.setdefault(key, [])
-            if len(free) < _POOL_PER_KEY:
-                free.append(ws)
-
-    def __reduce__(self) -> tuple:
-        return _Pool, ()  # copies and pickles of a model start with an empty pool
 
 
 class GateL0RDCore(RecurrentCore):
@@ -103,7 +77,7 @@ class GateL0RDCore(RecurrentCore):
         super().__init__()
         self.cell = GateL0RDCell(input_size, hidden_size, hidden_size, **cell_kwargs)
         self.state_size = self.output_size = self.latent_size = self.noise_size = hidden_size
-        self._pool = _Pool()
+        self._pool = WorkspacePool()
 
     def step(self, x: Tensor, state: tuple[Tensor, ...], t: int,
              noise: Tensor | None = None) -> CoreStep:
@@ -428,8 +402,8 @@ class _Sequence(torch.autograd.Function):
     """Forward and hand-written backward through time of the unrolled model (module docstring)."""
 
     @staticmethod
-    def forward(ctx, spec: _Spec, pool: _Pool, obs: Tensor, keep: Tensor | None, act: Tensor,
-                h0: Tensor, noise: Tensor | None, *params: Tensor):
+    def forward(ctx, spec: _Spec, pool: WorkspacePool, obs: Tensor, keep: Tensor | None,
+                act: Tensor, h0: Tensor, noise: Tensor | None, *params: Tensor):
         ctx.set_materialize_grads(False)
         with torch.inference_mode():
             w = _weights(spec, params, obs.shape[-1])
@@ -455,7 +429,7 @@ class _Sequence(torch.autograd.Function):
         return None, None, None, None, None, dh0, None, *grads
 
 
-def _take(spec: _Spec, pool: _Pool, params: Sequence[Tensor], obs: Tensor,
+def _take(spec: _Spec, pool: WorkspacePool, params: Sequence[Tensor], obs: Tensor,
           act: Tensor) -> tuple[tuple, _Workspace]:
     """A free workspace for this call shape from ``pool``, or a new one."""
     widths = [params[i].shape[0] for i in range(0, 2 * spec.n_pre, 2)]

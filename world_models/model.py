@@ -19,8 +19,10 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from world_models import fused_rnn
 from world_models.cell import mean_gate_penalty
 from world_models.config import MODEL_TYPES, ModelConfig
+from world_models.fused_rnn import FUSED_KINDS
 from world_models.gatel0rd import GateL0RDCore, fused_unroll
 from world_models.heads import apply_f_post, make_f_init, make_f_post, make_f_pre
 from world_models.rnn import CellStack, RecurrentCore
@@ -217,6 +219,10 @@ class WorldModel(nn.Module):
             pred, latent, gates = fused_unroll(core, self.f_pre, self.f_post, cfg.residual_scale,
                                                h0, obs, act, own, noise)
             return pred, latent, gates, latent[-1]
+        if cfg.impl == "fused" and core.kind in FUSED_KINDS:
+            pred, latent, last = fused_rnn.fused_unroll(core, self.f_pre, self.f_post,
+                                                        cfg.residual_scale, h0, obs, act, own)
+            return pred, latent, None, last
         state = core.split_state(h0)
         x_all = self.f_pre(torch.cat([obs, act], dim=-1)) if own is None else None  # [T, B, I]
         preds, latents, gates = [], [], []

@@ -3,20 +3,54 @@
 Symbols: B = batch, I = input size (output of f_pre), L = ``hidden_size`` (latent size per
 layer), n = number of stacked layers, S = flat state size (f_init's output).
 
-Scheduled sampling feeds predictions back as inputs, so every core is stepped one time step at a
-time (:meth:`RecurrentCore.step`). The baselines wrap PyTorch's fused cells (``nn.LSTMCell``,
-``nn.GRUCell``, ``nn.RNNCell``), which are their fastest eager path; the Clockwork RNN
-(Koutnik et al. 2014) is written here. The GateL0RD core lives in :mod:`world_models.gatel0rd`.
+Scheduled sampling feeds predictions back as inputs, so the reference path steps every core one
+time step at a time (:meth:`RecurrentCore.step`). The baselines are stacks of PyTorch's cells
+(``nn.LSTMCell``, ``nn.GRUCell``, ``nn.RNNCell``); their fast path over whole sequences, on the
+same parameters, is :mod:`world_models.fused_rnn`. The Clockwork RNN (Koutnik et al. 2014) is
+written here. The GateL0RD core lives in :mod:`world_models.gatel0rd`.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+_POOL_KEYS, _POOL_PER_KEY = 4, 2
+
+
+class WorkspacePool:
+    """Free workspaces of a core's fast path by call shape.
+
+    A workspace in use belongs to its forward until its backward has run; copies and pickles of
+    a model start with an empty pool.
+    """
+
+    def __init__(self) -> None:
+        self._free: dict[tuple, list] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key: tuple):
+        """A free workspace for ``key``, or ``None``."""
+        with self._lock:
+            free = self._free.get(key)
+            return free.pop() if free else None
+
+    def give(self, key: tuple, ws) -> None:
+        """Returns ``ws`` (made for ``key``) to the pool."""
+        with self._lock:
+            if key not in self._free and len(self._free) >= _POOL_KEYS:
+                self._free.clear()  # many shapes (evaluation batches, say): start over
+            free = self._free.setdefault(key, [])
+            if len(free) < _POOL_PER_KEY:
+                free.append(ws)
+
+    def __reduce__(self) -> tuple:
+        return WorkspacePool, ()
 
 
 class CoreStep(NamedTuple):
@@ -160,6 +194,7 @@ class CellStack(RecurrentCore):
         self.state_size = parts * num_layers * hidden_size
         self.output_size = hidden_size
         self.latent_size = num_layers * hidden_size
+        self._pool = WorkspacePool()  # the fast path's buffers (world_models.fused_rnn)
 
     def split_state(self, flat: Tensor) -> tuple[Tensor, ...]:
         """``[B, S]`` -> per-layer state parts (views)."""

@@ -267,3 +267,33 @@ def test_loading_garbage_and_bad_meta(tmp_path):
     (out / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="field 'task'"):
         load_split(out, "train")
+
+
+def test_released_colored_actions_half_of_the_sequences():
+    n, steps = 4000, 50
+    g = torch.Generator().manual_seed(3)
+    policy = ReleasedPolicy(n, biased=False, g=g, beta=3.0, steps=steps)
+    closed = torch.zeros(n, dtype=torch.bool)
+    a = torch.stack([policy(closed) for _ in range(steps)], 1)
+    colored = policy.colored
+    assert abs(colored.float().mean() - 0.5) < 0.03
+    assert a.abs().max() <= 1.0
+    # colored sequences are smooth (beta 3: neighbours nearly equal), the released ones not
+    step = (a[:, 1:, :2] - a[:, :-1, :2]).abs().mean(dim=(1, 2))
+    assert step[colored].mean() < 0.1 < 0.5 < step[~colored].mean()
+    # the colored grasp starts positive (the cage is kept at first), then may turn negative
+    assert (a[colored, 0, 2] >= 0).all()
+    assert (a[colored, :, 2] < 0).any(dim=1).float().mean() > 0.2
+    assert abs(a[colored, 0, 0].std() - 0.6) < 0.05  # std 0.6 before clipping
+
+
+def test_action_beta_is_checked_and_off_by_default():
+    assert GenerateConfig(task="shepherd").action_beta == 0.0
+    with pytest.raises(ValueError, match="action_beta must be a finite number >= 0, got -1"):
+        GenerateConfig(task="shepherd", action_beta=-1.0)
+    with pytest.raises(ValueError, match="Shepherd 'released' policy only, got task 'rrc'"):
+        GenerateConfig(task="rrc", action_beta=3.0)
+    a = generate_split(GenerateConfig(task="shepherd", sizes=(80, 8, 8)), 80, seed=4)
+    b = generate_split(GenerateConfig(task="shepherd", sizes=(80, 8, 8), action_beta=3.0), 80, 4)
+    assert b["cage_carried"].mean() > a["cage_carried"].mean()
+    assert b["gate_open"][:, -1].mean() == 0.75 and b["cage_carried"][:, 0].all()

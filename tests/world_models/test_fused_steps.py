@@ -1,4 +1,5 @@
-"""The fast path's time loops: compiled == Python bit for bit, backend choice, build fallback."""
+"""The fast paths' time loops (GateL0RD and baselines): compiled == Python bit for bit, backend
+choice, build fallback."""
 
 from __future__ import annotations
 
@@ -52,6 +53,48 @@ def test_compiled_loops_equal_python_loops_bitwise(variant, teacher_prob):
         assert torch.equal(grads_c[name], grad), name
 
 
+@pytest.mark.parametrize("kind", ["gru", "lstm", "elman"])
+@pytest.mark.parametrize("layers", [1, 3])
+@pytest.mark.parametrize("teacher_prob", [0.0, 0.5, 1.0])
+def test_compiled_baseline_loops_equal_python_loops_bitwise(kind, layers, teacher_prob):
+    _native_or_skip()
+    torch.manual_seed(0)
+    model = build_model(default_model_config("rrc", kind, num_layers=layers)).train()
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.rand(5, 12, 4, generator=gen) * 2 - 1
+    act = torch.rand(5, 11, 2, generator=gen) * 2 - 1
+    results = []
+    for loops in ("python", "native"):
+        model.zero_grad(set_to_none=True)
+        with fused_steps.use(loops):
+            out = model(obs, act, teacher_prob=teacher_prob,
+                        generator=torch.Generator().manual_seed(4))
+            ((out.pred_obs - obs[:, 1:]).square().mean() + 0.01 * out.latent.sum()).backward()
+        results.append((out, {n: p.grad.clone() for n, p in model.named_parameters()}))
+    (out_py, grads_py), (out_c, grads_c) = results
+    assert torch.equal(out_c.pred_obs, out_py.pred_obs)
+    assert torch.equal(out_c.latent, out_py.latent)
+    for name, grad in grads_py.items():
+        assert grad.abs().sum() > 0, name
+        assert torch.equal(grads_c[name], grad), name
+
+
+@pytest.mark.parametrize("kind", ["gru", "lstm", "elman"])
+def test_compiled_baseline_loops_in_rollout_equal_python_loops(kind):
+    _native_or_skip()
+    torch.manual_seed(0)
+    model = build_model(default_model_config("shepherd", kind, num_layers=2)).eval()
+    obs, act = torch.rand(1, 4, 7), torch.rand(1, 3, 3)
+    seqs = torch.rand(7, 9, 3) * 2 - 1
+    results = []
+    for loops in ("python", "native"):
+        with fused_steps.use(loops):
+            state = model.observe(obs[0], act[0])
+            results.append((state.h, model.rollout(obs[0, -1], seqs, state).obs))
+    assert torch.equal(results[0][0], results[1][0])
+    assert torch.equal(results[0][1], results[1][1])
+
+
 def test_compiled_loops_in_rollout_equal_python_loops():
     _native_or_skip()
     torch.manual_seed(0)
@@ -91,12 +134,14 @@ def test_failed_build_falls_back_to_python_loops_with_a_warning(monkeypatch, tmp
     with fused_steps.use("native"), pytest.raises(RuntimeError, match="did not build"):
         fused_steps.backend()
     # training still works, on the Python loops, and agrees with the reference path
-    cfg = default_model_config("rrc", "gatelord", impl="reference")
-    torch.manual_seed(0)
-    reference = build_model(cfg).double().train()
-    fused = build_model(dataclasses.replace(cfg, impl="fused")).double().train()
-    fused.load_state_dict(reference.state_dict())
-    obs, act = torch.rand(3, 8, 4, dtype=torch.float64), torch.rand(3, 7, 2, dtype=torch.float64)
-    outs = [m(obs, act, teacher_prob=0.5, generator=torch.Generator().manual_seed(1))
-            for m in (reference, fused)]
-    torch.testing.assert_close(outs[1].pred_obs, outs[0].pred_obs)
+    for model_type in ("gatelord", "gru"):
+        cfg = default_model_config("rrc", model_type, impl="reference")
+        torch.manual_seed(0)
+        reference = build_model(cfg).double().train()
+        fused = build_model(dataclasses.replace(cfg, impl="fused")).double().train()
+        fused.load_state_dict(reference.state_dict())
+        obs = torch.rand(3, 8, 4, dtype=torch.float64)
+        act = torch.rand(3, 7, 2, dtype=torch.float64)
+        outs = [m(obs, act, teacher_prob=0.5, generator=torch.Generator().manual_seed(1))
+                for m in (reference, fused)]
+        torch.testing.assert_close(outs[1].pred_obs, outs[0].pred_obs)

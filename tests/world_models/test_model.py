@@ -20,8 +20,9 @@ from world_models import (
 )
 from world_models.rnn import ClockworkCell
 
-# every model type, and GateL0RD's reference path next to its fused path
-KINDS = [(m, "fused") for m in MODEL_TYPES] + [("gatelord", "reference")]
+# every model type, and the reference paths next to the fused ones (crnn has only one path)
+KINDS = [(m, "fused") for m in MODEL_TYPES] + [
+    (m, "reference") for m in ("gatelord", "lstm", "gru", "elman")]
 KIND_IDS = [f"{m}-{i}" for m, i in KINDS]
 
 
