@@ -451,7 +451,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None, help="override the learning rate")
     p.add_argument("--gate-lambda", type=float, default=None, help="override the L0 weight")
     p.add_argument("--ss-decay", type=float, default=None, help="scheduled-sampling decay k")
-    p.add_argument("--impl", choices=("fused", "reference"), default=None, help="fused (default) or the per-step reference path")
+    p.add_argument(
+        "--impl",
+        choices=("fused", "reference"),
+        default=None,
+        help="fused (default) or the per-step reference path",
+    )
     p.add_argument("--gate", choices=("retanh", "sigmoid", "heaviside"), default=None)
     p.add_argument("--no-init", action="store_true", help="no f_init: h_0 = 0")
     p.add_argument("--train-size", type=_positive_int, default=None, help="use the first N")
