@@ -13,7 +13,7 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints seeds paper-checkpoint gap
+	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning
 
 setup: $(STAMP)
 
@@ -30,7 +30,8 @@ demo: $(STAMP)
 	$(GATELORD) plan --task shepherd --model checkpoints/shepherd-gatelord.pt --episodes 20 \
 		--json results/demo/shepherd-gatelord.json --rerun results/demo/shepherd-gatelord.rrd
 
-data: data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json
+data: data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
+	data/shepherd-colored/meta.json
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time
@@ -38,6 +39,10 @@ data/rrc-random/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset random --out data/rrc-random
 data/shepherd/meta.json: | $(STAMP)
 	$(GATELORD) generate --task shepherd --out data/shepherd
+# The released generator plus iCEM-like colored-noise actions in half of the sequences (README,
+# "Planning results"): the data the bundled Shepherd checkpoints are trained on.
+data/shepherd-colored/meta.json: | $(STAMP)
+	$(GATELORD) generate --task shepherd --action-beta 3 --out data/shepherd-colored
 
 # The bundled checkpoints: short schedule, seed 0 (run with `make -j2 checkpoints`).
 checkpoints: $(CHECKPOINTS)
@@ -56,10 +61,12 @@ checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --schedule paper --out runs/rrc-$*-paper-s0/model.pt
 	cp runs/rrc-$*-paper-s0/model.pt $@
 
-checkpoints/shepherd-%.pt: | data/shepherd/meta.json
-	$(GATELORD) train --task shepherd --model $* --data data/shepherd --seed 0 \
-		--out runs/shepherd-$*-s0/model.pt
-	cp runs/shepherd-$*-s0/model.pt $@
+# Shepherd: the `plan` schedule (1000 epochs, p at p_min from epoch 400; README "Planning
+# results") on data/shepherd-colored, snapshots at 80/300/600 epochs for the planning curve.
+checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
+	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
+		--schedule plan --snapshots 80,300,600 --out runs/shepherd-$*-colored-plan-s0/model.pt
+	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
 
 # Score every bundled checkpoint (supplement Tables 2 and 3) and print the Markdown table.
 evaluate-checkpoints: $(STAMP) data
@@ -113,6 +120,18 @@ reproduce-planning: $(STAMP)
 			--json results/planning/rrc-gatelord-paper-s$$seed.json || exit 1; \
 	done
 	$(GATELORD) table results/planning/*-s*.json --out results/planning/table --plot
+
+# Shepherd planning over 100 unseen episodes per bundled checkpoint (plan seed 100: env seeds
+# 100000-100099) and the table with two-sided Fisher p-values against GateL0RD.
+SHEPHERD_PLAN_MODELS ?= gatelord gru
+shepherd-planning: $(STAMP)
+	mkdir -p results/shepherd-planning
+	for m in $(SHEPHERD_PLAN_MODELS); do \
+		$(GATELORD) -q plan --task shepherd --model checkpoints/shepherd-$$m.pt --episodes 100 \
+			--seed 100 --json results/shepherd-planning/$$m-s100.json || exit 1; \
+	done
+	$(GATELORD) table results/shepherd-planning/*-s100.json --reference gatelord \
+		--out results/shepherd-planning/table --plot
 
 test: $(STAMP)
 	$(VENV)/bin/pytest

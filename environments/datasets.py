@@ -57,7 +57,7 @@ SHEPHERD_START_Y = (-2.0, 0.0)
 # Beyond the released generator (``action_beta > 0``): this fraction of every part's sequences
 # takes its actions from colored noise, as iCEM samples them, with this std before clipping.
 SHEPHERD_COLORED_FRACTION = 0.5
-SHEPHERD_COLORED_STD = 0.6
+SHEPHERD_COLORED_STD = 0.8  # x colorednoise's series (marginal std ~1.2 at beta 3): ~30% at +-1
 # Shepherd policy "random" (the first version of this module; kept to reproduce old datasets):
 # i.i.d. actions, the cage not carried at the start, categories lever 75% / caught 25%.
 SHEPHERD_BIASED_FRACTION = 0.75  # sequences whose moves favour up and left (towards the lever)
@@ -97,9 +97,9 @@ class GenerateConfig:
     """Shepherd ``released`` only. 0 (default): the released generator's i.i.d. actions. > 0:
     ``SHEPHERD_COLORED_FRACTION`` of every part's sequences draw all three action dims from
     colored noise with power spectrum 1 / f**action_beta over time (iCEM uses beta = 3), std
-    ``SHEPHERD_COLORED_STD``, clipped to [-1, 1], the grasp's sign flipped so that it starts
-    positive - smooth, persistent moves, the cage carried until the grasp first turns negative,
-    as in a plan - with the parts' biases and acceptance rules unchanged."""
+    ``SHEPHERD_COLORED_STD``, clipped to [-1, 1] - smooth, persistent, often saturated moves,
+    the cage dropped at once or carried for long stretches, as in a plan - with the parts'
+    biases and acceptance rules unchanged."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -321,7 +321,6 @@ def _colored_actions(beta: float, c: int, steps: int, g: torch.Generator) -> tor
     with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
         noise = colorednoise.powerlaw_psd_gaussian(beta, size=(c, 3, steps), random_state=rng)
     noise = torch.from_numpy(np.ascontiguousarray(noise.transpose(0, 2, 1))).float()
-    noise[..., 2] *= noise[:, :1, 2].sign()  # keep the cage at first: carry, then drop (a plan)
     return (SHEPHERD_COLORED_STD * noise).clamp(-1.0, 1.0)
 
 

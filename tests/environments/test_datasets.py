@@ -281,10 +281,13 @@ def test_released_colored_actions_half_of_the_sequences():
     # colored sequences are smooth (beta 3: neighbours nearly equal), the released ones not
     step = (a[:, 1:, :2] - a[:, :-1, :2]).abs().mean(dim=(1, 2))
     assert step[colored].mean() < 0.1 < 0.5 < step[~colored].mean()
-    # the colored grasp starts positive (the cage is kept at first), then may turn negative
-    assert (a[colored, 0, 2] >= 0).all()
-    assert (a[colored, :, 2] < 0).any(dim=1).float().mean() > 0.2
-    assert abs(a[colored, 0, 0].std() - 0.6) < 0.05  # std 0.6 before clipping
+    # the colored grasp keeps its sign for long stretches: dropped at once in about half the
+    # sequences, carried for a long time in the others
+    assert abs((a[colored, 0, 2] < 0).float().mean() - 0.5) < 0.05
+    flips = (a[colored, 1:, 2].sign() != a[colored, :-1, 2].sign()).float().mean()
+    assert flips < 0.08
+    # 0.8 x colorednoise's series (marginal variance ~1.4 at beta 3, T 50): 29% saturate at +-1
+    assert abs((a[colored, :, :2].abs() == 1.0).float().mean() - 0.29) < 0.03
 
 
 def test_action_beta_is_checked_and_off_by_default():
