@@ -19,12 +19,15 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     root = args.out or Path(tempfile.mkdtemp(prefix="gatelord-bench-"))
-    for task, policy in (("rrc", "time"), ("rrc", "random"), ("shepherd", "random")):
-        config = GenerateConfig(task=task, policy=policy)
+    cases = (("rrc", "time", 0.0), ("rrc", "random", 0.0), ("shepherd", "random", 0.0),
+             ("shepherd", "released", 0.0), ("shepherd", "released", 3.0))  # fmt: skip
+    for task, policy, beta in cases:
+        config = GenerateConfig(task=task, policy=policy, action_beta=beta)
         start = time.perf_counter()
-        generate_dataset(config, root / f"{task}-{policy}")
+        generate_dataset(config, root / f"{task}-{policy}-{beta}")
         seconds = time.perf_counter() - start
-        print(f"{task}/{policy} sizes={config.sizes}: {seconds:.1f} s (incl. writing .npz)")
+        name = f"{task}/{policy}" + (f" --action-beta {beta:g}" if beta else "")
+        print(f"{name} sizes={config.sizes}: {seconds:.1f} s (incl. writing .npz)")
 
 
 if __name__ == "__main__":
