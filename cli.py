@@ -1,4 +1,4 @@
-"""The ``gatelord`` command: generate | train | evaluate | plan | table.
+"""The ``gatelord`` command: generate | train | evaluate | plan | diagnose | table.
 
 Each subcommand parses flags, builds a config, seeds, and calls one library function; all of
 them can be called in-process as ``main([...])``. Exit codes: 0 success, 1 runtime failure,
