@@ -74,10 +74,10 @@ import gymnasium as gym
 import torch
 
 from environments.oracle import OracleModel
-from planner import OPTIMIZERS, make_optimizer, run_episode, summarize
+from planner import OPTIMIZERS, run_episode, summarize
 from planner.mpc import StepRecord
 from tasks.base import Task, get_task
-from tasks.planning import load_planning_model
+from tasks.planning import build_optimizer, load_planning_model, planner_overrides
 
 __all__ = [
     "DIVERGENCE_THRESHOLD",
@@ -420,23 +420,6 @@ class _History:
 
 
 # --- the job --------------------------------------------------------------------------------
-def _planner_overrides(
-    planner: str, population: int | None, iterations: int | None, elites: int | None
-) -> dict[str, Any]:
-    """Optimizer config fields from the ``gatelord plan`` options (None keeps the default)."""
-    overrides: dict[str, Any] = {}
-    if population is not None:
-        overrides["num_samples"] = population
-    if elites is not None:
-        overrides["num_elites"] = elites
-    if iterations is not None and planner in ("icem", "cem"):
-        overrides["num_iterations"] = iterations
-    n, e = overrides.get("num_samples", 256), overrides.get("num_elites", 10)
-    if planner in ("icem", "cem") and n < e:
-        raise ValueError(f"population ({n}) must be >= the number of elites ({e})")
-    return overrides
-
-
 def _validate(task_name: str, model_spec: str, planner: str, episodes: int, horizon, threshold):
     task = get_task(task_name)
     if model_spec == "random":
@@ -570,18 +553,10 @@ def diagnose_task(
     """
     task = _validate(task_name, model_spec, planner, episodes, horizon, threshold)
     horizon = task.horizon if horizon is None else horizon
-    overrides = _planner_overrides(planner, population, iterations, elites)
+    overrides = planner_overrides(planner, population, iterations, elites)
     env = _TrueStates(task.make_env(planning=True))
-    low = torch.as_tensor(env.action_space.low, dtype=torch.float32)
-    high = torch.as_tensor(env.action_space.high, dtype=torch.float32)
-
-    def build_optimizer():
-        return make_optimizer(
-            planner, horizon=horizon, action_low=low, action_high=high,
-            generator=torch.Generator().manual_seed(seed), **overrides,
-        )  # fmt: skip
-
-    optimizer, oracle_optimizer = build_optimizer(), build_optimizer()
+    optimizer = build_optimizer(env, planner, horizon, seed, overrides)
+    oracle_optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     if make_model is None:
         model, model_info = load_planning_model(model_spec, task, env)
     else:

@@ -56,6 +56,37 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
     return model, info
 
 
+def planner_overrides(
+    planner: str, population: int | None, iterations: int | None, elites: int | None
+) -> dict[str, Any]:
+    """Optimizer config fields from the ``plan`` / ``diagnose`` options (None keeps the default).
+
+    Raises:
+        ValueError: if the population is smaller than the number of elites (iCEM, CEM).
+    """
+    overrides: dict[str, Any] = {}
+    if population is not None:
+        overrides["num_samples"] = population
+    if elites is not None:
+        overrides["num_elites"] = elites
+    if iterations is not None and planner in ("icem", "cem"):
+        overrides["num_iterations"] = iterations
+    n, e = overrides.get("num_samples", 256), overrides.get("num_elites", 10)
+    if planner in ("icem", "cem") and n < e:
+        raise ValueError(f"population ({n}) must be >= the number of elites ({e})")
+    return overrides
+
+
+def build_optimizer(env, planner: str, horizon: int, seed: int, overrides: dict[str, Any]):
+    """A fresh optimizer for the env's action bounds, seeded with ``seed``."""
+    low = torch.as_tensor(env.action_space.low, dtype=torch.float32)
+    high = torch.as_tensor(env.action_space.high, dtype=torch.float32)
+    return make_optimizer(
+        planner, horizon=horizon, action_low=low, action_high=high,
+        generator=torch.Generator().manual_seed(seed), **overrides,
+    )  # fmt: skip
+
+
 def plan_task(
     task_name: str,
     model_spec: str,
@@ -101,24 +132,11 @@ def plan_task(
         raise ValueError(f"horizon must be >= 2, got {horizon}")
     if model_spec == "random":
         planner = "random"
-    overrides: dict[str, Any] = {}
-    if planner != "random":
-        if population is not None:
-            overrides["num_samples"] = population
-        if elites is not None:
-            overrides["num_elites"] = elites
-        if iterations is not None and planner in ("icem", "cem"):
-            overrides["num_iterations"] = iterations
-        n, e = overrides.get("num_samples", 256), overrides.get("num_elites", 10)
-        if planner in ("icem", "cem") and n < e:
-            raise ValueError(f"population ({n}) must be >= the number of elites ({e})")
-    env = task.make_env(planning=True)
-    low = torch.as_tensor(env.action_space.low, dtype=torch.float32)
-    high = torch.as_tensor(env.action_space.high, dtype=torch.float32)
-    optimizer = make_optimizer(
-        planner, horizon=horizon, action_low=low, action_high=high,
-        generator=torch.Generator().manual_seed(seed), **overrides,
+    overrides = {} if planner == "random" else planner_overrides(
+        planner, population, iterations, elites
     )  # fmt: skip
+    env = task.make_env(planning=True)
+    optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     model, model_info = load_planning_model(model_spec, task, env)
     seeds = [seed * 1000 + i for i in range(episodes)]
     recorder = None
