@@ -65,6 +65,23 @@ def _epoch_list(text: str) -> tuple[int, ...]:
     return epochs
 
 
+def _add_episode_options(
+    p: argparse.ArgumentParser, *, episodes: int, planners: list[str], planner_help: str
+) -> None:
+    """The episode and planner options that ``plan`` and ``diagnose`` share."""
+    p.add_argument(
+        "--episodes", type=_positive_int, default=episodes, help=f"episodes (default {episodes})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed (episode i: seed*1000+i)")
+    p.add_argument("--planner", choices=planners, default="icem", help=planner_help)
+    p.add_argument("--population", type=_positive_int, default=None, help="N (default 256)")
+    p.add_argument(
+        "--horizon", type=int, default=None, help="planning horizon (default: RRC 50, Shepherd 100)"
+    )
+    p.add_argument("--iterations", type=_positive_int, default=None, help="iterations (3)")
+    p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
+
+
 def _set_threads(n: int) -> None:
     import torch
 
@@ -496,15 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="'oracle' (ground-truth simulator), 'random' (random actions) or a checkpoint .pt",
     )
-    p.add_argument("--episodes", type=_positive_int, default=20, help="episodes (default 20)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (episode i: seed*1000+i)")
-    p.add_argument("--planner", choices=sorted(OPTIMIZERS), default="icem", help="optimizer")
-    p.add_argument("--population", type=_positive_int, default=None, help="N (default 256)")
-    p.add_argument(
-        "--horizon", type=int, default=None, help="planning horizon (default: RRC 50, Shepherd 100)"
-    )
-    p.add_argument("--iterations", type=_positive_int, default=None, help="iterations (3)")
-    p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
+    _add_episode_options(p, episodes=20, planners=sorted(OPTIMIZERS), planner_help="optimizer")
     p.add_argument("--json", type=Path, default=None, help="write results JSON here")
     p.add_argument("--rerun", type=Path, default=None, help="write a Rerun recording (.rrd)")
     p.add_argument(
@@ -523,27 +532,21 @@ def build_parser() -> argparse.ArgumentParser:
         "executed plan's best sequence in the ground-truth simulator from the true state: "
         "imagined vs real cost, imagined vs real success, where the predicted observations "
         "diverge. Failed episodes get a verdict: 'model error' (an imagined success that "
-        "really fails, the predictions diverging by then), 'planner error' (the oracle with "
-        "the same budget finds a really succeeding plan from the true state at t = 0 or at "
-        "the step of lowest imagined cost, where the model's best does not look like "
-        "success), 'both' or 'unclear'. Prints a summary line and a Markdown table.",
+        "really fails, the predictions diverging by then; or the oracle, with the same budget "
+        "from the true state at t = 0 or at the step of lowest imagined cost, finds a really "
+        "succeeding plan that the model rates worse than its own failing best), 'planner "
+        "error' (the oracle finds such a plan and the model rates it at least as good as its "
+        "own best, which did not look like success), 'both' or 'unclear'. Prints a summary "
+        "line and a Markdown table.",
     )
     p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument("--model", required=True, help="'oracle' or a checkpoint .pt")
-    p.add_argument("--episodes", type=_positive_int, default=5, help="episodes (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (episode i: seed*1000+i)")
-    p.add_argument(
-        "--planner",
-        choices=sorted(name for name in OPTIMIZERS if name != "random"),
-        default="icem",
-        help="optimizer (default icem)",
+    _add_episode_options(
+        p,
+        episodes=5,
+        planners=sorted(name for name in OPTIMIZERS if name != "random"),
+        planner_help="optimizer (default icem)",
     )
-    p.add_argument("--population", type=_positive_int, default=None, help="N (default 256)")
-    p.add_argument(
-        "--horizon", type=int, default=None, help="planning horizon (default: RRC 50, Shepherd 100)"
-    )
-    p.add_argument("--iterations", type=_positive_int, default=None, help="iterations (3)")
-    p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
     p.add_argument(
         "--threshold",
         type=float,
