@@ -472,7 +472,7 @@ class _Sequence(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         with torch.inference_mode():
             w = _weights(spec, params, obs.shape[-1])
-            key, ws = _take(spec, pool, params, obs, act)
+            key, ws = pool.take_for(spec, params, obs, act, _Workspace)
             _forward(spec, w, ws, obs, keep, act, h0)
         ctx.spec, ctx.pool, ctx.key, ctx.ws, ctx.w = spec, pool, key, ws, w
         ctx.save_for_backward(keep, act)
@@ -497,18 +497,6 @@ class _Sequence(torch.autograd.Function):
         ctx.pool.give(ctx.key, ws)
         ctx.ws = ctx.w = None
         return None, None, None, None, None, dflat, *grads
-
-
-def _take(spec: _Spec, pool: WorkspacePool, params: Sequence[Tensor], obs: Tensor,
-          act: Tensor) -> tuple[tuple, _Workspace]:
-    """A free workspace for this call shape from ``pool``, or a new one."""
-    widths = [params[i].shape[0] for i in range(0, 2 * spec.n_pre, 2)]
-    steps, batch = act.shape[:2]
-    key = (spec, steps, batch, obs.shape[-1], tuple(widths), obs.dtype, obs.device)
-    ws = pool.take(key)
-    if ws is None:
-        ws = _Workspace(spec, steps, batch, widths, obs.shape[-1], obs)
-    return key, ws
 
 
 def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: float, h0: Tensor,
@@ -547,7 +535,7 @@ def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: flo
         return _Sequence.apply(spec, stack._pool, obs, keep, act, h0, *params)
     with torch.inference_mode():
         w = _weights(spec, params, obs.shape[-1])
-        key, ws = _take(spec, stack._pool, params, obs, act)
+        key, ws = stack._pool.take_for(spec, params, obs, act, _Workspace)
         _forward(spec, w, ws, obs, keep, act, h0)
     outputs = _outputs(spec, ws)  # copies: the workspace goes back to the pool
     stack._pool.give(key, ws)

@@ -407,7 +407,7 @@ class _Sequence(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         with torch.inference_mode():
             w = _weights(spec, params, obs.shape[-1])
-            key, ws = _take(spec, pool, params, obs, act)
+            key, ws = pool.take_for(spec, params, obs, act, _Workspace)
             _forward(spec, w, ws, obs, keep, act, h0, noise)
         ctx.spec, ctx.pool, ctx.key, ctx.ws, ctx.w = spec, pool, key, ws, w
         ctx.save_for_backward(keep, act)
@@ -427,18 +427,6 @@ class _Sequence(torch.autograd.Function):
         ctx.pool.give(ctx.key, ws)
         ctx.ws = ctx.w = None
         return None, None, None, None, None, dh0, None, *grads
-
-
-def _take(spec: _Spec, pool: WorkspacePool, params: Sequence[Tensor], obs: Tensor,
-          act: Tensor) -> tuple[tuple, _Workspace]:
-    """A free workspace for this call shape from ``pool``, or a new one."""
-    widths = [params[i].shape[0] for i in range(0, 2 * spec.n_pre, 2)]
-    steps, batch = act.shape[:2]
-    key = (spec, steps, batch, obs.shape[-1], tuple(widths), obs.dtype, obs.device)
-    ws = pool.take(key)
-    if ws is None:
-        ws = _Workspace(spec, steps, batch, widths, obs.shape[-1], obs)
-    return key, ws
 
 
 def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: float,
@@ -476,7 +464,7 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
         return _Sequence.apply(spec, core._pool, obs, keep, act, h0, noise, *params)
     with torch.inference_mode():
         w = _weights(spec, params, obs.shape[-1])
-        key, ws = _take(spec, core._pool, params, obs, act)
+        key, ws = core._pool.take_for(spec, params, obs, act, _Workspace)
         _forward(spec, w, ws, obs, keep, act, h0, noise)
     # copies: the workspace goes back to the pool (and these are normal tensors out here)
     outputs = _from_fm(ws.pred), _from_fm(ws.h[1:]), _from_fm(ws.lam)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -39,6 +39,21 @@ class WorkspacePool:
         with self._lock:
             free = self._free.get(key)
             return free.pop() if free else None
+
+    def take_for(self, spec, params, obs, act, make) -> tuple[tuple, Any]:
+        """A free workspace for this call shape, or ``make(spec, steps, batch, widths, D, obs)``.
+
+        The shape is the spec, the steps and batch of ``act`` ``[T, B, A]``, obs_dim, the
+        f_pre widths (from the weights ``params[0], params[2], ...`` of its ``spec.n_pre``
+        layers), dtype and device. Returns ``(key, workspace)``; give it back with ``key``.
+        """
+        widths = [params[i].shape[0] for i in range(0, 2 * spec.n_pre, 2)]
+        steps, batch = act.shape[:2]
+        key = (spec, steps, batch, obs.shape[-1], tuple(widths), obs.dtype, obs.device)
+        ws = self.take(key)
+        if ws is None:
+            ws = make(spec, steps, batch, widths, obs.shape[-1], obs)
+        return key, ws
 
     def give(self, key: tuple, ws) -> None:
         """Returns ``ws`` (made for ``key``) to the pool."""
