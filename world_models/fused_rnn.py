@@ -52,7 +52,7 @@ from world_models import fused_steps as fs
 from world_models.fused_steps import MIXED, OWN, REAL, loops
 from world_models.gatel0rd import _bmm_, _fm, _from_fm, _outer
 from world_models.heads import TanhMLP
-from world_models.rnn import CellStack, WorkspacePool
+from world_models.rnn import CellStack, WorkspacePool, feed_mode
 
 FUSED_KINDS = ("gru", "lstm", "elman")
 _KINDS = {"gru": fs.GRU, "lstm": fs.LSTM, "elman": fs.ELMAN}
@@ -522,12 +522,7 @@ def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: flo
     """
     if stack.kind not in FUSED_KINDS:
         raise ValueError(f"fused_unroll: kind must be one of {FUSED_KINDS}, got {stack.kind!r}")
-    if own is None:
-        feed, keep = "real", None
-    elif own is True:
-        feed, keep, obs = "own", None, obs[:1]
-    else:
-        feed, keep = "mixed", own.to(obs.dtype)
+    feed, keep, obs = feed_mode(own, obs)
     spec = _Spec(stack.kind, feed, float(scale), stack.hidden_size, stack.num_layers,
                  len(f_pre.linears))
     params = _flat_params(f_pre, stack, f_post)

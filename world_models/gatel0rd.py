@@ -57,7 +57,7 @@ from torch import Tensor, nn
 from world_models.cell import GateL0RDCell
 from world_models.fused_steps import HEAVISIDE, MIXED, OWN, REAL, RETANH, SIGMOID, loops
 from world_models.heads import TanhMLP
-from world_models.rnn import CoreStep, RecurrentCore, WorkspacePool
+from world_models.rnn import CoreStep, RecurrentCore, WorkspacePool, feed_mode
 
 _FEEDS = {"real": REAL, "mixed": MIXED, "own": OWN}
 _GATES = {"retanh": RETANH, "sigmoid": SIGMOID, "heaviside": HEAVISIDE}
@@ -451,12 +451,7 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
         pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``.
     """
     cell = core.cell
-    if own is None:
-        feed, keep = "real", None
-    elif own is True:
-        feed, keep, obs = "own", None, obs[:1]
-    else:
-        feed, keep = "mixed", own.to(obs.dtype)
+    feed, keep, obs = feed_mode(own, obs)
     spec = _Spec(feed, cell.gate, cell.output_gate, float(scale), cell.hidden_size,
                  len(f_pre.linears), cell.gate_layers)
     params = _flat_params(f_pre, cell, f_post)

@@ -23,6 +23,19 @@ from torch import Tensor, nn
 _POOL_KEYS, _POOL_PER_KEY = 4, 2
 
 
+def feed_mode(own: Tensor | bool | None, obs: Tensor) -> tuple[str, Tensor | None, Tensor]:
+    """A fast path's input feed from ``own`` (see ``fused_unroll``): (feed, keep, obs).
+
+    ``None``: "real" inputs only; ``True``: "own" predictions after step 0 (only ``obs[:1]``
+    is kept); a bool ``[T, B, 1]``: "mixed", ``keep`` = ``own`` in the dtype of ``obs``.
+    """
+    if own is None:
+        return "real", None, obs
+    if own is True:
+        return "own", None, obs[:1]
+    return "mixed", own.to(obs.dtype), obs
+
+
 class WorkspacePool:
     """Free workspaces of a core's fast path by call shape.
 
