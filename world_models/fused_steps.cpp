@@ -16,6 +16,39 @@ namespace {
 enum Feed : int64_t { kReal = 0, kMixed = 1, kOwn = 2 };
 enum Gate : int64_t { kRetanh = 0, kSigmoid = 1, kHeaviside = 2 };
 
+// The fed input e_t (real, own or mixed) into e, and f_pre's output on it, as pre_forward in
+// fused_steps.py.
+Tensor pre_forward(int64_t t, bool mixed, const Tensor& keep, const Tensor& obs0,
+                   const Tensor& w1o, Steps& pre_w, Steps& e_v, Layers& pre_v, Steps& pred_v,
+                   Tensor& e) {
+  if (t == 0) {
+    e = mixed ? e_v[0] : obs0;
+  } else {
+    e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
+  }
+  Tensor x = pre_v[0][t].addmm_(w1o, e).tanh_();
+  for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
+  return x;
+}
+
+// Backward through f_pre of step t from dL/d(its output) = wx_t din, as pre_backward.
+void pre_backward(int64_t t, bool mixed, const Tensor& keep, const Tensor& wx_t,
+                  const Tensor& din, Steps& pre_t, const Tensor& w1o_t, Layers& dzpre_v,
+                  Layers& dpre_v, Steps& do_v, Tensor& d_oin) {
+  Tensor dx = at::mm_out(dzpre_v.back()[t], wx_t, din).mul_(dpre_v.back()[t]);
+  for (auto l = static_cast<int64_t>(pre_t.size()) - 1; l >= 0; --l) {
+    dx = at::mm_out(dzpre_v[l][t], pre_t[l], dx).mul_(dpre_v[l][t]);
+  }
+  if (t > 0) {
+    at::addmm_out(d_oin, do_v[t], w1o_t, dx);
+    if (mixed) {
+      do_v[t - 1].addcmul_(keep.select(0, t), d_oin);
+    } else {
+      do_v[t - 1].add_(d_oin);
+    }
+  }
+}
+
 void forward_steps(int64_t feed, int64_t gate, bool output_gate, const Tensor& keep,
                    const Tensor& obs0, const Tensor& w1o, Steps& pre_w, const Tensor& wx,
                    Steps& gr_w, const Tensor& wh, const Tensor& cw, Steps& e_v,
@@ -28,13 +61,7 @@ void forward_steps(int64_t feed, int64_t gate, bool output_gate, const Tensor& k
   Tensor h = h_v[0], e, x, z, y;
   for (int64_t t = 0; t < steps; ++t) {
     if (!real) {
-      if (t == 0) {
-        e = mixed ? e_v[0] : obs0;
-      } else {
-        e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
-      }
-      x = pre_v[0][t].addmm_(w1o, e).tanh_();
-      for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
+      x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e);
       xin_v[t].addmm_(wx, x);
     }
     z = gr_v[0][t];
@@ -75,7 +102,7 @@ void backward_steps(int64_t feed, const Tensor& keep, const Tensor& cw2_t, const
                     Layers& dpre_v) {
   const bool real = feed == kReal, mixed = feed == kMixed;
   const auto steps = static_cast<int64_t>(do_v.size());
-  Tensor dz, dx;
+  Tensor dz;
   for (int64_t t = steps - 1; t >= 0; --t) {
     if (!real) at::mm_out(dzpo_v[t], cw2_t, do_v[t]).mul_(dpo_v[t]);
     dh.addmm_(wh2_t, dhz_v[t]);
@@ -89,18 +116,7 @@ void backward_steps(int64_t feed, const Tensor& keep, const Tensor& cw2_t, const
       dh.mul_(keep_old_v[0]);
     }
     if (!real) {
-      dx = at::mm_out(dzpre_v.back()[t], wx_t, dxin_v[t]).mul_(dpre_v.back()[t]);
-      for (auto l = static_cast<int64_t>(pre_t.size()) - 1; l >= 0; --l) {
-        dx = at::mm_out(dzpre_v[l][t], pre_t[l], dx).mul_(dpre_v[l][t]);
-      }
-      if (t > 0) {
-        at::addmm_out(d_oin, do_v[t], w1o_t, dx);
-        if (mixed) {
-          do_v[t - 1].addcmul_(keep.select(0, t), d_oin);
-        } else {
-          do_v[t - 1].add_(d_oin);
-        }
-      }
+      pre_backward(t, mixed, keep, wx_t, dxin_v[t], pre_t, w1o_t, dzpre_v, dpre_v, do_v, d_oin);
     }
   }
 }
@@ -125,15 +141,7 @@ void rnn_forward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Ten
   const auto steps = static_cast<int64_t>(cell_v[0][kPx].size());
   Tensor x = obs0, e = obs0;
   for (int64_t t = 0; t < steps; ++t) {
-    if (!real) {
-      if (t == 0) {
-        e = mixed ? e_v[0] : obs0;
-      } else {
-        e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
-      }
-      x = pre_v[0][t].addmm_(w1o, e).tanh_();
-      for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
-    }
+    if (!real) x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e);
     for (size_t layer = 0; layer < cell_v.size(); ++layer) {
       Layers& v = cell_v[layer];
       if (layer > 0 || !real) v[kPx][t].addmm_(wx[layer], x);
@@ -168,7 +176,6 @@ void rnn_backward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Te
   const bool real = feed == kReal, mixed = feed == kMixed;
   const auto steps = static_cast<int64_t>(do_v.size());
   const auto layers = static_cast<int64_t>(grad_v.size());
-  Tensor dx;
   for (int64_t t = steps - 1; t >= 0; --t) {
     if (!real) carry.back()[0].addmm_(cw_t, do_v[t]);
     for (int64_t layer = layers - 1; layer >= 0; --layer) {
@@ -205,18 +212,8 @@ void rnn_backward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Te
       if (layer > 0) {
         carry[layer - 1][0].addmm_(wx_t[layer], v[kDpx][t]);
       } else if (!real) {
-        dx = at::mm_out(dzpre_v.back()[t], wx_t[0], v[kDpx][t]).mul_(dpre_v.back()[t]);
-        for (auto l = static_cast<int64_t>(pre_t.size()) - 1; l >= 0; --l) {
-          dx = at::mm_out(dzpre_v[l][t], pre_t[l], dx).mul_(dpre_v[l][t]);
-        }
-        if (t > 0) {
-          at::addmm_out(d_oin, do_v[t], w1o_t, dx);
-          if (mixed) {
-            do_v[t - 1].addcmul_(keep.select(0, t), d_oin);
-          } else {
-            do_v[t - 1].add_(d_oin);
-          }
-        }
+        pre_backward(t, mixed, keep, wx_t[0], v[kDpx][t], pre_t, w1o_t, dzpre_v, dpre_v, do_v,
+                     d_oin);
       }
     }
   }

@@ -43,6 +43,35 @@ BACKENDS = ("auto", "native", "python")
 _SOURCE = Path(__file__).with_name("fused_steps.cpp")
 
 
+def pre_forward(t: int, mixed: bool, keep: Tensor, obs0: Tensor, w1o: Tensor,
+                pre_w: list[Tensor], e_v, pre_v, pred_v) -> tuple[Tensor, Tensor]:
+    """The fed input e_t (real at t = 0, else own or mixed) and f_pre's output on it."""
+    if t == 0:
+        e = e_v[0] if mixed else obs0
+    else:  # e_t holds (1 - keep_t) o_t + c b already
+        e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
+    x = pre_v[0][t].addmm_(w1o, e).tanh_()
+    for layer, w_l in enumerate(pre_w):
+        x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+    return e, x
+
+
+def pre_backward(t: int, mixed: bool, keep: Tensor, wx_t: Tensor, din: Tensor,
+                 pre_t: list[Tensor], w1o_t: Tensor, dzpre_v, dpre_v, do_v,
+                 d_oin: Tensor) -> None:
+    """Backward through f_pre of step t from dL/d(its output) = ``wx_t @ din``."""
+    mm = torch.mm
+    dx = mm(wx_t, din, out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
+    for layer in range(len(pre_t) - 1, -1, -1):
+        dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
+    if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
+        torch.addmm(do_v[t], w1o_t, dx, out=d_oin)
+        if mixed:
+            do_v[t - 1].addcmul_(keep[t], d_oin)
+        else:
+            do_v[t - 1].add_(d_oin)
+
+
 def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: Tensor,
                   w1o: Tensor, pre_w: list[Tensor], wx: Tensor, gr_w: list[Tensor], wh: Tensor,
                   cw: Tensor, e_v, pre_v, xin_v, gr_v, s_v, r_v, lam_v, h_v, hz_v, po_v, p_v,
@@ -53,13 +82,7 @@ def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: T
     h = h_v[0]
     for t in range(len(lam_v)):
         if not real:
-            if t == 0:
-                e = e_v[0] if mixed else obs0
-            else:  # e_t holds (1 - keep_t) o_t + c b already
-                e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
-            x = pre_v[0][t].addmm_(w1o, e).tanh_()
-            for layer, w_l in enumerate(pre_w):
-                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v)
             xin_v[t].addmm_(wx, x)  # input parts of the first g/r layer and of p/o
         z = gr_v[0][t]
         for layer, w_l in enumerate(gr_w):  # deeper g/r layers
@@ -90,7 +113,7 @@ def backward_steps(feed: int, keep: Tensor, cw2_t: Tensor, wh2_t: Tensor, gr_t: 
                    dxin_v, dzpre_v, dpre_v) -> None:
     """The backward loop, t = T - 1 .. 0: gradients of the pre-activations, dL/dh in ``dh``."""
     real, mixed = feed == REAL, feed == MIXED
-    addcmul, addmm, mm = torch.addcmul, torch.addmm, torch.mm
+    addcmul, mm = torch.addcmul, torch.mm
     for t in range(len(do_v) - 1, -1, -1):
         if not real:  # do_v[t] is complete: dL/do_hat_{t+1}
             mm(cw2_t, do_v[t], out=dzpo_v[t]).mul_(dpo_v[t])
@@ -103,15 +126,8 @@ def backward_steps(feed: int, keep: Tensor, cw2_t: Tensor, wh2_t: Tensor, gr_t: 
         else:
             dh.mul_(keep_old_v[0])
         if not real:
-            dx = mm(wx_t, dxin_v[t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
-            for layer in range(len(pre_t) - 1, -1, -1):
-                dx = mm(pre_t[layer], dx, out=dzpre_v[layer][t]).mul_(dpre_v[layer][t])
-            if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
-                addmm(do_v[t], w1o_t, dx, out=d_oin)
-                if mixed:
-                    do_v[t - 1].addcmul_(keep[t], d_oin)
-                else:
-                    do_v[t - 1].add_(d_oin)
+            pre_backward(t, mixed, keep, wx_t, dxin_v[t], pre_t, w1o_t, dzpre_v, dpre_v, do_v,
+                         d_oin)
 
 
 # The baselines' loops (:mod:`world_models.fused_rnn`): cell kinds, and the slots of the
@@ -137,13 +153,7 @@ def rnn_forward_steps(kind: int, feed: int, keep: Tensor, obs0: Tensor, w1o: Ten
     x = e = obs0
     for t in range(len(cell_v[0][PX])):
         if not real:
-            if t == 0:
-                e = e_v[0] if mixed else obs0
-            else:  # e_t holds (1 - keep_t) o_t + c b already
-                e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
-            x = pre_v[0][t].addmm_(w1o, e).tanh_()
-            for layer, w_l in enumerate(pre_w):
-                x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v)
         for layer, v in enumerate(cell_v):
             if layer > 0 or not real:
                 v[PX][t].addmm_(wx[layer], x)  # the input part of a_t
@@ -208,15 +218,8 @@ def rnn_backward_steps(kind: int, feed: int, keep: Tensor, cw_t: Tensor, wh_t: l
             if layer > 0:  # the layer below's h_{t+1} is this layer's input
                 carry[layer - 1][0].addmm_(wx_t[layer], v[DPX][t])
             elif not real:
-                dx = mm(wx_t[0], v[DPX][t], out=dzpre_v[-1][t]).mul_(dpre_v[-1][t])
-                for pre in range(len(pre_t) - 1, -1, -1):
-                    dx = mm(pre_t[pre], dx, out=dzpre_v[pre][t]).mul_(dpre_v[pre][t])
-                if t > 0:  # dL/de_t (through f_pre and the residual) flows to o_hat_t if fed back
-                    addmm(do_v[t], w1o_t, dx, out=d_oin)
-                    if mixed:
-                        do_v[t - 1].addcmul_(keep[t], d_oin)
-                    else:
-                        do_v[t - 1].add_(d_oin)
+                pre_backward(t, mixed, keep, wx_t[0], v[DPX][t], pre_t, w1o_t, dzpre_v, dpre_v,
+                             do_v, d_oin)
 
 
 _native: ModuleType | None = None
