@@ -31,6 +31,7 @@ import torch
 
 from environments import robot_remote_control as rrc
 from environments import shepherd as shp
+from environments._geometry import clip_box_torch
 
 logger = logging.getLogger(__name__)
 
@@ -259,17 +260,12 @@ def sample_shepherd_released_initial(
     """
     (x0, x1), (y0, y1) = SHEPHERD_START_X[side], SHEPHERD_START_Y
     u = torch.rand(c, 2, generator=g)
-    agent = clip_field(torch.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], -1))
+    agent = torch.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], -1)
+    agent = clip_box_torch(agent, shp.FIELD)
     offset = (torch.rand(c, 2, generator=g) * 2.0 - 1.0) * SHEPHERD_CAGE_OFFSET
-    cage = clip_field(agent + offset)
+    cage = clip_box_torch(agent + offset, shp.FIELD)
     rest = sample_shepherd_initial(c, g, constant_speed)
     return rest._replace(agent=agent, cage=cage, carried=torch.ones(c, dtype=torch.bool))
-
-
-def clip_field(p: torch.Tensor) -> torch.Tensor:
-    """Positions ``[C, 2]`` clipped to the agent's field."""
-    (fx0, fx1), (fy0, fy1) = shp.FIELD
-    return torch.stack([p[:, 0].clamp(fx0, fx1), p[:, 1].clamp(fy0, fy1)], dim=-1)
 
 
 class ReleasedPolicy:
