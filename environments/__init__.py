@@ -1,7 +1,8 @@
 """Partially observable worlds of the GateL0RD paper, their simulators and datasets.
 
 Importing this package registers the Gymnasium ids ``RobotRemoteControl-v0`` (50-step limit)
-and ``Shepherd-v0`` (100-step limit).
+``Shepherd-v0`` (100-step limit) and ``FetchPickAndPlacePO-v0`` (50-step limit; MuJoCo and
+gymnasium-robotics are imported when it is made).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -19,4 +20,15 @@ if "Shepherd-v0" not in registry:
         max_episode_steps=100,
     )
 
-ENV_IDS = {"rrc": "RobotRemoteControl-v0", "shepherd": "Shepherd-v0"}
+if "FetchPickAndPlacePO-v0" not in registry:
+    register(
+        id="FetchPickAndPlacePO-v0",
+        entry_point="environments.fetch:FetchPickAndPlacePOEnv",
+        max_episode_steps=50,
+    )
+
+ENV_IDS = {
+    "rrc": "RobotRemoteControl-v0",
+    "shepherd": "Shepherd-v0",
+    "fetch": "FetchPickAndPlacePO-v0",
+}

@@ -16,6 +16,7 @@ def test_check_env_without_warnings(env_id):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
+    env.close()
     assert [str(w.message) for w in caught] == []
 
 
@@ -36,7 +37,9 @@ def test_same_seed_and_actions_give_identical_trajectories(env_id):
 
     (a, ia), (b, ib) = run(), run()
     np.testing.assert_array_equal(a, b)
-    assert ia == ib
+    assert ia.keys() == ib.keys()
+    for key in ia:
+        np.testing.assert_array_equal(ia[key], ib[key], err_msg=key)
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -1,0 +1,321 @@
+"""Fetch Pick&Place, partially observable (GateL0RD supplement B.5; DESIGN.md section 4).
+
+A 7-DoF arm with a two-finger gripper must bring a cube to a goal, half of the goals on the
+table and half in the air. The world is gymnasium-robotics' ``FetchPickAndPlace-v4`` (MuJoCo);
+this env hides part of its 25-dim state:
+
+- observation [11], metres: gripper position (0-2), object position (3-5), object - gripper
+  (6-8), finger joints right then left (9-10) = the underlying ``observation[:11]``;
+- hidden: the object's rotation, all velocities, and the goal (the planning task holds it).
+
+Action [-1, 1]^4: the gripper moves by 0.05 a[:3] through a mocap body welded to it (the target
+is re-read from the gripper pose every step, so the control is closed-loop), a[3] opens (+) or
+closes (-) both fingers; one step = 20 MuJoCo substeps of 2 ms.
+
+:class:`FetchSimulator` is the ground truth for planning: the same step on copies of the MuJoCo
+data (``mujoco.mj_copyData``), bit-identical to ``env.step``. ``mj_setState`` + ``mj_forward`` is
+not exact here: the mocap target of the next step is read from body poses that ``mj_step``
+leaves one substep behind, and a forward pass overwrites them.
+
+Symbols: N = candidate action sequences, H = horizon.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, NamedTuple
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the renderer
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+from gymnasium import spaces
+
+OBS_DIM, ACT_DIM, STATE_DIM = 11, 4, 25
+SUBSTEPS = 20
+POS_SCALE = 0.05  # metres of mocap displacement per unit action (the env's _set_action)
+GRIPPER_ROTATION = (1.0, 0.0, 1.0, 0.0)  # fixed quaternion delta, as _set_action adds it
+SUCCESS_DISTANCE = 0.05
+OBS_BOUND = 10.0  # metres; far beyond the table (the object cannot get that far in an episode)
+OBS_PARTS = {"gripper": (0, 3), "object": (3, 6), "relative": (6, 9), "fingers": (9, 11)}
+
+
+class FetchIds(NamedTuple):
+    """Indices into one MuJoCo model that the step and the observation need."""
+
+    grip_site: int
+    object_site: int
+    finger_qpos: tuple[int, int]  # right, left (observation order)
+    actuator_qpos: tuple[int, ...]  # qpos address of each position actuator's joint
+    mocap: int
+    welded_body: int
+    finger_geoms: tuple[int, int]  # right, left
+    object_geom: int
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel) -> FetchIds:
+        def ident(kind, name):
+            i = mujoco.mj_name2id(model, kind, name)
+            if i < 0:
+                raise ValueError(f"Fetch model has no {kind.name} {name!r}")
+            return i
+
+        obj, joint, geom = mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM
+        (weld,) = [i for i in range(model.neq) if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD]
+        a, b = int(model.eq_obj1id[weld]), int(model.eq_obj2id[weld])
+        mocap_body, welded = (a, b) if model.body_mocapid[a] >= 0 else (b, a)
+        return cls(
+            grip_site=ident(obj, "robot0:grip"),
+            object_site=ident(obj, "object0"),
+            finger_qpos=tuple(
+                int(model.jnt_qposadr[ident(joint, f"robot0:{s}_gripper_finger_joint")])
+                for s in "rl"
+            ),
+            actuator_qpos=tuple(
+                int(model.jnt_qposadr[model.actuator_trnid[i, 0]]) for i in range(model.nu)
+            ),
+            mocap=int(model.body_mocapid[mocap_body]),
+            welded_body=welded,
+            finger_geoms=tuple(ident(geom, f"robot0:{s}_gripper_finger_link") for s in "rl"),
+            object_geom=ident(geom, "object0"),
+        )
+
+
+def position_deltas(actions: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` mocap displacements of actions ``[..., 4]``, computed as ``_set_action`` does.
+
+    The env clips to the float32 action box and scales by 0.05 in the action's own dtype, so the
+    result (and a rollout) is bit-identical to ``env.step`` for float32 and float64 actions.
+    """
+    return np.clip(actions, np.float32(-1.0), np.float32(1.0))[..., :3] * POS_SCALE
+
+
+def apply_action(data: mujoco.MjData, ids: FetchIds, delta: np.ndarray, grip: float) -> None:
+    """Set ctrl and mocap for one step, as gymnasium-robotics' ``_set_action`` does.
+
+    Args:
+        data: the MuJoCo data to act on (right after the previous ``mj_step``).
+        ids: :class:`FetchIds` of its model.
+        delta: ``[3]`` from :func:`position_deltas`.
+        grip: the clipped finger action a[3].
+    """
+    for i, adr in enumerate(ids.actuator_qpos):  # position actuators: relative targets
+        data.ctrl[i] = data.qpos[adr] + grip
+    data.mocap_pos[ids.mocap] = data.xpos[ids.welded_body]
+    data.mocap_quat[ids.mocap] = data.xquat[ids.welded_body]
+    data.mocap_pos[ids.mocap] += delta
+    data.mocap_quat[ids.mocap] += GRIPPER_ROTATION
+
+
+def observe(data: mujoco.MjData, ids: FetchIds, out: np.ndarray | None = None) -> np.ndarray:
+    """The 11-dim observation (float64) of ``data``, equal to ``observation[:11]``."""
+    out = np.empty(OBS_DIM) if out is None else out
+    grip, obj = data.site_xpos[ids.grip_site], data.site_xpos[ids.object_site]
+    out[0:3] = grip
+    out[3:6] = obj
+    out[6:9] = obj - grip
+    out[9] = data.qpos[ids.finger_qpos[0]]
+    out[10] = data.qpos[ids.finger_qpos[1]]
+    return out
+
+
+def finger_contacts(data: mujoco.MjData, ids: FetchIds) -> tuple[bool, bool]:
+    """Whether the right and the left finger geom touch the object (MuJoCo contacts)."""
+    right = left = False
+    r, l_, o = ids.finger_geoms[0], ids.finger_geoms[1], ids.object_geom
+    for k in range(data.ncon):
+        pair = (int(data.contact.geom1[k]), int(data.contact.geom2[k]))
+        if o in pair:
+            right = right or r in pair
+            left = left or l_ in pair
+    return right, left
+
+
+class FetchSimulator:
+    """The ground-truth Fetch step on private copies of an env's MuJoCo data.
+
+    Args:
+        model: the env's ``MjModel`` (shared, read-only).
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        self.ids = FetchIds.of(model)
+        self._scratch = mujoco.MjData(model)
+        self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+
+    def snapshot(self, data: mujoco.MjData) -> mujoco.MjData:
+        """An exact copy of ``data`` (state, warm start and the derived body poses)."""
+        copy = mujoco.MjData(self.model)
+        mujoco.mj_copyData(copy, self.model, data)
+        return copy
+
+    def rollout(self, state: mujoco.MjData, actions: np.ndarray) -> np.ndarray:
+        """Observations ``[N, H, 11]`` (float64) after each step of ``actions [N, H, 4]``.
+
+        Every candidate starts from ``state``, which is left unchanged.
+        """
+        actions = np.asarray(actions)
+        if actions.ndim != 3 or actions.shape[-1] != ACT_DIM:
+            raise ValueError(
+                f"FetchSimulator.rollout: actions must be [N, H, {ACT_DIM}], "
+                f"got {actions.shape}"
+            )
+        n, h = actions.shape[:2]
+        deltas = position_deltas(actions)
+        grips = np.clip(actions[..., 3], np.float32(-1.0), np.float32(1.0))
+        out = np.empty((n, h, OBS_DIM))
+        d, m, ids = self._scratch, self.model, self.ids
+        for i in range(n):
+            mujoco.mj_copyData(d, m, state)
+            for t in range(h):
+                apply_action(d, ids, deltas[i, t], float(grips[i, t]))
+                mujoco.mj_step(m, d, nstep=SUBSTEPS)
+                observe(d, ids, out[i, t])
+        return out
+
+
+class FetchRollout(NamedTuple):
+    """Predicted future of N candidates (the rollout protocol, DESIGN.md 3.1).
+
+    Attributes:
+        obs: ``[N, H, 11]`` float32 observations o_{t+1} .. o_{t+H}.
+        latent: None.
+        gates: None.
+    """
+
+    obs: torch.Tensor
+    latent: None = None
+    gates: None = None
+
+
+class FetchOracle:
+    """Ground-truth world model of a live ``FetchPickAndPlacePO-v0`` env.
+
+    ``observe`` snapshots the env's MuJoCo data (the history is not needed); ``rollout``
+    simulates every candidate from that snapshot.
+    """
+
+    model_type = "oracle"
+
+    def __init__(self, env: gym.Env):
+        base = env.unwrapped
+        if not isinstance(base, FetchPickAndPlacePOEnv):
+            raise TypeError(f"FetchOracle needs FetchPickAndPlacePO-v0, got {type(base).__name__}")
+        self._env = base
+        self.sim = FetchSimulator(base.mj_model)
+        self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+
+    def observe(self, obs_hist: torch.Tensor, act_hist: torch.Tensor) -> mujoco.MjData:
+        """A copy of the env's current MuJoCo data."""
+        return self.sim.snapshot(self._env.mj_data)
+
+    @torch.inference_mode()
+    def rollout(
+        self, o_t: torch.Tensor, action_seqs: torch.Tensor, state: Any = None
+    ) -> FetchRollout:
+        """Simulate ``action_seqs [N, H, 4]`` from ``state`` (default: the env's present)."""
+        if state is None:
+            state = self._env.mj_data
+        actions = action_seqs.detach().cpu().numpy()
+        obs = self.sim.rollout(state, actions)
+        return FetchRollout(torch.from_numpy(obs).to(torch.float32))
+
+
+class FetchPickAndPlacePOEnv(gym.Env):
+    """``FetchPickAndPlace-v4`` with the 11-dim partial observation of supplement B.5.
+
+    ``info`` after ``reset`` and every ``step``: ``state`` (the full 25-dim observation),
+    ``goal`` [3], ``is_success`` (object within 0.05 m of the goal), ``grasped`` (both finger
+    geoms touch the object, from MuJoCo contacts), ``contacts`` (right, left).
+
+    Args:
+        render_mode: ``None`` or ``"rgb_array"`` (headless with ``MUJOCO_GL=egl``).
+        planning: accepted for the task interface; Fetch has one variant.
+        width, height: rendered image size.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        planning: bool = True,
+        width: int = 480,
+        height: int = 480,
+    ):
+        from gymnasium_robotics.envs.fetch.pick_and_place import (
+            MujocoFetchPickAndPlaceEnv,
+        )
+
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._inner = MujocoFetchPickAndPlaceEnv(
+            render_mode=render_mode, width=width, height=height
+        )
+        self.ids = FetchIds.of(self._inner.model)
+        self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (OBS_DIM,), np.float64)
+        self.action_space = self._inner.action_space
+        self._ready = False
+
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        """The MuJoCo model."""
+        return self._inner.model
+
+    @property
+    def mj_data(self) -> mujoco.MjData:
+        """The live MuJoCo data (do not modify; the oracle copies it)."""
+        return self._inner.data
+
+    @property
+    def goal(self) -> np.ndarray:
+        """``[3]`` the episode's goal position (metres)."""
+        return self._inner.goal.copy()
+
+    def oracle(self) -> FetchOracle:
+        """The ground-truth world model of this env."""
+        return FetchOracle(self)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        obs, _ = self._inner.reset(seed=seed, options=options)
+        self._ready = True
+        success = bool(self._inner._is_success(obs["achieved_goal"], obs["desired_goal"]))
+        return obs["observation"][:OBS_DIM].copy(), self._info(obs, success)
+
+    def step(self, action):
+        if not self._ready:
+            raise RuntimeError("FetchPickAndPlacePOEnv: call reset() before step()")
+        action = np.asarray(action)
+        if action.shape != (ACT_DIM,) or not np.all(np.isfinite(action)):
+            raise ValueError(
+                f"FetchPickAndPlacePOEnv.step: action must be {ACT_DIM} finite values in "
+                f"[-1, 1] (larger ones are clipped), got {action.tolist()}"
+            )
+        obs, _, terminated, truncated, info = self._inner.step(action)
+        success = bool(info["is_success"])
+        return obs["observation"][:OBS_DIM].copy(), float(success), terminated, truncated, (
+            self._info(obs, success)
+        )
+
+    def _info(self, obs: dict[str, np.ndarray], success: bool) -> dict[str, Any]:
+        right, left = finger_contacts(self.mj_data, self.ids)
+        return {
+            "state": obs["observation"].copy(),
+            "goal": obs["desired_goal"].copy(),
+            "is_success": success,
+            "grasped": right and left,
+            "contacts": (right, left),
+        }
+
+    def render(self):
+        if self.render_mode is None:
+            raise ValueError("FetchPickAndPlacePO-v0: render() needs render_mode='rgb_array'")
+        return self._inner.render()
+
+    def close(self):
+        self._inner.close()
