@@ -16,6 +16,7 @@ from pathlib import Path
 logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd")
+PLAN_TASK_CHOICES = ("rrc", "shepherd", "fetch")
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
 
@@ -74,9 +75,14 @@ def _add_episode_options(
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (episode i: seed*1000+i)")
     p.add_argument("--planner", choices=planners, default="icem", help=planner_help)
-    p.add_argument("--population", type=_positive_int, default=None, help="N (default 256)")
     p.add_argument(
-        "--horizon", type=int, default=None, help="planning horizon (default: RRC 50, Shepherd 100)"
+        "--population", type=_positive_int, default=None, help="N (default 256; Fetch 40)"
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="planning horizon (default: RRC 50, Shepherd 100, Fetch 30)",
     )
     p.add_argument("--iterations", type=_positive_int, default=None, help="iterations (3)")
     p.add_argument("--elites", type=_positive_int, default=None, help="elites (default 10)")
@@ -507,7 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
         "iCEM optimises action sequences on the model's predictions, and the env executes the "
         "first action. Prints the success rate with a 95% interval and ms per planning step.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=PLAN_TASK_CHOICES)
     p.add_argument(
         "--model",
         required=True,

@@ -62,7 +62,11 @@ class FetchIds(NamedTuple):
                 raise ValueError(f"Fetch model has no {kind.name} {name!r}")
             return i
 
-        obj, joint, geom = mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM
+        obj, joint, geom = (
+            mujoco.mjtObj.mjOBJ_SITE,
+            mujoco.mjtObj.mjOBJ_JOINT,
+            mujoco.mjtObj.mjOBJ_GEOM,
+        )
         (weld,) = [i for i in range(model.neq) if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD]
         a, b = int(model.eq_obj1id[weld]), int(model.eq_obj2id[weld])
         mocap_body, welded = (a, b) if model.body_mocapid[a] >= 0 else (b, a)
@@ -160,8 +164,7 @@ class FetchSimulator:
         actions = np.asarray(actions)
         if actions.ndim != 3 or actions.shape[-1] != ACT_DIM:
             raise ValueError(
-                f"FetchSimulator.rollout: actions must be [N, H, {ACT_DIM}], "
-                f"got {actions.shape}"
+                f"FetchSimulator.rollout: actions must be [N, H, {ACT_DIM}], got {actions.shape}"
             )
         n, h = actions.shape[:2]
         deltas = position_deltas(actions)
@@ -298,8 +301,12 @@ class FetchPickAndPlacePOEnv(gym.Env):
             )
         obs, _, terminated, truncated, info = self._inner.step(action)
         success = bool(info["is_success"])
-        return obs["observation"][:OBS_DIM].copy(), float(success), terminated, truncated, (
-            self._info(obs, success)
+        return (
+            obs["observation"][:OBS_DIM].copy(),
+            float(success),
+            terminated,
+            truncated,
+            (self._info(obs, success)),
         )
 
     def _info(self, obs: dict[str, np.ndarray], success: bool) -> dict[str, Any]:

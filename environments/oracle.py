@@ -95,3 +95,12 @@ class OracleModel:
         o = o_t.reshape(-1, self.obs_dim)[:1]
         robot = o[:, 2:] + o.new_tensor([2.0, 0.0])
         return RRCState(o[:, :2].clone(), robot, torch.zeros(1, dtype=torch.bool))
+
+
+def make_oracle(env: gym.Env):
+    """The ground-truth world model of ``env``: its own ``oracle()`` (MuJoCo worlds such as
+    Fetch) or an :class:`OracleModel` on its batched torch simulator (RRC, Shepherd)."""
+    base = env.unwrapped
+    if hasattr(base, "oracle"):
+        return base.oracle()
+    return OracleModel(env)

@@ -203,6 +203,8 @@ def run_episode(
             f"plans [act_dim={act_dim}] actions"
         )
     obs, info = env.reset(seed=int(seed))
+    if hasattr(task, "for_episode"):  # tasks with a per-episode goal bind it here
+        task = task.for_episode(info)
     obs = np.asarray(obs, dtype=np.float32)
     if obs.ndim != 1:
         raise ValueError(f"run_episode: observations must be [obs_dim], got {obs.shape}")

@@ -5,7 +5,7 @@
 100
 """
 
-from tasks import rrc, shepherd  # noqa: F401  (register the tasks)
+from tasks import fetch, rrc, shepherd  # noqa: F401  (register the tasks)
 from tasks.base import Task, get_task, register_task, task_names
 
 __all__ = ["Task", "get_task", "register_task", "task_names"]

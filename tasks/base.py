@@ -10,6 +10,8 @@ Symbols: N = candidate action sequences, H = horizon.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,6 +46,12 @@ class Task:
             see :meth:`predicts_success`.
         state_success: ``(simulator, state) -> [N]`` bool, success read from a ground-truth
             simulator state (as ``info[success_key]`` of the env); see :meth:`true_success`.
+        goal_cost: for tasks whose goal changes per episode and is not observed (Fetch):
+            ``(pred_obs [N, H, obs_dim], goal) -> [N, H]``; :meth:`for_episode` binds the goal
+            that the env reports as ``info["goal"]`` after ``reset``. ``step_cost`` is then
+            only a placeholder.
+        planner_defaults: optimizer settings of this task's documented budget (e.g. Fetch:
+            ``num_samples`` 40) that the command-line options override.
     """
 
     name: str
@@ -61,6 +69,23 @@ class Task:
         default=None, repr=False
     )
     state_success: Callable[[Any, Any], torch.Tensor] | None = field(default=None, repr=False)
+    goal_cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = field(
+        default=None, repr=False
+    )
+
+    planner_defaults: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def for_episode(self, info: dict[str, Any]) -> Task:
+        """The task of one episode: with a ``goal_cost``, the cost towards ``info["goal"]``.
+
+        The planner loop calls this after ``env.reset``; tasks with a fixed goal return self.
+        """
+        if self.goal_cost is None:
+            return self
+        if "goal" not in info:
+            raise ValueError(f"{self.name}.for_episode: the env's reset info has no 'goal'")
+        goal = torch.as_tensor(np.asarray(info["goal"]), dtype=torch.float32)
+        return dataclasses.replace(self, step_cost=functools.partial(self.goal_cost, goal=goal))
 
     def make_env(self, planning: bool = True, render_mode: str | None = None) -> gym.Env:
         """The task's env; ``planning=True`` gives the planning variant (radii x1.5)."""

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from environments.oracle import OracleModel
+from environments.oracle import make_oracle
 from planner import OPTIMIZERS, make_optimizer, run_episode, summarize
 from tasks.base import Task, get_task
 from world_models.evaluate import file_sha256
@@ -37,7 +37,7 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
         (model implementing the rollout protocol, description dict for the results).
     """
     if spec in MODEL_KEYWORDS:
-        return OracleModel(env), {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
+        return make_oracle(env), {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
     path = Path(spec)
     if not path.exists():
         raise ValueError(
@@ -132,9 +132,9 @@ def plan_task(
         raise ValueError(f"horizon must be >= 2, got {horizon}")
     if model_spec == "random":
         planner = "random"
-    overrides = {} if planner == "random" else planner_overrides(
-        planner, population, iterations, elites
-    )  # fmt: skip
+    overrides = {} if planner == "random" else {
+        **task.planner_defaults, **planner_overrides(planner, population, iterations, elites)
+    }  # fmt: skip
     env = task.make_env(planning=True)
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     model, model_info = load_planning_model(model_spec, task, env)
