@@ -56,6 +56,7 @@ class FetchIds(NamedTuple):
 
     @classmethod
     def of(cls, model: mujoco.MjModel) -> FetchIds:
+        """Look the indices up by name in ``model``."""
         def ident(kind, name):
             i = mujoco.mj_name2id(model, kind, name)
             if i < 0:
@@ -284,6 +285,7 @@ class FetchPickAndPlacePOEnv(gym.Env):
         return FetchOracle(self)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset the underlying env (object and goal drawn by its own sampler)."""
         super().reset(seed=seed)
         obs, _ = self._inner.reset(seed=seed, options=options)
         self._ready = True
@@ -291,6 +293,7 @@ class FetchPickAndPlacePOEnv(gym.Env):
         return obs["observation"][:OBS_DIM].copy(), self._info(obs, success)
 
     def step(self, action):
+        """One step (20 substeps); reward 1.0 on success, else 0.0."""
         if not self._ready:
             raise RuntimeError("FetchPickAndPlacePOEnv: call reset() before step()")
         action = np.asarray(action)
@@ -320,9 +323,11 @@ class FetchPickAndPlacePOEnv(gym.Env):
         }
 
     def render(self):
+        """An RGB image of the scene (the goal drawn as the env's red target)."""
         if self.render_mode is None:
             raise ValueError("FetchPickAndPlacePO-v0: render() needs render_mode='rgb_array'")
         return self._inner.render()
 
     def close(self):
+        """Free the renderer."""
         self._inner.close()

@@ -98,8 +98,11 @@ class OracleModel:
 
 
 def make_oracle(env: gym.Env):
-    """The ground-truth world model of ``env``: its own ``oracle()`` (MuJoCo worlds such as
-    Fetch) or an :class:`OracleModel` on its batched torch simulator (RRC, Shepherd)."""
+    """The ground-truth world model of ``env``.
+
+    That is the env's own ``oracle()`` (MuJoCo worlds such as Fetch) or an
+    :class:`OracleModel` on its batched torch simulator (RRC, Shepherd).
+    """
     base = env.unwrapped
     if hasattr(base, "oracle"):
         return base.oracle()

@@ -21,8 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from environments import _render
-from environments import fetch
+from environments import _render, fetch
 from tasks.base import Scene, Task, Visuals, register_task
 
 GRIPPER_WEIGHT = 0.1
