@@ -19,6 +19,9 @@ Per episode ``e`` the recording holds, under ``episode_{e:03d}/``:
   diverge_step}`` as time series (``diverge_step`` is -1 where the two do not diverge).
 
 Time lines: ``step`` (env step within the episode) and ``env_step`` (across episodes).
+
+Positions are drawn in 2D or 3D as the task's visuals give them: RRC and Shepherd in the
+plane, Fetch in space (table, goal, gripper, object and the predicted trajectories, metres).
 """
 
 from __future__ import annotations
@@ -32,6 +35,30 @@ import numpy as np
 from tasks.base import Task
 
 _POINT_RADIUS = 0.04
+
+
+def _points(rr, positions, **kwargs):
+    """``rr.Points2D`` or ``rr.Points3D``, by the size of the positions' last axis."""
+    kind = rr.Points3D if np.shape(positions)[-1] == 3 else rr.Points2D
+    return kind(positions, **kwargs)
+
+
+def _strips(rr, strips, **kwargs):
+    """``rr.LineStrips2D`` or ``rr.LineStrips3D``."""
+    kind = rr.LineStrips3D if np.shape(strips[0])[-1] == 3 else rr.LineStrips2D
+    return kind(strips, **kwargs)
+
+
+def _boxes(rr, mins, sizes, colors):
+    """``rr.Boxes2D`` or ``rr.Boxes3D`` from min corners and sizes."""
+    if len(mins[0]) == 3:
+        centers = [
+            tuple(m + z / 2 for m, z in zip(lo, sz, strict=True))
+            for lo, sz in zip(mins, sizes, strict=True)
+        ]
+        half = [tuple(z / 2 for z in sz) for sz in sizes]
+        return rr.Boxes3D(centers=centers, half_sizes=half, colors=colors)
+    return rr.Boxes2D(mins=mins, sizes=sizes, colors=colors)
 
 
 class EpisodeRecorder:
@@ -57,6 +84,7 @@ class EpisodeRecorder:
         self.rec.save(str(self.path))
         self._episode = 0
         self._env_step = 0
+        self._radius = _POINT_RADIUS  # arena units; metres / 4 for 3D scenes (set per episode)
 
     def _time(self, step: int) -> None:
         self.rec.set_time("step", sequence=step)
@@ -68,16 +96,18 @@ class EpisodeRecorder:
         self._episode = index
         root = self._root
         scene = v.scene(env)
+        centers = [c for c, _, _ in scene.discs.values()]
+        self._radius = _POINT_RADIUS / 4 if centers and len(centers[0]) == 3 else _POINT_RADIUS
         for name, (mins, sizes, color) in scene.boxes.items():
             self.rec.log(
                 f"{root}/world/scene/{name}",
-                rr.Boxes2D(mins=[mins], sizes=[sizes], colors=[color]),
+                _boxes(rr, [mins], [sizes], [color]),
                 static=True,
             )
         for name, (center, radius, color) in scene.discs.items():
             self.rec.log(
                 f"{root}/world/scene/{name}",
-                rr.Points2D([center], radii=radius, colors=[color], labels=[name]),
+                _points(rr, [center], radii=radius, colors=[color], labels=[name]),
                 static=True,
             )
         self.rec.log(
@@ -95,7 +125,7 @@ class EpisodeRecorder:
         for name, pos in v.true_positions(env).items():
             self.rec.log(
                 f"{self._root}/world/true/{name}",
-                rr.Points2D([pos], radii=_POINT_RADIUS, colors=[v.colors[name]], labels=[name]),
+                _points(rr, [pos], radii=self._radius, colors=[v.colors[name]], labels=[name]),
             )
 
     def log_step(self, step: Any, env: Any) -> None:
@@ -121,13 +151,13 @@ class EpisodeRecorder:
             color = v.colors[name]
             self.rec.log(
                 f"{root}/world/plan/best/{name}",
-                rr.LineStrips2D(strips[:1], colors=[color], radii=0.01),
+                _strips(rr, strips[:1], colors=[color], radii=self._radius / 4),
             )
             if len(strips) > 1:
                 faded = tuple(int(c * 0.4 + 255 * 0.6) for c in color)
                 self.rec.log(
                     f"{root}/world/plan/elites/{name}",
-                    rr.LineStrips2D(strips[1:], colors=[faded], radii=0.005),
+                    _strips(rr, strips[1:], colors=[faded], radii=self._radius / 8),
                 )
         if pred.gates is not None:
             gates = pred.gates[0, 0].detach().cpu().numpy()  # [L] at the executed real input
@@ -160,7 +190,9 @@ class EpisodeRecorder:
             dark = tuple(int(c * 0.55) for c in v.colors[name])
             self.rec.log(
                 f"{root}/world/plan/real/{name}",
-                rr.LineStrips2D([strip], colors=[dark], radii=0.01, labels=[f"{name} (real)"]),
+                _strips(
+                    rr, [strip], colors=[dark], radii=self._radius / 4, labels=[f"{name} (real)"]
+                ),
             )
         for key, value in scalars.items():
             self.rec.log(f"{root}/diagnose/{key}", rr.Scalars(float(value)))

@@ -64,7 +64,7 @@ def test_bad_settings_are_refused_before_work(kwargs, msg):
 
 
 def test_unknown_task_and_missing_model():
-    with pytest.raises(ValueError, match="choose one of rrc, shepherd"):
+    with pytest.raises(ValueError, match="choose one of fetch, rrc, shepherd"):
         plan_task("chess", "oracle")
     with pytest.raises(ValueError, match="does not exist"):
         plan_task("rrc", "no/such/file.pt")

@@ -5,8 +5,8 @@ from tasks import get_task, task_names
 
 
 def test_registry_lists_valid_choices():
-    assert task_names() == ("rrc", "shepherd")
-    with pytest.raises(ValueError, match="unknown task 'chess'; choose one of rrc, shepherd"):
+    assert task_names() == ("fetch", "rrc", "shepherd")
+    with pytest.raises(ValueError, match="unknown task 'chess'; choose one of fetch, rrc, shepherd"):
         get_task("chess")
 
 
