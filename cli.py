@@ -16,6 +16,8 @@ from pathlib import Path
 logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd")
+GENERATE_TASK_CHOICES = (*TASK_CHOICES, "fetch")
+DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
 PLAN_TASK_CHOICES = ("rrc", "shepherd", "fetch")
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
@@ -54,6 +56,16 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return value
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers like 0,0.1,0.5, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected numbers >= 0, got {text!r}")
+    return values
 
 
 def _epoch_list(text: str) -> tuple[int, ...]:
@@ -99,6 +111,27 @@ def cmd_generate(args: argparse.Namespace) -> int:
     """Generate a balanced dataset folder (train/val/test .npz + meta.json)."""
     from environments.datasets import DEFAULT_POLICY, POLICIES, GenerateConfig, generate_dataset
 
+    if args.task == "fetch":
+        return _generate_fetch(args)
+    fetch_only = [
+        flag
+        for flag, value in (
+            ("--policy", args.policy),
+            ("--rebuild-policy", args.rebuild_policy),
+            ("--grasp-criterion", args.grasp_criterion),
+            ("--workers", args.workers),
+            ("--address", args.address),
+            ("--backend", args.backend),
+            ("--max-episodes", args.max_episodes),
+            ("--shard-episodes", args.shard_episodes),
+            ("--noise-scales", args.noise_scales),
+            ("--format", args.format),
+            ("--keep-shards", args.keep_shards),
+        )
+        if value
+    ]
+    if fetch_only:
+        raise UserError(f"{', '.join(fetch_only)}: only for --task fetch")
     if args.dataset is not None and args.dataset not in POLICIES[args.task]:
         raise UserError(
             f"--dataset for {args.task} must be one of {POLICIES[args.task]}, got {args.dataset!r}"
@@ -133,6 +166,99 @@ def cmd_generate(args: argparse.Namespace) -> int:
     stats = load_meta(out)["statistics"]
     logger.info("wrote %s in %.1f s; statistics %s", out, time.perf_counter() - start, stats)
     print(f"dataset {out} ({config.task}/{policy}, sizes {config.sizes}): {stats}")
+    return 0
+
+
+def _fetch_policy_path(args: argparse.Namespace) -> Path:
+    """The data policy checkpoint: ``--policy``, else the default; rebuilt if asked."""
+    path = args.policy if args.policy is not None else DEFAULT_FETCH_POLICY
+    if args.rebuild_policy:
+        from environments.fetch_policy import build_policy
+
+        logger.info("building the data policy %s (environments/fetch_policy.py)", path)
+        build_policy(path, seed=args.seed, progress=sys.stderr.isatty())
+    elif not path.is_file():
+        if args.policy is not None:
+            raise UserError(f"--policy {path} does not exist")
+        raise UserError(
+            f"no data policy at {path}: pass --policy PATH, or --rebuild-policy to build it "
+            "(distilled from the APEX-style expert, environments/fetch_policy.py; takes hours)"
+        )
+    return path
+
+
+def _generate_fetch(args: argparse.Namespace) -> int:
+    """``generate --task fetch``: sharded, resumable generation with the data policy."""
+    import time
+
+    from environments import fetch_data as fd
+
+    dataset = args.dataset or "diverse"
+    if dataset not in fd.DATASETS:
+        raise UserError(f"--dataset for fetch must be one of {fd.DATASETS}, got {dataset!r}")
+    if args.steps is not None:
+        raise UserError(f"--steps: Fetch episodes have {fd.EPISODE_STEPS} steps (fixed)")
+    if args.constant_speed or args.action_beta:
+        raise UserError("--constant-speed and --action-beta are Shepherd options")
+    workers = args.workers or 1
+    backend = args.backend or ("ray" if workers > 1 or args.address else "local")
+    if backend == "local" and (workers > 1 or args.address):
+        raise UserError("--workers > 1 and --address need --backend ray")
+    try:
+        config = fd.FetchDataConfig(
+            dataset=dataset,
+            sources=(fd.source_from_path(_fetch_policy_path(args)),),
+            sizes=args.sizes,
+            seed=args.seed,
+            grasp_criterion=args.grasp_criterion or "contact",
+            noise_scales=args.noise_scales,
+            shard_episodes=args.shard_episodes or fd.SHARD_EPISODES,
+            max_episodes=args.max_episodes,
+        )
+    except fd.FetchDataError as err:
+        raise UserError(str(err)) from None
+    _set_threads(args.threads)
+    logger.info(
+        "generating fetch/%s sizes=%s into %s (%s backend, %d worker(s))",
+        dataset, config.sizes, args.out, backend, workers,
+    )  # fmt: skip
+    bar = _progress_bar(sum(config.sizes), f"generate fetch/{dataset}", "seq")
+
+    def progress(p: dict) -> None:
+        bar.update(p["sequences"] - bar.n)
+        quota = {split: f"{have}/{want}" for split, (have, want) in p["quota"].items()}
+        bar.set_postfix(episodes=p["episodes"], **quota)
+
+    start = time.perf_counter()
+    try:
+        with bar:
+            result = fd.generate_fetch_dataset(
+                config,
+                args.out,
+                backend=backend,
+                workers=workers,
+                address=args.address,
+                progress=progress,
+                keep_shards=args.keep_shards,
+                minari=args.format == "minari",
+            )
+    except fd.FetchDataError as err:
+        raise UserError(str(err)) from None
+    from environments.datasets import load_meta
+
+    meta = load_meta(result.path)
+    summary = {
+        split: {k: s[k] for k in ("sequences", "episodes_simulated", "yield")}
+        | s["simulated_episodes"]
+        for split, s in meta["statistics"].items()
+    }
+    logger.info("wrote %s in %.1f s", result.path, time.perf_counter() - start)
+    state = f"{result.shards_generated} shards simulated, {result.shards_reused} reused"
+    state = "up to date" if result.up_to_date else state
+    print(f"dataset {result.path} (fetch/{dataset}, sizes {config.sizes}; {state}): {summary}")
+    if args.format == "minari":
+        print(f"Minari export: MINARI_DATASETS_PATH={result.path / 'minari'}, ids "
+              f"gatelord/fetch-{dataset}/{{train,val,test}}-v0")  # fmt: skip
     return 0
 
 
@@ -399,23 +525,29 @@ def build_parser() -> argparse.ArgumentParser:
         "half the sequences; Shepherd as the authors' released generator: every sequence starts "
         "with the cage carried, grasps come in phases, four equal parts (gate never opened; "
         "opened between 30%% and 70%% of the steps, agent starting left / right; sheep caught), "
-        "so the lever is hit in 75%% and the sheep caught in 25%%.",
+        "so the lever is hit in 75%% and the sheep caught in 25%%. Fetch (B.5, D.7, D.8): "
+        "50-step episodes of the distilled data policy plus colored noise of a per-episode "
+        "scale; 'diverse' keeps them whole, 'grasp' / 'grasp-later' cut 25-step windows with "
+        "the first grasp at step 5 / 6-10; sharded, resumable (rerun the same command), "
+        "optionally on Ray.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=GENERATE_TASK_CHOICES)
     p.add_argument(
         "--dataset",
-        choices=("time", "random", "released"),
         default=None,
         help="RRC policy: 'time' (D_time, default) or 'random' (D_random); Shepherd: "
         "'released' (default, as the authors' generator) or 'random' (this toolkit's first "
-        "version: i.i.d. actions, cage not carried at the start)",
+        "version: i.i.d. actions, cage not carried at the start); Fetch: 'diverse' (default; "
+        "12800,6400,6400), 'grasp' (3200,640,640) or 'grasp-later' (640,3200,640; val is the "
+        "generalisation set)",
     )
     p.add_argument("--out", required=True, type=Path, help="dataset folder to write")
     p.add_argument(
         "--sizes",
         type=_sizes,
         default=None,
-        help="TRAIN,VAL,TEST sequences (default: RRC 6400,6400,6400; Shepherd 12800,6400,12800)",
+        help="TRAIN,VAL,TEST sequences (default: RRC 6400,6400,6400; Shepherd 12800,6400,12800; "
+        "Fetch per --dataset)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--steps", type=_positive_int, default=None, help="steps per sequence")
@@ -433,6 +565,63 @@ def build_parser() -> argparse.ArgumentParser:
         "so that the data show the smooth moves and long carry phases of planned actions",
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    fetch = p.add_argument_group("Fetch")
+    fetch.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        help="data policy checkpoint (environments/fetch_policy.py; default "
+        f"{DEFAULT_FETCH_POLICY})",
+    )
+    fetch.add_argument(
+        "--rebuild-policy",
+        action="store_true",
+        help="build the data policy first (fetch_policy.build_policy, into --policy or the "
+        "default path; slow), then generate",
+    )
+    fetch.add_argument(
+        "--grasp-criterion",
+        choices=("contact", "geometric"),
+        default=None,
+        help="'contact' (default: both fingers touch the object, then it rises 1 cm within 5 "
+        "steps) or 'geometric' (supplement B.5: |rel x|, |rel y| < 0.0005, |rel z| < 0.15)",
+    )
+    fetch.add_argument(
+        "--backend", choices=("local", "ray"), default=None,
+        help="'local' (in-process; default with one worker) or 'ray'",
+    )  # fmt: skip
+    fetch.add_argument(
+        "--workers", type=_positive_int, default=None, help="Ray CPUs of a local cluster"
+    )
+    fetch.add_argument("--address", default=None, help="join this Ray cluster (ray start --head)")
+    fetch.add_argument(
+        "--max-episodes",
+        type=_positive_int,
+        default=None,
+        help="grasp datasets: episodes per split at most (default 20 x the split's size); the "
+        "run fails early when the measured yield cannot fill a quota within it",
+    )
+    fetch.add_argument(
+        "--shard-episodes", type=_positive_int, default=None,
+        help="episodes per shard (default 200)",
+    )  # fmt: skip
+    fetch.add_argument(
+        "--noise-scales",
+        type=_float_list,
+        default=None,
+        help="per-episode noise scales, comma-separated (default diverse 0,0.1,0.25,0.5,1; "
+        "grasp sets 0,0.05,0.1,0.2)",
+    )
+    fetch.add_argument(
+        "--format",
+        choices=("npz", "minari"),
+        default=None,
+        help="'npz' (default) or 'minari': also export every split as a Minari dataset under "
+        "OUT/minari (ids gatelord/fetch-DATASET/SPLIT-v0)",
+    )
+    fetch.add_argument(
+        "--keep-shards", action="store_true", help="keep OUT/shards after completion"
+    )
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser(
@@ -611,6 +800,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # MuJoCo's EGL import chatter
     try:
         return args.func(args)
     except KeyboardInterrupt:

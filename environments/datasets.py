@@ -43,6 +43,8 @@ DEFAULT_POLICY = {"rrc": "time", "shepherd": "released"}
 DEFAULT_SIZES = {"rrc": (6400, 6400, 6400), "shepherd": (12800, 6400, 12800)}
 DEFAULT_STEPS = {"rrc": 50, "shepherd": 100}
 EVENTS = {"rrc": ("controlled",), "shepherd": ("gate_open", "cage_carried", "caught", "visible")}
+# Tasks whose datasets this module loads but another module generates (fetch: fetch_data.py).
+LOADABLE_TASKS = (*TASKS, "fetch")
 OBS_DIMS = {"rrc": (rrc.OBS_DIM, rrc.ACT_DIM), "shepherd": (shp.OBS_DIM, shp.ACT_DIM)}
 # Shepherd policy "released" (the default; the authors' released generator, DESIGN.md 5): four
 # equal parts, every sequence starting with the cage carried.
@@ -537,8 +539,10 @@ def load_meta(folder: str | Path) -> dict:
     for key in ("task", "obs_dim", "act_dim", "events", "steps"):
         if key not in meta:
             raise DatasetError(f"{path}: field {key!r} is missing")
-    if meta["task"] not in TASKS:
-        raise DatasetError(f"{path}: field 'task' must be one of {TASKS}, got {meta['task']!r}")
+    if meta["task"] not in LOADABLE_TASKS:
+        raise DatasetError(
+            f"{path}: field 'task' must be one of {LOADABLE_TASKS}, got {meta['task']!r}"
+        )
     return meta
 
 
@@ -584,6 +588,37 @@ def _validate(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
         ev = arrays[name]
         if ev.dtype != np.bool_ or ev.shape != (s, t1):
             fail(name, f"must be bool [S={s}, T+1={t1}], got {ev.dtype} {ev.shape}")
+    if meta["task"] == "fetch":
+        _validate_fetch(arrays, meta, s, t1, fail)
+
+
+def _validate_fetch(arrays: dict[str, np.ndarray], meta: dict, s: int, t1: int, fail) -> None:
+    """Per-sequence arrays of Fetch datasets (environments/fetch_data.py) for exact replay."""
+    for name in ("seed", "window_start"):
+        if name not in arrays:
+            fail(name, "is missing")
+        if arrays[name].shape != (s,) or arrays[name].dtype.kind not in "iu":
+            fail(name, f"must be integer [S={s}], got {arrays[name].dtype} {arrays[name].shape}")
+    if "goal" not in arrays:
+        fail("goal", "is missing")
+    if arrays["goal"].shape != (s, 3) or not np.isfinite(arrays["goal"]).all():
+        fail("goal", f"must be finite [S={s}, 3], got {arrays['goal'].shape}")
+    episode_steps = meta.get("episode_steps", t1 - 1)
+    if (arrays["window_start"] < 0).any() or (
+        arrays["window_start"] + t1 - 1 > episode_steps
+    ).any():
+        fail("window_start", f"must lie in [0, {episode_steps - t1 + 1}]")
+    state_dim = meta.get("state_dim")
+    if "state" in arrays:
+        st = arrays["state"]
+        if st.dtype != np.float32 or st.shape != (s, t1, state_dim) or not np.isfinite(st).all():
+            fail("state", f"must be finite float32 [S={s}, T+1={t1}, {state_dim}], got "
+                 f"{st.dtype} {st.shape}")  # fmt: skip
+    if "episode_actions" in arrays:
+        ea = arrays["episode_actions"]
+        if ea.shape != (s, episode_steps, meta["act_dim"]) or ea.dtype != np.float32:
+            fail("episode_actions", f"must be float32 [S={s}, {episode_steps}, "
+                 f"{meta['act_dim']}], got {ea.dtype} {ea.shape}")  # fmt: skip
 
 
 def load_dataset(

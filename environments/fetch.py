@@ -53,6 +53,7 @@ class FetchIds(NamedTuple):
     welded_body: int
     finger_geoms: tuple[int, int]  # right, left
     object_geom: int
+    finger_qvel: tuple[int, int] = (-1, -1)  # right, left dof addresses (for full_state)
 
     @classmethod
     def of(cls, model: mujoco.MjModel) -> FetchIds:
@@ -85,6 +86,10 @@ class FetchIds(NamedTuple):
             welded_body=welded,
             finger_geoms=tuple(ident(geom, f"robot0:{s}_gripper_finger_link") for s in "rl"),
             object_geom=ident(geom, "object0"),
+            finger_qvel=tuple(
+                int(model.jnt_dofadr[ident(joint, f"robot0:{s}_gripper_finger_joint")])
+                for s in "rl"
+            ),
         )
 
 
@@ -126,6 +131,36 @@ def observe(data: mujoco.MjData, ids: FetchIds, out: np.ndarray | None = None) -
     return out
 
 
+def full_state(
+    model: mujoco.MjModel, data: mujoco.MjData, ids: FetchIds, out: np.ndarray | None = None
+) -> np.ndarray:
+    """The 25-dim state (float64) of ``data``, computed as gymnasium-robotics' ``_get_obs``.
+
+    Positions (0-8) and fingers (9-10) as :func:`observe`; object Euler angles (11-13, the env's
+    ``rotations.mat2euler``), object linear velocity relative to the gripper (14-16), object
+    angular velocity (17-19), gripper linear velocity (20-22) and finger velocities (23-24),
+    all velocities times the step time 0.04 s (site Jacobians ``mj_jacSite`` times ``qvel``).
+    Equal to ``info["state"]`` of :class:`FetchPickAndPlacePOEnv` after the same step.
+    """
+    from gymnasium_robotics.utils.rotations import mat2euler
+
+    out = np.empty(STATE_DIM) if out is None else out
+    observe(data, ids, out[:OBS_DIM])
+    dt = SUBSTEPS * model.opt.timestep
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, None, ids.grip_site)
+    grip_velp = jacp @ data.qvel * dt
+    mujoco.mj_jacSite(model, data, jacp, None, ids.object_site)
+    mujoco.mj_jacSite(model, data, None, jacr, ids.object_site)
+    out[11:14] = mat2euler(data.site_xmat[ids.object_site].reshape(3, 3))
+    out[14:17] = jacp @ data.qvel * dt - grip_velp
+    out[17:20] = jacr @ data.qvel * dt
+    out[20:23] = grip_velp
+    out[23] = data.qvel[ids.finger_qvel[0]] * dt
+    out[24] = data.qvel[ids.finger_qvel[1]] * dt
+    return out
+
+
 def finger_contacts(data: mujoco.MjData, ids: FetchIds) -> tuple[bool, bool]:
     """Whether the right and the left finger geom touch the object (MuJoCo contacts)."""
     right = left = False
@@ -157,10 +192,14 @@ class FetchSimulator:
         mujoco.mj_copyData(copy, self.model, data)
         return copy
 
-    def rollout(self, state: mujoco.MjData, actions: np.ndarray) -> np.ndarray:
+    def rollout(
+        self, state: mujoco.MjData, actions: np.ndarray, *, return_states: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Observations ``[N, H, 11]`` (float64) after each step of ``actions [N, H, 4]``.
 
-        Every candidate starts from ``state``, which is left unchanged.
+        Every candidate starts from ``state``, which is left unchanged. With ``return_states``
+        the result is ``(obs, states)``, ``states [N, H, 25]`` the :func:`full_state` after each
+        step (``info["state"]`` of the env); the observations are the same either way.
         """
         actions = np.asarray(actions)
         if actions.ndim != 3 or actions.shape[-1] != ACT_DIM:
@@ -171,6 +210,7 @@ class FetchSimulator:
         deltas = position_deltas(actions)
         grips = np.clip(actions[..., 3], np.float32(-1.0), np.float32(1.0))
         out = np.empty((n, h, OBS_DIM))
+        states = np.empty((n, h, STATE_DIM)) if return_states else None
         d, m, ids = self._scratch, self.model, self.ids
         for i in range(n):
             mujoco.mj_copyData(d, m, state)
@@ -178,7 +218,9 @@ class FetchSimulator:
                 apply_action(d, ids, deltas[i, t], float(grips[i, t]))
                 mujoco.mj_step(m, d, nstep=SUBSTEPS)
                 observe(d, ids, out[i, t])
-        return out
+                if states is not None:
+                    full_state(m, d, ids, states[i, t])
+        return (out, states) if return_states else out
 
 
 class FetchRollout(NamedTuple):

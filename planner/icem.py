@@ -22,6 +22,9 @@ One ``plan()`` call (one MPC step), with mean ``mu [H, A]`` and std ``sigma [H, 
    * take the E lowest-cost candidates and update ``mu <- alpha mu + (1 - alpha) mean(elites)``,
      ``sigma <- alpha sigma + (1 - alpha) std(elites)``;
 3. return the first action of the lowest-cost sequence seen in any iteration of this call.
+
+``plan(cost_fn, proposals)`` optionally adds caller-made candidates ``[P, H, A]`` (e.g. a
+policy's, as in APEX) to the first iteration's population; without them nothing changes.
 """
 
 from __future__ import annotations
@@ -175,19 +178,32 @@ class ICEM(Optimizer):
             fill = self.center + self._init_std[-1] * self._randn(k, self.act_dim)  # [K, A]
             self._carried = self._clip(torch.cat([kept, fill[:, None]], dim=1))  # [K, H, A]
 
-    def plan(self, cost_fn: CostFn) -> PlanResult:
+    def plan(self, cost_fn: CostFn, proposals: torch.Tensor | None = None) -> PlanResult:
         """Run the iCEM iterations of one MPC step (see the module docstring).
 
         Args:
             cost_fn: Maps ``[N, H, A]`` action sequences to ``[N]`` costs (lower is better).
+            proposals: Optional ``[P, H, A]`` extra candidates (e.g. a policy's), clipped into
+                the bounds and evaluated with the first iteration's population, so they can
+                become elites and the best sequence. None (default) leaves iCEM unchanged; no
+                random numbers are drawn for them.
 
         Returns:
             The :class:`~planner.base.PlanResult`; ``action`` is ``best_seq[0]``.
 
         Raises:
-            ValueError: If ``cost_fn`` returns a tensor that is not ``[N]``.
+            ValueError: If ``cost_fn`` returns a tensor that is not ``[N]``, or ``proposals``
+                is not ``[P, H, A]``.
         """
         cfg = self.config
+        if proposals is not None:
+            proposals = torch.as_tensor(proposals)
+            if proposals.ndim != 3 or proposals.shape[1:] != (self.horizon, self.act_dim):
+                raise ValueError(
+                    f"ICEM.plan: proposals must be [P, H={self.horizon}, A={self.act_dim}], "
+                    f"got {tuple(proposals.shape)}"
+                )
+            proposals = self._clip(proposals.to(device=self.device, dtype=self.dtype))
         if self._planned:
             self._shift()
         std = self._init_std.clone()  # [H, A]
@@ -211,6 +227,8 @@ class ICEM(Optimizer):
             ]
             if carried is not None:
                 parts.append(carried)  # [K, H, A]
+            if proposals is not None and i == 0:
+                parts.append(proposals)  # [P, H, A]
             if cfg.add_mean_last_iter and i == last:
                 parts.append(self._clip(self._mean)[None])  # [1, H, A]
             population = torch.cat(parts) if len(parts) > 1 else parts[0]  # [N_i (+K) (+1), H, A]

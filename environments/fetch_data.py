@@ -1,0 +1,1213 @@
+"""Fetch Pick&Place datasets (supplement B.5, D.7, D.8; DESIGN.md 4 and 5).
+
+Every sequence comes from a 50-step episode of ``FetchPickAndPlacePO-v0`` driven by a *data
+policy*, any callable ``policy(state [B, 25] float64, goal [B, 3]) -> actions [B, 4]`` (an
+object with ``.act`` of that signature, or a checkpoint path that
+:func:`environments.fetch_policy.load_policy` reads, works too). Per episode with seed s:
+``env.reset(seed=s)``, then 50 steps of ``clip(policy(state_t, goal) + sigma * n_t, -1, 1)``
+cast to float32, where ``n [50, 4]`` is colored noise (power 1 / f**3 over time, unit variance,
+``colorednoise``) and sigma is drawn per episode from :data:`NOISE_SCALES` - no noise gives the
+policy's clean reach-grasp-lift, large noise pushes, slides and flicks. Noise, sigma and the
+source come from ``np.random.default_rng([s, 1])``, the env's object and goal from ``s``, so an
+episode is fixed by its seed, and its float32 actions replay it exactly through ``env.step``.
+
+Datasets (:data:`DATASETS`): ``diverse`` - the 50-step episodes unfiltered (D.8), 12.8k / 6.4k /
+6.4k; ``grasp`` - 25-step windows cut from the episodes so that the first grasp lands at window
+step 5 with the object unmoved before it (D.7), 3.2k / 640 / 640; ``grasp-later`` - the same with
+the first grasp at a window step k in [6, 10] (uniform over the feasible k), 640 / 3.2k / 640,
+its ``val`` split being the 3.2k generalisation set. Each (dataset, split) draws its episode seeds
+from its own range (:func:`episode_seed`), so no episode lands in two splits or two datasets.
+
+Per-step flags, aligned with the observations (``flag[:, t]`` is about o_t):
+
+- ``finger_contact``: both finger geoms touch the object (MuJoCo contacts);
+- ``grasped`` (contact criterion, the default): inside a run of ``finger_contact`` whose object
+  rises at least :data:`LIFT_HEIGHT` = 1 cm above its resting height (z of o_0) within
+  :data:`LIFT_STEPS` = 5 steps of the run's first step while the contacts hold; the grasp starts
+  at the run's first step (the lift only confirms it). With ``grasp_criterion="geometric"`` it is
+  the supplement's test instead;
+- ``grasped_geometric``: the supplement's test on o_t: |rel x|, |rel y| < 0.0005 and
+  |rel z| < 0.15 (rel = object - gripper, metres);
+- ``object_moved``: the object has been more than :data:`MOVE_TOLERANCE` = 2 mm from its start
+  position at some o_t' with t' <= t.
+
+Generation is split by episodes into shards of :data:`SHARD_EPISODES` episodes, each written
+atomically (temp file + ``os.replace``) into ``OUT/shards`` with a manifest entry (settings
+hash, first seed, count, sha256). A rerun skips the shards whose entry matches and regenerates
+missing, partial, corrupt or stale ones; the split files and ``meta.json`` (written last) appear
+only when every quota is filled. The grasp datasets generate shards until the quotas are filled
+and fail early when the measured yield says ``max_episodes`` cannot fill them. Shards run
+in-process (``backend="local"``) or as Ray tasks on a local or joined cluster.
+
+Files (the layout of :mod:`environments.datasets`, read by its ``load_dataset``): per split
+``obs`` float32 [S, T+1, 11], ``actions`` float32 [S, T, 4], ``state`` float32 [S, T+1, 25],
+the :data:`EVENTS` bool [S, T+1], ``goal`` [S, 3], ``seed`` [S] (env seed of the episode),
+``window_start`` [S] (0 for ``diverse``), ``first_grasp`` [S] (episode step, -1: none),
+``source`` [S] (index into ``meta["sources"]``), ``noise_scale`` [S], and for the grasp sets
+``episode_actions`` float32 [S, 50, 4], so :func:`replay` re-simulates any sequence with
+``env.step``. ``meta.json`` adds thresholds, noise, seed ranges, versions, generation time and
+per-split statistics (episode categories, first-grasp histogram, geometric vs contact pass
+rate, source shares, yield). CLI: ``gatelord generate --task fetch --dataset grasp --out DIR``.
+
+Symbols: E = episodes, S = sequences, T = steps per sequence (50 or 25), B = batch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import colorednoise
+import numpy as np
+
+from environments import datasets as dsets
+from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
+
+logger = logging.getLogger(__name__)
+
+SPLITS = dsets.SPLITS
+DATASETS = ("diverse", "grasp", "grasp-later")
+DEFAULT_SIZES = {
+    "diverse": (12800, 6400, 6400),
+    "grasp": (3200, 640, 640),
+    "grasp-later": (640, 3200, 640),
+}
+EPISODE_STEPS = 50
+WINDOW_STEPS = 25  # actions per window of the grasp datasets (26 observations)
+GRASP_STEP = {"grasp": (5, 5), "grasp-later": (6, 10)}  # window step of the first grasp (incl.)
+NOISE_BETA = 3.0
+# Per-episode noise scales (std of the colored noise added to the policy's action), drawn
+# uniformly. diverse: clean policy episodes (lifts) up to heavily perturbed ones (pushes, slides,
+# flicks); grasp datasets: small scales, which keep most grasps clean but vary their timing.
+NOISE_SCALES = {
+    "diverse": (0.0, 0.1, 0.25, 0.5, 1.0),
+    "grasp": (0.0, 0.05, 0.1, 0.2),
+    "grasp-later": (0.0, 0.05, 0.1, 0.2),
+}
+LIFT_HEIGHT = 0.01  # m above the resting height (object z at o_0) that confirms a grasp
+LIFT_STEPS = 5  # the lift must come within this many steps of the contact onset
+MOVE_TOLERANCE = 0.002  # m from the start position before the object counts as moved
+GEOMETRIC_XY = 0.0005  # m, supplement B.5: |rel x|, |rel y| below this ...
+GEOMETRIC_Z = 0.15  # m ... and |rel z| below this
+GRASP_CRITERIA = ("contact", "geometric")
+EVENTS = ("grasped", "object_moved", "finger_contact", "grasped_geometric")
+SHARD_EPISODES = 200
+SEED_BLOCK = 10_000_000  # episode seeds per (seed, dataset, split) range
+MAX_EPISODES_FACTOR = 20  # default cap on episodes per split: this many per wanted sequence
+FORMAT_VERSION = 1
+SHARD_FORMAT = 1
+_NOISE_STREAM, _WINDOW_STREAM = 1, 2  # second seed word of the episode's generators
+
+Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+Progress = Callable[[dict], None]
+
+
+class FetchDataError(ValueError):
+    """Bad settings, an unfillable quota or a broken data policy."""
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """One data policy and its share of the episodes.
+
+    Attributes:
+        name: recorded per episode (``source`` indexes ``meta["sources"]``).
+        policy: a callable ``(state [B, 25], goal [B, 3]) -> [B, 4]``, an object with ``.act``
+            of that signature, or a checkpoint path for ``fetch_policy.load_policy`` (loaded
+            once per process, its sha256 part of the settings hash). Callables must pickle for
+            Ray; their ``fingerprint`` attribute (else their qualified name) stands for them in
+            the settings hash, so give one that changes with their behaviour.
+        weight: relative share of the episodes.
+    """
+
+    name: str
+    policy: Any
+    weight: float = 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class FetchDataConfig:
+    """What to generate."""
+
+    dataset: str
+    """``"diverse"``, ``"grasp"`` or ``"grasp-later"``."""
+    sources: tuple[PolicySource, ...]
+    """The data policies (at least one)."""
+    sizes: tuple[int, int, int] | None = None
+    """Sequences in (train, val, test); None takes :data:`DEFAULT_SIZES`."""
+    seed: int = 0
+    """Dataset seed (>= 0); selects the episode seed ranges."""
+    grasp_criterion: str = "contact"
+    """``"contact"`` (finger contacts + lift) or ``"geometric"`` (supplement B.5)."""
+    noise_scales: tuple[float, ...] | None = None
+    """Per-episode noise scales; None takes :data:`NOISE_SCALES` of the dataset."""
+    shard_episodes: int = SHARD_EPISODES
+    """Episodes per shard."""
+    max_episodes: int | None = None
+    """Cap on episodes per split (None: ``MAX_EPISODES_FACTOR`` x the split's size)."""
+    fast_step: bool = True
+    """Step with :class:`FastFetchStep` (tested equal to ``env.step``) instead of ``env.step``."""
+
+    def __post_init__(self):
+        if self.dataset not in DATASETS:
+            raise FetchDataError(f"dataset must be one of {DATASETS}, got {self.dataset!r}")
+        if not self.sources:
+            raise FetchDataError("sources: give at least one PolicySource")
+        names = [s.name for s in self.sources]
+        if len(set(names)) != len(names) or not all(s.weight > 0 for s in self.sources):
+            raise FetchDataError(f"sources need unique names and weights > 0, got {self.sources}")
+        sizes = DEFAULT_SIZES[self.dataset] if self.sizes is None else tuple(self.sizes)
+        if len(sizes) != 3 or not all(isinstance(s, int) and s >= 1 for s in sizes):
+            raise FetchDataError(f"sizes must be three integers >= 1, got {self.sizes!r}")
+        object.__setattr__(self, "sizes", sizes)
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise FetchDataError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if self.grasp_criterion not in GRASP_CRITERIA:
+            raise FetchDataError(
+                f"grasp_criterion must be one of {GRASP_CRITERIA}, got {self.grasp_criterion!r}"
+            )
+        scales = NOISE_SCALES[self.dataset] if self.noise_scales is None else self.noise_scales
+        scales = tuple(float(s) for s in scales)
+        if not scales or not all(math.isfinite(s) and s >= 0 for s in scales):
+            raise FetchDataError(f"noise_scales must be finite numbers >= 0, got {scales}")
+        object.__setattr__(self, "noise_scales", scales)
+        if self.shard_episodes < 1:
+            raise FetchDataError(f"shard_episodes must be >= 1, got {self.shard_episodes}")
+        for split, size in zip(SPLITS, sizes, strict=True):
+            cap = self.episode_cap(split)
+            if cap > SEED_BLOCK:
+                raise FetchDataError(f"max_episodes must be <= {SEED_BLOCK}, got {cap}")
+            if size > cap:
+                raise FetchDataError(
+                    f"{self.dataset}/{split}: {size} sequences need at least {size} episodes "
+                    f"(one sequence per episode), but max_episodes is {cap}"
+                )
+
+    @property
+    def windowed(self) -> bool:
+        """Whether sequences are 25-step grasp windows (not whole episodes)."""
+        return self.dataset != "diverse"
+
+    def episode_cap(self, split: str) -> int:
+        """Most episodes that ``split`` may simulate."""
+        size = self.sizes[SPLITS.index(split)]
+        if not self.windowed:
+            return size
+        return MAX_EPISODES_FACTOR * size if self.max_episodes is None else self.max_episodes
+
+
+def episode_seed(seed: int, dataset: str, split: str, i: int) -> int:
+    """The env seed of episode ``i`` of (``dataset``, ``split``) of dataset seed ``seed``.
+
+    ``SEED_BLOCK * (9 seed + 3 d + s) + i`` with d, s the indices of the dataset in
+    :data:`DATASETS` and of the split in ``SPLITS``: disjoint ranges of 10^7 seeds.
+    """
+    slot = 3 * DATASETS.index(dataset) + SPLITS.index(split)
+    return SEED_BLOCK * (9 * seed + slot) + i
+
+
+# --- flags ---------------------------------------------------------------------------------
+def object_moved(obs: np.ndarray, tolerance: float = MOVE_TOLERANCE) -> np.ndarray:
+    """``[E, T+1]`` bool: the object has been more than ``tolerance`` m from its start by o_t."""
+    obj = obs[..., 3:6]
+    far = np.linalg.norm(obj - obj[:, :1], axis=-1) > tolerance
+    return np.logical_or.accumulate(far, axis=1)
+
+
+def geometric_grasps(obs: np.ndarray) -> np.ndarray:
+    """``[E, T+1]`` bool: the supplement's grasp test on o_t (see the module docstring)."""
+    rel = obs[..., 6:9]
+    return (
+        (np.abs(rel[..., 0]) < GEOMETRIC_XY)
+        & (np.abs(rel[..., 1]) < GEOMETRIC_XY)
+        & (np.abs(rel[..., 2]) < GEOMETRIC_Z)
+    )
+
+
+def contact_grasps(
+    obs: np.ndarray,
+    contact: np.ndarray,
+    lift_height: float = LIFT_HEIGHT,
+    lift_steps: int = LIFT_STEPS,
+) -> np.ndarray:
+    """``[E, T+1]`` bool: both fingers touch the object in a run that lifts it.
+
+    Args:
+        obs: ``[E, T+1, 11]`` observations.
+        contact: ``[E, T+1]`` both finger geoms touch the object.
+        lift_height: metres above the object's z at o_0 that confirm the grasp.
+        lift_steps: the lift must come at most this many steps after the run's first step.
+    """
+    z = obs[..., 5]
+    lifted = z - z[:, :1] >= lift_height
+    out = np.zeros_like(contact, dtype=bool)
+    steps = contact.shape[1]
+    for e, t in zip(*np.nonzero(contact & ~np.pad(contact, ((0, 0), (1, 0)))[:, :-1]), strict=True):
+        end = t
+        while end + 1 < steps and contact[e, end + 1]:
+            end += 1
+        if lifted[e, t : min(end, t + lift_steps) + 1].any():
+            out[e, t : end + 1] = True
+    return out
+
+
+def episode_flags(
+    obs: np.ndarray, contacts: np.ndarray, criterion: str = "contact"
+) -> dict[str, np.ndarray]:
+    """The per-step flags :data:`EVENTS` of episodes, each ``[E, T+1]`` bool.
+
+    Args:
+        obs: ``[E, T+1, 11]`` observations.
+        contacts: ``[E, T+1, 2]`` right and left finger touch the object.
+        criterion: which test ``grasped`` follows (:data:`GRASP_CRITERIA`).
+    """
+    both = contacts.all(axis=-1)
+    geometric = geometric_grasps(obs)
+    grasped = contact_grasps(obs, both) if criterion == "contact" else geometric
+    return {
+        "grasped": grasped,
+        "object_moved": object_moved(obs),
+        "finger_contact": both,
+        "grasped_geometric": geometric,
+    }
+
+
+def first_true(flags: np.ndarray) -> np.ndarray:
+    """``[E]`` index of the first true step per row, -1 where there is none."""
+    return np.where(flags.any(axis=1), flags.argmax(axis=1), -1)
+
+
+def window_starts(
+    grasped: np.ndarray, moved: np.ndarray, seeds: np.ndarray, dataset: str
+) -> np.ndarray:
+    """``[E]`` start of each episode's window (-1: the episode yields none).
+
+    A window of ``WINDOW_STEPS`` steps must hold the episode's first grasp at a window step k
+    in ``GRASP_STEP[dataset]``, the object unmoved before the grasp; k is drawn uniformly from
+    the feasible ones with ``np.random.default_rng([seed, 2])``.
+    """
+    lo, hi = GRASP_STEP[dataset]
+    steps = grasped.shape[1] - 1
+    first = first_true(grasped)
+    out = np.full(len(first), -1, dtype=np.int64)
+    for e, t in enumerate(first):
+        if t < lo or moved[e, t - 1]:
+            continue
+        ks = [k for k in range(lo, hi + 1) if 0 <= t - k <= steps - WINDOW_STEPS]
+        if ks:
+            k = ks[np.random.default_rng([int(seeds[e]), _WINDOW_STREAM]).integers(len(ks))]
+            out[e] = t - k
+    return out
+
+
+# --- episodes ------------------------------------------------------------------------------
+class FastFetchStep:
+    """``env.step`` without the reward, goal and info bookkeeping; the same numbers.
+
+    Sets ctrl and mocap as the env's ``_set_action`` (:func:`environments.fetch.apply_action`),
+    runs the 20 substeps and computes the 25-dim state as its ``_get_obs``
+    (:func:`environments.fetch.full_state`); ``tests/environments/test_fetch_data.py`` checks it
+    bit for bit against ``env.step`` for float32 actions.
+    """
+
+    def __init__(self, env):
+        self.env = env.unwrapped
+        self.model, self.data, self.ids = self.env.mj_model, self.env.mj_data, self.env.ids
+        self.substeps = self.env._inner.n_substeps
+
+    def step(self, action: np.ndarray, state_out: np.ndarray) -> tuple[bool, bool]:
+        """Apply ``action [4]`` (float32); write the state into ``state_out [25]``.
+
+        Returns:
+            (right, left) finger contacts with the object.
+        """
+        import mujoco
+
+        from environments import fetch
+
+        grip = float(np.clip(action[3], np.float32(-1.0), np.float32(1.0)))
+        fetch.apply_action(self.data, self.ids, fetch.position_deltas(action), grip)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        fetch.full_state(self.model, self.data, self.ids, state_out)
+        return fetch.finger_contacts(self.data, self.ids)
+
+
+def colored_noise(rng: np.random.Generator, steps: int = EPISODE_STEPS) -> np.ndarray:
+    """``[T, 4]`` unit-variance colored noise, power 1 / f**NOISE_BETA along time."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
+        noise = colorednoise.powerlaw_psd_gaussian(NOISE_BETA, (ACT_DIM, steps), random_state=rng)
+    return np.ascontiguousarray(noise.T)
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One shard of episodes: seeds ``first_seed .. first_seed + count - 1``."""
+
+    split: str
+    index: int
+    first_seed: int
+    count: int
+    sources: tuple[PolicySource, ...]
+    noise_scales: tuple[float, ...]
+    fast_step: bool = True
+
+    @property
+    def name(self) -> str:
+        """File stem of the shard."""
+        return f"{self.split}-{self.index:05d}"
+
+
+_WORKER: dict[str, Any] = {}  # per process: the env, its fast step, loaded policies
+
+
+def _worker_env():
+    if "env" not in _WORKER:
+        from environments.fetch import FetchPickAndPlacePOEnv
+
+        env = FetchPickAndPlacePOEnv()
+        _WORKER["env"], _WORKER["fast"] = env, FastFetchStep(env)
+    return _WORKER["env"], _WORKER["fast"]
+
+
+def resolve_policy(policy: Any) -> Policy:
+    """The callable of a policy, an object with ``.act`` or a checkpoint path (cached)."""
+    if isinstance(policy, str | os.PathLike):
+        key = f"policy:{os.fspath(policy)}"
+        if key not in _WORKER:
+            from environments.fetch_policy import load_policy
+
+            loaded = load_policy(policy)
+            _WORKER[key] = loaded[0] if isinstance(loaded, tuple) else loaded
+        policy = _WORKER[key]
+    act = getattr(policy, "act", None)
+    if callable(act):
+        return act
+    if not callable(policy):
+        raise FetchDataError(f"a data policy must be callable or have .act, got {policy!r}")
+    return policy
+
+
+def run_episode(env, fast: FastFetchStep | None, policy: Policy, seed: int, noise: np.ndarray):
+    """One episode: ``(state [T+1, 25], actions [T, 4] float32, goal [3], contacts [T+1, 2])``.
+
+    Args:
+        env: a ``FetchPickAndPlacePOEnv``.
+        fast: its :class:`FastFetchStep`, or None to use ``env.step``.
+        policy: the data policy.
+        seed: env seed.
+        noise: ``[T, 4]`` noise added to the policy's actions (already scaled).
+    """
+    steps = len(noise)
+    state = np.empty((steps + 1, STATE_DIM))
+    contacts = np.empty((steps + 1, 2), dtype=bool)
+    actions = np.empty((steps, ACT_DIM), dtype=np.float32)
+    _, info = env.reset(seed=seed)
+    state[0], goal, contacts[0] = info["state"], info["goal"], info["contacts"]
+    for t in range(steps):
+        out = np.asarray(policy(state[t][None], goal[None]), dtype=np.float64)
+        if out.shape != (1, ACT_DIM) or not np.isfinite(out).all():
+            raise FetchDataError(
+                f"the data policy must return finite actions [B=1, {ACT_DIM}], got "
+                f"{out.shape} {out.ravel()[:8].tolist()}"
+            )
+        actions[t] = np.clip(out[0] + noise[t], -1.0, 1.0)
+        if fast is not None:
+            contacts[t + 1] = fast.step(actions[t], state[t + 1])
+        else:
+            _, _, _, _, info = env.step(actions[t])
+            state[t + 1], contacts[t + 1] = info["state"], info["contacts"]
+    return state, actions, goal, contacts
+
+
+def generate_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
+    """Simulate the episodes of one shard (in this process, with its cached env).
+
+    Returns:
+        ``state [E, 51, 25]`` float64, ``actions [E, 50, 4]`` float32, ``goal [E, 3]``,
+        ``contacts [E, 51, 2]`` bool, ``seed [E]``, ``source [E]`` (index into
+        ``spec.sources``), ``noise_scale [E]`` and ``seconds`` (compute time).
+    """
+    start = time.perf_counter()
+    env, fast = _worker_env()
+    policies = [resolve_policy(s.policy) for s in spec.sources]
+    weights = np.array([s.weight for s in spec.sources], dtype=np.float64)
+    weights /= weights.sum()
+    out = {
+        "state": np.empty((spec.count, EPISODE_STEPS + 1, STATE_DIM)),
+        "actions": np.empty((spec.count, EPISODE_STEPS, ACT_DIM), dtype=np.float32),
+        "goal": np.empty((spec.count, 3)),
+        "contacts": np.empty((spec.count, EPISODE_STEPS + 1, 2), dtype=bool),
+        "seed": np.arange(spec.first_seed, spec.first_seed + spec.count, dtype=np.int64),
+        "source": np.empty(spec.count, dtype=np.int16),
+        "noise_scale": np.empty(spec.count, dtype=np.float32),
+    }
+    for i, seed in enumerate(out["seed"].tolist()):
+        rng = np.random.default_rng([seed, _NOISE_STREAM])
+        k = int(rng.choice(len(policies), p=weights))
+        sigma = float(spec.noise_scales[rng.integers(len(spec.noise_scales))])
+        noise = sigma * colored_noise(rng)
+        episode = run_episode(env, fast if spec.fast_step else None, policies[k], seed, noise)
+        for name, value in zip(("state", "actions", "goal", "contacts"), episode, strict=True):
+            out[name][i] = value
+        out["source"][i], out["noise_scale"][i] = k, sigma
+    out["seconds"] = np.array(time.perf_counter() - start)
+    return out
+
+
+def _ray_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
+    """Ray task body: one torch thread, then :func:`generate_shard`."""
+    import torch
+
+    torch.set_num_threads(1)
+    return generate_shard(spec)
+
+
+# --- shard store ---------------------------------------------------------------------------
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+
+    _atomic_write(path, write)
+
+
+def _write_json(path: Path, value: dict) -> None:
+    _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(value, indent=2)))
+
+
+class _ShardStore:
+    """The ``shards`` folder: shard files and ``manifest.json``."""
+
+    def __init__(self, folder: Path, settings: str):
+        self.folder, self.settings = folder, settings
+        folder.mkdir(parents=True, exist_ok=True)
+        for tmp in folder.glob(".*.tmp-*"):
+            logger.warning("removing the partial file %s of an interrupted run", tmp)
+            tmp.unlink()
+        path = folder / "manifest.json"
+        try:
+            self.entries = json.loads(path.read_text())["shards"] if path.exists() else {}
+        except (json.JSONDecodeError, KeyError, TypeError):
+            logger.warning("%s is unreadable; checking every shard again", path)
+            self.entries = {}
+        self.reused = self.generated = 0
+
+    def valid(self, spec: ShardSpec) -> bool:
+        """Whether the shard of ``spec`` is on disk, complete and made with these settings."""
+        path, entry = self.folder / f"{spec.name}.npz", self.entries.get(spec.name)
+        if not path.exists():
+            return False
+        if entry is None:
+            logger.warning("shard %s is partial (no manifest entry); regenerating it", path.name)
+            return False
+        wanted = {"settings": self.settings, "first_seed": spec.first_seed, "count": spec.count}
+        if any(entry.get(k) != v for k, v in wanted.items()):
+            logger.warning("shard %s is stale (other settings); regenerating it", path.name)
+            return False
+        if _sha256(path) != entry.get("sha256"):
+            logger.warning("shard %s is corrupt (sha256 mismatch); regenerating it", path.name)
+            return False
+        return True
+
+    def load(self, spec: ShardSpec) -> dict[str, np.ndarray]:
+        """The arrays of a valid shard."""
+        with np.load(self.folder / f"{spec.name}.npz", allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+
+    def save(self, spec: ShardSpec, arrays: dict[str, np.ndarray]) -> None:
+        """Write a shard atomically, then its manifest entry."""
+        path = self.folder / f"{spec.name}.npz"
+        self.entries.pop(spec.name, None)
+        _write_npz(path, arrays)
+        self.entries[spec.name] = {
+            "settings": self.settings,
+            "first_seed": spec.first_seed,
+            "count": spec.count,
+            "sha256": _sha256(path),
+            "seconds": float(arrays["seconds"]),
+        }
+        _write_json(self.folder / "manifest.json", {"format": SHARD_FORMAT, "shards": self.entries})
+        self.generated += 1
+
+
+# --- executors -----------------------------------------------------------------------------
+class _LocalExecutor:
+    """Runs shards one after another in this process."""
+
+    capacity = 1
+
+    def __init__(self):
+        self.queue: list[ShardSpec] = []
+
+    def submit(self, spec: ShardSpec) -> None:
+        self.queue.append(spec)
+
+    def inflight(self, split: str | None = None) -> int:
+        return sum(split is None or s.split == split for s in self.queue)
+
+    def next_done(self) -> tuple[ShardSpec, dict]:
+        spec = self.queue.pop(0)
+        return spec, generate_shard(spec)
+
+    def drop(self, split: str) -> None:
+        self.queue = [s for s in self.queue if s.split != split]
+
+    def close(self) -> None:
+        self.queue.clear()
+
+
+class _RayExecutor:
+    """Runs shards as Ray core tasks (one CPU each) on a local or a joined cluster."""
+
+    def __init__(self, workers: int, address: str | None):
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        import ray
+
+        self.ray = ray
+        self.started = not ray.is_initialized()
+        if self.started:
+            env_vars = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+            env_vars |= {"RAY_USAGE_STATS_ENABLED": "0", "MUJOCO_GL": "egl"}
+            kwargs = {"address": address} if address else {"num_cpus": workers}
+            ray.init(
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.WARNING,
+                runtime_env={"env_vars": env_vars},
+                **kwargs,
+            )
+        cpus = int(ray.cluster_resources().get("CPU", workers))
+        self.capacity = 2 * max(1, cpus if address else workers)
+        self.task = ray.remote(num_cpus=1, max_retries=1)(_ray_shard)
+        self.refs: dict[Any, ShardSpec] = {}
+
+    def submit(self, spec: ShardSpec) -> None:
+        self.refs[self.task.remote(spec)] = spec
+
+    def inflight(self, split: str | None = None) -> int:
+        return sum(split is None or s.split == split for s in self.refs.values())
+
+    def next_done(self) -> tuple[ShardSpec, dict]:
+        (ref,), _ = self.ray.wait(list(self.refs), num_returns=1)
+        spec = self.refs.pop(ref)
+        return spec, self.ray.get(ref)
+
+    def drop(self, split: str) -> None:
+        for ref, spec in list(self.refs.items()):
+            if spec.split == split:
+                self.ray.cancel(ref, force=True)
+                del self.refs[ref]
+
+    def close(self) -> None:
+        for ref in self.refs:
+            self.ray.cancel(ref, force=True)
+        self.refs.clear()
+        if self.started:
+            self.ray.shutdown()
+
+
+# --- the driver ----------------------------------------------------------------------------
+def _fingerprint(policy: Any) -> str:
+    if isinstance(policy, str | os.PathLike):
+        path = Path(policy)
+        if not path.is_file():
+            raise FetchDataError(f"data policy checkpoint {path} does not exist")
+        return "sha256:" + _sha256(path)
+    fingerprint = getattr(policy, "fingerprint", None)
+    if fingerprint is not None:
+        return str(fingerprint)
+    kind = policy if isinstance(policy, type) or callable(policy) else type(policy)
+    name = getattr(kind, "__qualname__", type(kind).__qualname__)
+    return f"{getattr(kind, '__module__', '?')}.{name}"
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import version
+
+    out = {}
+    for pkg in ("mujoco", "gymnasium_robotics", "gymnasium", "numpy", "colorednoise"):
+        try:
+            out[pkg] = version(pkg.replace("_", "-"))
+        except Exception:  # noqa: BLE001 - a package without metadata
+            out[pkg] = "unknown"
+    return out
+
+
+def _shard_settings(config: FetchDataConfig) -> tuple[str, dict]:
+    """Hash of what determines a shard's content besides its seeds."""
+    spec = {
+        "shard_format": SHARD_FORMAT,
+        "steps": EPISODE_STEPS,
+        "noise_beta": NOISE_BETA,
+        "noise_scales": list(config.noise_scales),
+        "sources": [
+            {"name": s.name, "weight": s.weight, "fingerprint": _fingerprint(s.policy)}
+            for s in config.sources
+        ],
+        "versions": _versions(),
+    }
+    text = json.dumps(spec, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16], spec
+
+
+@dataclass
+class _SplitState:
+    name: str
+    quota: int
+    cap: int
+    done: dict[int, np.ndarray] = field(default_factory=dict)  # shard -> window starts [E]
+    next_index: int = 0
+    seconds: float = 0.0
+
+    def prefix(self) -> tuple[int, int, int]:
+        """(shards, episodes, windows) of the contiguous completed prefix."""
+        k = episodes = windows = 0
+        while k in self.done:
+            episodes += len(self.done[k])
+            windows += int((self.done[k] >= 0).sum())
+            k += 1
+        return k, episodes, windows
+
+    def filled(self) -> bool:
+        return self.prefix()[2] >= self.quota
+
+    def measured(self) -> tuple[int, int]:
+        """(episodes, windows) over all completed shards."""
+        eps = sum(len(w) for w in self.done.values())
+        return eps, int(sum((w >= 0).sum() for w in self.done.values()))
+
+
+@dataclass(frozen=True)
+class FetchDataResult:
+    """What :func:`generate_fetch_dataset` did."""
+
+    path: Path
+    shards_generated: int
+    shards_reused: int
+    episodes: dict[str, int]
+    seconds: float
+    up_to_date: bool = False
+
+
+def _spec(config: FetchDataConfig, split: str, index: int) -> ShardSpec:
+    e = config.shard_episodes
+    count = e if config.windowed else min(e, config.sizes[SPLITS.index(split)] - index * e)
+    return ShardSpec(
+        split=split,
+        index=index,
+        first_seed=episode_seed(config.seed, config.dataset, split, index * e),
+        count=count,
+        sources=config.sources,
+        noise_scales=config.noise_scales,
+        fast_step=config.fast_step,
+    )
+
+
+def _windows(config: FetchDataConfig, arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """``[E]`` window start per episode (diverse: 0 for every episode)."""
+    if not config.windowed:
+        return np.zeros(len(arrays["seed"]), dtype=np.int64)
+    obs = arrays["state"][..., :OBS_DIM]
+    flags = episode_flags(obs, arrays["contacts"], config.grasp_criterion)
+    return window_starts(flags["grasped"], flags["object_moved"], arrays["seed"], config.dataset)
+
+
+def _want_more(config: FetchDataConfig, st: _SplitState, inflight: int) -> bool:
+    if st.filled() or st.next_index * config.shard_episodes >= st.cap:
+        return False
+    if not config.windowed:
+        return st.next_index * config.shard_episodes < st.quota
+    eps, wins = st.measured()
+    rate = wins / eps if eps else 1.0  # optimistic until the first shard is in
+    expected = st.measured()[1] + rate * inflight * config.shard_episodes
+    return expected < st.quota
+
+
+def _check_yield(config: FetchDataConfig, st: _SplitState) -> None:
+    """Fail early when the measured yield says the cap cannot fill the quota."""
+    eps, wins = st.measured()
+    need = st.quota - wins
+    if need <= 0 or eps < min(2 * config.shard_episodes, st.cap):
+        return
+    rate_hi = (wins + 3) / eps  # optimistic (0 of n: the rule of three's 95% bound)
+    expected = eps + need / rate_hi
+    if expected > st.cap or (eps >= st.cap and need > 0):
+        about = math.ceil(st.quota * eps / max(wins, 1))
+        raise FetchDataError(
+            f"{config.dataset}/{st.name}: {wins} windows from {eps} episodes "
+            f"(yield {wins / eps:.3f}); {st.quota} need about {about}"
+            f" episodes, more than max_episodes {st.cap}. Raise max_episodes, use smaller noise "
+            f"scales or another policy (criterion {config.grasp_criterion!r})"
+        )
+
+
+def generate_fetch_dataset(
+    config: FetchDataConfig,
+    out: str | Path,
+    *,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    progress: Progress | None = None,
+    keep_shards: bool = False,
+    minari: bool = False,
+) -> FetchDataResult:
+    """Generate (or resume) a Fetch dataset folder ``out``.
+
+    Args:
+        config: what to generate.
+        out: the dataset folder; its ``shards`` subfolder holds the work in progress.
+        backend: ``"local"`` (in-process) or ``"ray"``.
+        workers: Ray CPUs of a local cluster.
+        address: join this Ray cluster instead of starting one.
+        progress: called after every shard with ``sequences``, ``wanted``, ``episodes``,
+            ``quota`` ({split: [have, wanted]}) and ``shard``.
+        keep_shards: keep ``out/shards`` after the dataset is complete.
+        minari: also export every split with :func:`export_minari`.
+
+    Returns:
+        A :class:`FetchDataResult`.
+
+    Raises:
+        FetchDataError: bad output folder, a quota that ``max_episodes`` cannot fill, or a
+            broken policy.
+    """
+    if backend not in ("local", "ray"):
+        raise FetchDataError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if workers < 1:
+        raise FetchDataError(f"workers must be >= 1, got {workers}")
+    out = Path(out)
+    _check_folder(out)
+    for tmp in out.glob(".*.tmp-*"):
+        tmp.unlink()
+    settings, settings_spec = _shard_settings(config)
+    spec_hash = _dataset_hash(config, settings)
+    start = time.perf_counter()
+    if _up_to_date(out, spec_hash):
+        logger.info("%s is complete and up to date (spec %s)", out, spec_hash)
+        if minari:
+            export_minari(out)
+        return FetchDataResult(out, 0, 0, {}, 0.0, up_to_date=True)
+    (out / "meta.json").unlink(missing_ok=True)  # from here on the folder is not complete
+    store = _ShardStore(out / "shards", settings)
+    states = {
+        split: _SplitState(split, size, config.episode_cap(split))
+        for split, size in zip(SPLITS, config.sizes, strict=True)
+    }
+    executor = _RayExecutor(workers, address) if backend == "ray" else _LocalExecutor()
+    try:
+        _run_shards(config, store, states, executor, progress)
+    finally:
+        executor.close()
+    gen_seconds = time.perf_counter() - start
+    stats, episodes = {}, {}
+    for split, st in states.items():
+        arrays, stats[split] = _assemble(config, store, st)
+        _write_npz(out / f"{split}.npz", arrays)
+        episodes[split] = stats[split]["episodes_simulated"]
+    meta = _meta(config, spec_hash, settings, settings_spec, stats, gen_seconds, states)
+    _write_json(out / "meta.json", meta)
+    dsets.load_dataset(out)  # the files read back through the project's loader
+    if not keep_shards:
+        shutil.rmtree(out / "shards", ignore_errors=True)
+    if minari:
+        export_minari(out)
+    seconds = time.perf_counter() - start
+    logger.info("wrote %s in %.1f s (%d shards simulated, %d reused)", out, seconds,
+                store.generated, store.reused)  # fmt: skip
+    return FetchDataResult(out, store.generated, store.reused, episodes, seconds)
+
+
+def _run_shards(config, store: _ShardStore, states: dict[str, _SplitState], executor, progress):
+    def record(spec: ShardSpec, arrays: dict[str, np.ndarray]) -> None:
+        st = states[spec.split]
+        st.done[spec.index] = _windows(config, arrays)
+        st.seconds += float(arrays["seconds"])
+        if progress is not None:
+            have = {s: [min(x.prefix()[2], x.quota), x.quota] for s, x in states.items()}
+            progress({
+                "sequences": sum(h for h, _ in have.values()),
+                "wanted": sum(config.sizes),
+                "episodes": sum(x.measured()[0] for x in states.values()),
+                "quota": have,
+                "shard": spec.name,
+            })  # fmt: skip
+        if st.filled():
+            executor.drop(spec.split)
+        elif config.windowed:
+            _check_yield(config, st)
+
+    while True:
+        submitted = True
+        while submitted and executor.inflight() < executor.capacity:
+            submitted = False
+            for st in sorted(states.values(), key=lambda s: s.measured()[1] / s.quota):
+                if _want_more(config, st, executor.inflight(st.name)):
+                    spec = _spec(config, st.name, st.next_index)
+                    st.next_index += 1
+                    submitted = True
+                    if store.valid(spec):
+                        store.reused += 1
+                        record(spec, store.load(spec))
+                    else:
+                        executor.submit(spec)
+                    break
+        if executor.inflight() == 0:
+            break
+        spec, arrays = executor.next_done()
+        if states[spec.split].filled():
+            continue  # a late shard of a split that is already full
+        store.save(spec, arrays)
+        record(spec, arrays)
+    for st in states.values():
+        if not st.filled():
+            eps, wins = st.measured()
+            raise FetchDataError(
+                f"{config.dataset}/{st.name}: only {wins} of {st.quota} windows from {eps} "
+                f"episodes (the max_episodes cap is {st.cap}); raise max_episodes"
+            )
+
+
+def _categories(flags: dict[str, np.ndarray], contacts: np.ndarray) -> dict[str, float]:
+    """Fractions of episodes: grasp and lift / push or slide / untouched / other."""
+    grasp = contact_grasps(flags["obs"], flags["finger_contact"]).any(axis=1)
+    moved = flags["object_moved"][:, -1]
+    touched = contacts.any(axis=(1, 2))
+    cats = {
+        "grasp_lift": grasp,
+        "push_slide": moved & ~grasp,
+        "untouched": ~moved & ~touched & ~grasp,
+    }
+    cats["other"] = ~(cats["grasp_lift"] | cats["push_slide"] | cats["untouched"])
+    n = max(len(moved), 1)
+    return {k: float(v.sum() / n) for k, v in cats.items()}
+
+
+def _assemble(config: FetchDataConfig, store: _ShardStore, st: _SplitState):
+    """The split's arrays (first ``quota`` sequences in shard order) and statistics."""
+    shards, _, _ = st.prefix()
+    parts, all_stats = [], {"first": [], "cats": [], "geo": [], "source": [], "eps": 0}
+    need = st.quota
+    for k in range(shards):
+        spec = _spec(config, st.name, k)
+        arrays = store.load(spec)
+        obs = arrays["state"][..., :OBS_DIM]
+        flags = episode_flags(obs, arrays["contacts"], config.grasp_criterion)
+        flags["obs"] = obs
+        starts = st.done[k]
+        all_stats["eps"] += len(starts)
+        all_stats["first"].append(first_true(flags["grasped"]))
+        all_stats["cats"].append((flags, arrays["contacts"]))
+        all_stats["source"].append(arrays["source"])
+        keep = np.nonzero(starts >= 0)[0][:need]
+        need -= len(keep)
+        parts.append(_sequences(config, arrays, flags, keep, starts[keep]))
+        if need == 0:
+            break
+    data = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    return data, _statistics(config, st, data, all_stats)
+
+
+def _sequences(config, arrays, flags, keep: np.ndarray, starts: np.ndarray) -> dict:
+    length = WINDOW_STEPS if config.windowed else EPISODE_STEPS
+    obs_idx = starts[:, None] + np.arange(length + 1)  # [S, T+1]
+    act_idx = starts[:, None] + np.arange(length)  # [S, T]
+    rows = keep[:, None]
+    out = {
+        "obs": arrays["state"][rows, obs_idx, :OBS_DIM].astype(np.float32),
+        "actions": arrays["actions"][rows, act_idx],
+        "state": arrays["state"][rows, obs_idx].astype(np.float32),
+        **{name: flags[name][rows, obs_idx] for name in EVENTS},
+        "goal": arrays["goal"][keep],
+        "seed": arrays["seed"][keep],
+        "window_start": starts.astype(np.int64),
+        "first_grasp": first_true(flags["grasped"][keep]),
+        "source": arrays["source"][keep],
+        "noise_scale": arrays["noise_scale"][keep],
+    }
+    if config.windowed:
+        out["episode_actions"] = arrays["actions"][keep]
+    return out
+
+
+def _histogram(first: np.ndarray) -> dict[str, int]:
+    """Counts of first-grasp steps (``"none"``: episodes without a grasp)."""
+    values, counts = np.unique(first, return_counts=True)
+    return {("none" if v < 0 else str(v)): int(c) for v, c in zip(values, counts, strict=True)}
+
+
+def _statistics(config, st: _SplitState, data: dict, acc: dict) -> dict:
+    flags = {k: np.concatenate([f[k] for f, _ in acc["cats"]]) for k in (*EVENTS, "obs")}
+    contacts = np.concatenate([c for _, c in acc["cats"]])
+    first = np.concatenate(acc["first"])
+    hist = _histogram(first)
+    contact = contact_grasps(flags["obs"], flags["finger_contact"])
+    with_grasp = contact.any(axis=1)
+    geo_during = (contact & flags["grasped_geometric"]).any(axis=1)
+    held = flags["obs"][..., 6:8][contact]
+    names = [s.name for s in config.sources]
+    sources = np.concatenate(acc["source"])
+    n = len(data["seed"])
+    return {
+        "sequences": n,
+        "episodes_simulated": st.measured()[0],
+        "episodes_considered": int(acc["eps"]),
+        "yield": float(st.measured()[1] / max(st.measured()[0], 1)),
+        "simulated_episodes": _categories(flags, contacts),
+        "first_grasp_histogram": hist,
+        "grasp_criterion": config.grasp_criterion,
+        "geometric_vs_contact": {
+            "contact_grasp_episodes": int(with_grasp.sum()),
+            "geometric_pass_episodes": int(geo_during.sum()),
+            "pass_rate": float(geo_during.sum() / max(with_grasp.sum(), 1)),
+            "geometric_any_episodes": int(flags["grasped_geometric"].any(axis=1).sum()),
+            "median_abs_rel_xy_m_while_grasped": (
+                float(np.median(np.abs(held))) if held.size else None
+            ),
+        },
+        "source_share_simulated": {
+            name: float((sources == i).mean()) for i, name in enumerate(names)
+        },
+        "source_share": {name: float((data["source"] == i).mean()) for i, name in enumerate(names)},
+        "noise_scale_share": {
+            str(s): float(np.isclose(data["noise_scale"], s).mean()) for s in config.noise_scales
+        },
+        "sequences_with_grasp": float(data["grasped"].any(axis=1).mean()),
+        "first_grasp_in_window_histogram": _histogram(first_true(data["grasped"])),
+        "compute_seconds": st.seconds,
+    }
+
+
+def _dataset_hash(config: FetchDataConfig, settings: str) -> str:
+    spec = {
+        "format": FORMAT_VERSION,
+        "dataset": config.dataset,
+        "shards": settings,
+        "sizes": config.sizes,
+        "seed": config.seed,
+        "criterion": config.grasp_criterion,
+        "shard_episodes": config.shard_episodes,
+        "thresholds": [LIFT_HEIGHT, LIFT_STEPS, MOVE_TOLERANCE, GEOMETRIC_XY, GEOMETRIC_Z],
+        "window": [WINDOW_STEPS, GRASP_STEP.get(config.dataset)],
+    }
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _meta(config, spec_hash, settings, settings_spec, stats, seconds, states) -> dict:
+    steps = WINDOW_STEPS if config.windowed else EPISODE_STEPS
+    ranges = {
+        split: [episode_seed(config.seed, config.dataset, split, 0),
+                episode_seed(config.seed, config.dataset, split, st.cap - 1)]
+        for split, st in states.items()
+    }  # fmt: skip
+    simulated = sum(s["episodes_simulated"] for s in stats.values())
+    compute = sum(s["compute_seconds"] for s in stats.values())
+    return {
+        "format_version": FORMAT_VERSION,
+        "task": "fetch",
+        "dataset": config.dataset,
+        "policy": "+".join(s.name for s in config.sources),
+        "sources": settings_spec["sources"],
+        "sizes": dict(zip(SPLITS, config.sizes, strict=True)),
+        "steps": steps,
+        "episode_steps": EPISODE_STEPS,
+        "obs_dim": OBS_DIM,
+        "act_dim": ACT_DIM,
+        "state_dim": STATE_DIM,
+        "events": list(EVENTS),
+        "seed": config.seed,
+        "episode_seed_ranges": ranges,
+        "grasp_criterion": config.grasp_criterion,
+        "grasp_step": list(GRASP_STEP[config.dataset]) if config.windowed else None,
+        "thresholds": {
+            "lift_height_m": LIFT_HEIGHT,
+            "lift_steps": LIFT_STEPS,
+            "move_tolerance_m": MOVE_TOLERANCE,
+            "geometric_xy_m": GEOMETRIC_XY,
+            "geometric_z_m": GEOMETRIC_Z,
+        },
+        "noise": {"beta": NOISE_BETA, "scales": list(config.noise_scales)},
+        "shard_episodes": config.shard_episodes,
+        "shard_settings": settings,
+        "spec_hash": spec_hash,
+        "versions": settings_spec["versions"],
+        "package_version": dsets._package_version(),
+        "generation_seconds": seconds,  # wall time of the run that completed the dataset
+        "episodes_simulated": simulated,
+        "compute_seconds": compute,  # summed over shards (also those of earlier runs)
+        "episodes_per_second_per_core": simulated / compute if compute > 0 else None,
+        "statistics": stats,
+    }
+
+
+def _check_folder(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise FetchDataError(f"output {out} exists and is not a folder")
+    known = {"meta.json", "shards", "minari", *(f"{s}.npz" for s in SPLITS)}
+    if out.is_dir() and any(p.name not in known and ".tmp-" not in p.name for p in out.iterdir()):
+        raise FetchDataError(f"output folder {out} holds files that are not a Fetch dataset")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise FetchDataError(f"output folder {out} is not writable")
+
+
+def _up_to_date(out: Path, spec_hash: str) -> bool:
+    try:
+        meta = dsets.load_meta(out)
+        if meta.get("spec_hash") != spec_hash:
+            return False
+        dsets.load_dataset(out)
+        return True
+    except (dsets.DatasetError, KeyError):
+        return False
+
+
+# --- replay and export ---------------------------------------------------------------------
+def replay(arrays: dict[str, np.ndarray], i: int, env=None) -> np.ndarray:
+    """Re-simulate sequence ``i`` of a loaded split with ``env.step``; its obs ``[T+1, 11]``.
+
+    Resets to the stored episode seed, steps the episode's actions up to the window start and
+    on through the window; float32 of the result equals ``arrays["obs"][i]``.
+    """
+    from environments.fetch import FetchPickAndPlacePOEnv
+
+    env = FetchPickAndPlacePOEnv() if env is None else env
+    actions = arrays.get("episode_actions", arrays["actions"])[i]
+    start, steps = int(arrays["window_start"][i]), arrays["actions"].shape[1]
+    obs, _ = env.reset(seed=int(arrays["seed"][i]))
+    out = [obs]
+    for t in range(start + steps):
+        obs = env.step(actions[t])[0]
+        out.append(obs)
+    return np.stack(out[start:])
+
+
+def export_minari(folder: str | Path, root: str | Path | None = None) -> dict[str, Path]:
+    """Export every split of a Fetch dataset as a Minari dataset (``minari`` 0.5, arrow).
+
+    Dataset ids ``gatelord/fetch-<dataset>/<split>-v0`` under ``root`` (default
+    ``folder/minari``); load one with ``MINARI_DATASETS_PATH=<root>`` and
+    ``minari.load_dataset(id)``, or ``minari.MinariDataset(<returned path>)``. Each sequence is
+    an episode: observations ``[T+1, 11]``, actions, reward 1.0 where the object is within 0.05 m
+    of the goal (as the env), truncated at the last step, infos ``grasped``, ``object_moved``,
+    ``finger_contact``, ``grasped_geometric``, ``state``; seed and window start as the episode's
+    seed and options. An existing export is replaced.
+
+    Returns:
+        {split: the Minari data path}.
+    """
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    folder = Path(folder)
+    meta, splits = dsets.load_dataset(folder)
+    root = Path(root) if root is not None else folder / "minari"
+    env = gym.make("FetchPickAndPlacePO-v0")
+    paths = {}
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        for split, data in splits.items():
+            dataset_id = f"gatelord/fetch-{meta['dataset']}/{split}-v0"
+            shutil.rmtree(root / dataset_id, ignore_errors=True)
+            success = np.linalg.norm(data["obs"][:, 1:, 3:6] - data["goal"][:, None], axis=-1)
+            rewards = (success < 0.05).astype(np.float64)
+            steps = data["actions"].shape[1]
+            buffers = [
+                EpisodeBuffer(
+                    id=i,
+                    seed=int(data["seed"][i]),
+                    options={"window_start": int(data["window_start"][i])},
+                    observations=data["obs"][i].astype(np.float64),
+                    actions=data["actions"][i],
+                    rewards=rewards[i].tolist(),
+                    terminations=[False] * steps,
+                    truncations=[False] * (steps - 1) + [True],
+                    # 1-D infos as lists: minari 0.5.4 cannot read back [T+1] arrays
+                    infos={"state": data["state"][i]}
+                    | {name: data[name][i].tolist() for name in EVENTS},
+                )
+                for i in range(len(data["seed"]))
+            ]
+            with warnings.catch_warnings():  # its reminders to set author, permalink, ...
+                warnings.simplefilter("ignore", UserWarning)
+                minari.create_dataset_from_buffers(
+                    dataset_id,
+                    buffers,
+                    env=env,
+                    eval_env=env,
+                    algorithm_name=f"gatelord fetch_data ({meta['policy']})",
+                    author="gatelord",
+                    description=f"GateL0RD Fetch Pick&Place {meta['dataset']} {split} split "
+                    f"(spec {meta['spec_hash']})",
+                    data_format="arrow",
+                    requirements=["mujoco<3.12", "gymnasium-robotics==1.4.2"],
+                )
+            paths[split] = root / dataset_id / "data"
+    finally:
+        env.close()
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    return paths
+
+
+def source_from_path(path: str | Path, name: str = "distilled") -> PolicySource:
+    """A :class:`PolicySource` of a ``fetch_policy`` checkpoint (loaded lazily by workers)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FetchDataError(f"data policy checkpoint {path} does not exist")
+    return PolicySource(name, str(path.resolve()))
+
+
+__all__: Sequence[str] = (
+    "DATASETS",
+    "FetchDataConfig",
+    "FetchDataError",
+    "FetchDataResult",
+    "PolicySource",
+    "contact_grasps",
+    "episode_flags",
+    "episode_seed",
+    "export_minari",
+    "generate_fetch_dataset",
+    "generate_shard",
+    "geometric_grasps",
+    "object_moved",
+    "replay",
+    "run_episode",
+    "source_from_path",
+    "window_starts",
+)
