@@ -127,6 +127,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
             ("--noise-scales", args.noise_scales),
             ("--format", args.format),
             ("--keep-shards", args.keep_shards),
+            ("--expert-share", args.expert_share is not None),
         )
         if value
     ]
@@ -204,10 +205,11 @@ def _generate_fetch(args: argparse.Namespace) -> int:
     backend = args.backend or ("ray" if workers > 1 or args.address else "local")
     if backend == "local" and (workers > 1 or args.address):
         raise UserError("--workers > 1 and --address need --backend ray")
+    share = fd.EXPERT_SHARE[dataset] if args.expert_share is None else args.expert_share
     try:
         config = fd.FetchDataConfig(
             dataset=dataset,
-            sources=(fd.source_from_path(_fetch_policy_path(args)),),
+            sources=fd.policy_sources(_fetch_policy_path(args), expert_share=share),
             sizes=args.sizes,
             seed=args.seed,
             grasp_criterion=args.grasp_criterion or "contact",
@@ -621,6 +623,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fetch.add_argument(
         "--keep-shards", action="store_true", help="keep OUT/shards after completion"
+    )
+    fetch.add_argument(
+        "--expert-share",
+        type=float,
+        default=None,
+        metavar="F",
+        help="share of the episodes from the guided expert (policy-guided iCEM on the ground "
+        "truth, guided by --policy) instead of the distilled policy, in [0, 1]; default 0.0025 "
+        "for diverse (an expert episode costs ~40 s of CPU against ~0.07 s for a policy one: "
+        "~64 expert episodes, ~43 CPU-minutes for 25.6k episodes), 0 for the grasp sets (their "
+        "windows are filtered from many episodes; the policy's grasps fill them)",
     )
     p.set_defaults(func=cmd_generate)
 

@@ -2,14 +2,15 @@
 
 Every sequence comes from a 50-step episode of ``FetchPickAndPlacePO-v0`` driven by a *data
 policy*, any callable ``policy(state [B, 25] float64, goal [B, 3]) -> actions [B, 4]`` (an
-object with ``.act`` of that signature, or a checkpoint path that
-:func:`environments.fetch_policy.load_policy` reads, works too). Per episode with seed s:
-``env.reset(seed=s)``, then 50 steps of ``clip(policy(state_t, goal) + sigma * n_t, -1, 1)``
-cast to float32, where ``n [50, 4]`` is colored noise (power 1 / f**3 over time, unit variance,
-``colorednoise``) and sigma is drawn per episode from :data:`NOISE_SCALES` - no noise gives the
-policy's clean reach-grasp-lift, large noise pushes, slides and flicks. Noise, sigma and the
-source come from ``np.random.default_rng([s, 1])``, the env's object and goal from ``s``, so an
-episode is fixed by its seed, and its float32 actions replay it exactly through ``env.step``.
+object with ``.act`` of that signature, a checkpoint path that
+:func:`environments.fetch_policy.load_policy` reads, or a source spec, works too). Per episode
+with seed s: ``env.reset(seed=s)``, then 50 steps of ``clip(policy(state_t, goal) + sigma *
+n_t, -1, 1)`` cast to float32, where ``n [50, 4]`` is colored noise (power 1 / f**3 over time,
+unit variance, ``colorednoise``) and sigma is drawn per episode from :data:`NOISE_SCALES` - no
+noise gives the policy's clean reach-grasp-lift, large noise pushes, slides and flicks. Noise,
+sigma and the source come from ``np.random.default_rng([s, 1])``, the env's object and goal
+from ``s``, so an episode is fixed by its seed, and its float32 actions replay it exactly
+through ``env.step``.
 
 Datasets (:data:`DATASETS`): ``diverse`` - the 50-step episodes unfiltered (D.8), 12.8k / 6.4k /
 6.4k; ``grasp`` - 25-step windows cut from the episodes so that the first grasp lands at window
@@ -31,13 +32,24 @@ Per-step flags, aligned with the observations (``flag[:, t]`` is about o_t):
 - ``object_moved``: the object has been more than :data:`MOVE_TOLERANCE` = 2 mm from its start
   position at some o_t' with t' <= t.
 
-Generation is split by episodes into shards of :data:`SHARD_EPISODES` episodes, each written
-atomically (temp file + ``os.replace``) into ``OUT/shards`` with a manifest entry (settings
-hash, first seed, count, sha256). A rerun skips the shards whose entry matches and regenerates
-missing, partial, corrupt or stale ones; the split files and ``meta.json`` (written last) appear
-only when every quota is filled. The grasp datasets generate shards until the quotas are filled
-and fail early when the measured yield says ``max_episodes`` cannot fill them. Shards run
-in-process (``backend="local"``) or as Ray tasks on a local or joined cluster.
+Expert episodes: a source may also be a *source spec*, a picklable, hashable object with
+``make_actor(env)`` that each worker process resolves once into an actor on its own env.
+:class:`ExpertSource` is one: ``PolicySource("expert", ExpertSource(path), weight=w)`` plans
+every step with ``fetch_policy.GuidedExpert`` (policy-guided iCEM on the env's live MuJoCo data,
+which the fast step steps), reset and reseeded per episode from ``[s, 3]``, so an expert episode
+too is fixed by its seed; its actions get the episode's colored noise like any source's (the
+expert replans from wherever the noise took it). It costs ~0.8 s per step (~40 s per episode)
+against ~0.07 s for a whole policy episode, hence the small default shares of
+:data:`EXPERT_SHARE` (CLI ``--expert-share``, :func:`policy_sources`).
+
+Generation is split by episodes into shards of :data:`SHARD_EPISODES` episodes, stored and
+resumed by :mod:`environments.shards` in ``OUT/shards`` (atomic files, a manifest with settings
+hash and sha256; a rerun reuses valid shards and regenerates missing, partial, corrupt or stale
+ones); the split files and ``meta.json`` (written last) appear only when every quota is filled.
+The grasp datasets generate shards until the quotas are filled and fail early when the measured
+yield says ``max_episodes`` cannot fill them. Shards run in-process (``backend="local"``) or as
+Ray tasks on a local or joined cluster. :func:`export_minari` (:mod:`environments.fetch_minari`)
+exports a finished folder as Minari datasets.
 
 Files (the layout of :mod:`environments.datasets`, read by its ``load_dataset``): per split
 ``obs`` float32 [S, T+1, 11], ``actions`` float32 [S, T, 4], ``state`` float32 [S, T+1, 25],
@@ -54,6 +66,7 @@ Symbols: E = episodes, S = sequences, T = steps per sequence (50 or 25), B = bat
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -61,9 +74,8 @@ import math
 import os
 import shutil
 import time
-import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +84,17 @@ import numpy as np
 
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
+from environments.fetch_minari import export_minari
+from environments.shards import (
+    LocalExecutor,
+    RayExecutor,
+    ShardStore,
+    SplitQuota,
+    fill_quotas,
+    sha256,
+    write_json,
+    write_npz,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -106,7 +129,13 @@ SEED_BLOCK = 10_000_000  # episode seeds per (seed, dataset, split) range
 MAX_EPISODES_FACTOR = 20  # default cap on episodes per split: this many per wanted sequence
 FORMAT_VERSION = 1
 SHARD_FORMAT = 1
-_NOISE_STREAM, _WINDOW_STREAM = 1, 2  # second seed word of the episode's generators
+# Share of expert episodes (ExpertSource) next to the distilled policy, per dataset (CLI
+# --expert-share). An expert episode costs ~40 s of CPU (50 steps at ~0.8 s) against ~0.07 s for
+# a policy episode: 0.25 % of diverse's 25.6k episodes is ~64 expert episodes, ~43 CPU-minutes.
+# The grasp sets filter windows from up to 20x their size in episodes and take none: an expert
+# episode would buy at most one window there, and the policy's own grasps fill them.
+EXPERT_SHARE = {"diverse": 0.0025, "grasp": 0.0, "grasp-later": 0.0}
+_NOISE_STREAM, _WINDOW_STREAM, _EXPERT_STREAM = 1, 2, 3  # second seed word of an episode's rngs
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Progress = Callable[[dict], None]
@@ -123,10 +152,12 @@ class PolicySource:
     Attributes:
         name: recorded per episode (``source`` indexes ``meta["sources"]``).
         policy: a callable ``(state [B, 25], goal [B, 3]) -> [B, 4]``, an object with ``.act``
-            of that signature, or a checkpoint path for ``fetch_policy.load_policy`` (loaded
-            once per process, its sha256 part of the settings hash). Callables must pickle for
-            Ray; their ``fingerprint`` attribute (else their qualified name) stands for them in
-            the settings hash, so give one that changes with their behaviour.
+            of that signature, a checkpoint path for ``fetch_policy.load_policy`` (loaded
+            once per process, its sha256 part of the settings hash), or a source spec with
+            ``make_actor(env)`` such as :class:`ExpertSource` (resolved once per process on
+            its env). Callables and specs must pickle for Ray; their ``fingerprint``
+            attribute (else their qualified name) stands for them in the settings hash, so
+            give one that changes with their behaviour.
         weight: relative share of the episodes.
     """
 
@@ -367,7 +398,7 @@ class ShardSpec:
         return f"{self.split}-{self.index:05d}"
 
 
-_WORKER: dict[str, Any] = {}  # per process: the env, its fast step, loaded policies
+_WORKER: dict[Any, Any] = {}  # per process: the env, its fast step, policies, actors
 
 
 def _worker_env():
@@ -379,16 +410,35 @@ def _worker_env():
     return _WORKER["env"], _WORKER["fast"]
 
 
-def resolve_policy(policy: Any) -> Policy:
-    """The callable of a policy, an object with ``.act`` or a checkpoint path (cached)."""
-    if isinstance(policy, str | os.PathLike):
-        key = f"policy:{os.fspath(policy)}"
-        if key not in _WORKER:
-            from environments.fetch_policy import load_policy
+def _load_policy(path: str | os.PathLike) -> Any:
+    """The policy of a ``fetch_policy`` checkpoint, loaded once per process."""
+    key = f"policy:{os.fspath(path)}"
+    if key not in _WORKER:
+        from environments.fetch_policy import load_policy
 
-            loaded = load_policy(policy)
-            _WORKER[key] = loaded[0] if isinstance(loaded, tuple) else loaded
-        policy = _WORKER[key]
+        loaded = load_policy(path)
+        _WORKER[key] = loaded[0] if isinstance(loaded, tuple) else loaded
+    return _WORKER[key]
+
+
+def resolve_policy(policy: Any, env=None) -> Policy:
+    """The callable of a data policy (cached per process).
+
+    Args:
+        policy: a callable, an object with ``.act``, a checkpoint path, or a source spec with
+            ``make_actor(env)`` (its actor, built once per process and env, is returned as it
+            is: callable, maybe with ``begin_episode``).
+        env: the process's env; needed for source specs.
+    """
+    if isinstance(policy, str | os.PathLike):
+        policy = _load_policy(policy)
+    elif callable(getattr(policy, "make_actor", None)):
+        if env is None:
+            raise FetchDataError(f"resolve_policy: the source spec {policy!r} needs an env")
+        key = ("actor", policy, id(env))
+        if key not in _WORKER:
+            _WORKER[key] = policy.make_actor(env)
+        return _WORKER[key]
     act = getattr(policy, "act", None)
     if callable(act):
         return act
@@ -397,13 +447,89 @@ def resolve_policy(policy: Any) -> Policy:
     return policy
 
 
+@dataclass(frozen=True)
+class ExpertSource:
+    """The guided expert of a distilled policy as a data source (a picklable source spec).
+
+    Use as ``PolicySource("expert", ExpertSource(path), weight=w)``. Each worker process turns
+    it once into an :class:`ExpertActor`: ``fetch_policy.GuidedExpert(env, policy, config,
+    seed)`` on the process's env, ``policy`` loaded from ``policy_path``. Its fingerprint (in the
+    settings hash and ``meta["sources"]``) holds the checkpoint's sha256 and the config.
+
+    Attributes:
+        policy_path: the guiding policy's ``fetch_policy`` checkpoint (made absolute).
+        config: the expert's ``fetch_policy.ExpertConfig``; None takes ``ExpertConfig()`` as it
+            is when the spec is fingerprinted and resolved.
+    """
+
+    policy_path: str
+    config: Any = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "policy_path", str(Path(self.policy_path).resolve()))
+
+    def expert_config(self) -> Any:
+        """The ``ExpertConfig`` the expert runs with."""
+        from environments.fetch_policy import ExpertConfig
+
+        return ExpertConfig() if self.config is None else self.config
+
+    @property
+    def fingerprint(self) -> str:
+        """``expert-v1 sha256:<checkpoint> config:<ExpertConfig as JSON>``."""
+        path = Path(self.policy_path)
+        if not path.is_file():
+            raise FetchDataError(f"expert policy checkpoint {path} does not exist")
+        config = json.dumps(dataclasses.asdict(self.expert_config()), sort_keys=True)
+        return f"expert-v1 sha256:{sha256(path)} config:{config}"
+
+    def make_actor(self, env) -> ExpertActor:
+        """The expert on ``env`` (the worker's env, which the episodes step)."""
+        from environments.fetch_policy import GuidedExpert
+
+        expert = GuidedExpert(env, _load_policy(self.policy_path), self.expert_config(), seed=0)
+        return ExpertActor(expert)
+
+
+class ExpertActor:
+    """A ``GuidedExpert`` as a data policy whose episodes depend only on their seed.
+
+    :meth:`begin_episode` (called by :func:`run_episode` right after ``env.reset``) resets the
+    guidance weight to ``config.guidance_init``, forgets iCEM's warm start and reseeds the
+    planner's generator from ``np.random.default_rng([seed, 3])``; :meth:`act` plans from the
+    env's live MuJoCo data, which ``env.step`` and :class:`FastFetchStep` both advance.
+
+    Args:
+        expert: a ``fetch_policy.GuidedExpert``.
+    """
+
+    def __init__(self, expert):
+        self.expert = expert
+
+    def begin_episode(self, env, seed: int) -> None:
+        """Start the episode of env seed ``seed`` (``env`` must be the expert's env)."""
+        if env.unwrapped is not self.expert.env:
+            raise FetchDataError("ExpertActor: the episode's env is not the one the expert reads")
+        rng = np.random.default_rng([int(seed), _EXPERT_STREAM])
+        self.expert.weight = self.expert.config.guidance_init
+        self.expert.reset(int(rng.integers(2**63)))
+
+    def act(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``[1, 4]`` the expert's action now (``state [1, 25]``, ``goal [1, 3]``: the env's)."""
+        return self.expert.plan()[None]
+
+    __call__ = act
+
+
 def run_episode(env, fast: FastFetchStep | None, policy: Policy, seed: int, noise: np.ndarray):
     """One episode: ``(state [T+1, 25], actions [T, 4] float32, goal [3], contacts [T+1, 2])``.
 
     Args:
         env: a ``FetchPickAndPlacePOEnv``.
         fast: its :class:`FastFetchStep`, or None to use ``env.step``.
-        policy: the data policy.
+        policy: the data policy. If it has ``begin_episode(env, seed)``, that is called right
+            after ``env.reset(seed=seed)``, before the first action (per-episode state, e.g.
+            :class:`ExpertActor`).
         seed: env seed.
         noise: ``[T, 4]`` noise added to the policy's actions (already scaled).
     """
@@ -412,6 +538,9 @@ def run_episode(env, fast: FastFetchStep | None, policy: Policy, seed: int, nois
     contacts = np.empty((steps + 1, 2), dtype=bool)
     actions = np.empty((steps, ACT_DIM), dtype=np.float32)
     _, info = env.reset(seed=seed)
+    begin = getattr(policy, "begin_episode", None)
+    if begin is not None:
+        begin(env, seed)
     state[0], goal, contacts[0] = info["state"], info["goal"], info["contacts"]
     for t in range(steps):
         out = np.asarray(policy(state[t][None], goal[None]), dtype=np.float64)
@@ -439,7 +568,7 @@ def generate_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
     """
     start = time.perf_counter()
     env, fast = _worker_env()
-    policies = [resolve_policy(s.policy) for s in spec.sources]
+    policies = [resolve_policy(s.policy, env) for s in spec.sources]
     weights = np.array([s.weight for s in spec.sources], dtype=np.float64)
     weights /= weights.sum()
     out = {
@@ -464,185 +593,13 @@ def generate_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
     return out
 
 
-def _ray_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
-    """Ray task body: one torch thread, then :func:`generate_shard`."""
-    import torch
-
-    torch.set_num_threads(1)
-    return generate_shard(spec)
-
-
-# --- shard store ---------------------------------------------------------------------------
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-
-    _atomic_write(path, write)
-
-
-def _write_json(path: Path, value: dict) -> None:
-    _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(value, indent=2)))
-
-
-class _ShardStore:
-    """The ``shards`` folder: shard files and ``manifest.json``."""
-
-    def __init__(self, folder: Path, settings: str):
-        self.folder, self.settings = folder, settings
-        folder.mkdir(parents=True, exist_ok=True)
-        for tmp in folder.glob(".*.tmp-*"):
-            logger.warning("removing the partial file %s of an interrupted run", tmp)
-            tmp.unlink()
-        path = folder / "manifest.json"
-        try:
-            self.entries = json.loads(path.read_text())["shards"] if path.exists() else {}
-        except (json.JSONDecodeError, KeyError, TypeError):
-            logger.warning("%s is unreadable; checking every shard again", path)
-            self.entries = {}
-        self.reused = self.generated = 0
-
-    def valid(self, spec: ShardSpec) -> bool:
-        """Whether the shard of ``spec`` is on disk, complete and made with these settings."""
-        path, entry = self.folder / f"{spec.name}.npz", self.entries.get(spec.name)
-        if not path.exists():
-            return False
-        if entry is None:
-            logger.warning("shard %s is partial (no manifest entry); regenerating it", path.name)
-            return False
-        wanted = {"settings": self.settings, "first_seed": spec.first_seed, "count": spec.count}
-        if any(entry.get(k) != v for k, v in wanted.items()):
-            logger.warning("shard %s is stale (other settings); regenerating it", path.name)
-            return False
-        if _sha256(path) != entry.get("sha256"):
-            logger.warning("shard %s is corrupt (sha256 mismatch); regenerating it", path.name)
-            return False
-        return True
-
-    def load(self, spec: ShardSpec) -> dict[str, np.ndarray]:
-        """The arrays of a valid shard."""
-        with np.load(self.folder / f"{spec.name}.npz", allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-
-    def save(self, spec: ShardSpec, arrays: dict[str, np.ndarray]) -> None:
-        """Write a shard atomically, then its manifest entry."""
-        path = self.folder / f"{spec.name}.npz"
-        self.entries.pop(spec.name, None)
-        _write_npz(path, arrays)
-        self.entries[spec.name] = {
-            "settings": self.settings,
-            "first_seed": spec.first_seed,
-            "count": spec.count,
-            "sha256": _sha256(path),
-            "seconds": float(arrays["seconds"]),
-        }
-        _write_json(self.folder / "manifest.json", {"format": SHARD_FORMAT, "shards": self.entries})
-        self.generated += 1
-
-
-# --- executors -----------------------------------------------------------------------------
-class _LocalExecutor:
-    """Runs shards one after another in this process."""
-
-    capacity = 1
-
-    def __init__(self):
-        self.queue: list[ShardSpec] = []
-
-    def submit(self, spec: ShardSpec) -> None:
-        self.queue.append(spec)
-
-    def inflight(self, split: str | None = None) -> int:
-        return sum(split is None or s.split == split for s in self.queue)
-
-    def next_done(self) -> tuple[ShardSpec, dict]:
-        spec = self.queue.pop(0)
-        return spec, generate_shard(spec)
-
-    def drop(self, split: str) -> None:
-        self.queue = [s for s in self.queue if s.split != split]
-
-    def close(self) -> None:
-        self.queue.clear()
-
-
-class _RayExecutor:
-    """Runs shards as Ray core tasks (one CPU each) on a local or a joined cluster."""
-
-    def __init__(self, workers: int, address: str | None):
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        import ray
-
-        self.ray = ray
-        self.started = not ray.is_initialized()
-        if self.started:
-            env_vars = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-            env_vars |= {"RAY_USAGE_STATS_ENABLED": "0", "MUJOCO_GL": "egl"}
-            kwargs = {"address": address} if address else {"num_cpus": workers}
-            ray.init(
-                include_dashboard=False,
-                log_to_driver=False,
-                logging_level=logging.WARNING,
-                runtime_env={"env_vars": env_vars},
-                **kwargs,
-            )
-        cpus = int(ray.cluster_resources().get("CPU", workers))
-        self.capacity = 2 * max(1, cpus if address else workers)
-        self.task = ray.remote(num_cpus=1, max_retries=1)(_ray_shard)
-        self.refs: dict[Any, ShardSpec] = {}
-
-    def submit(self, spec: ShardSpec) -> None:
-        self.refs[self.task.remote(spec)] = spec
-
-    def inflight(self, split: str | None = None) -> int:
-        return sum(split is None or s.split == split for s in self.refs.values())
-
-    def next_done(self) -> tuple[ShardSpec, dict]:
-        (ref,), _ = self.ray.wait(list(self.refs), num_returns=1)
-        spec = self.refs.pop(ref)
-        return spec, self.ray.get(ref)
-
-    def drop(self, split: str) -> None:
-        for ref, spec in list(self.refs.items()):
-            if spec.split == split:
-                self.ray.cancel(ref, force=True)
-                del self.refs[ref]
-
-    def close(self) -> None:
-        for ref in self.refs:
-            self.ray.cancel(ref, force=True)
-        self.refs.clear()
-        if self.started:
-            self.ray.shutdown()
-
-
 # --- the driver ----------------------------------------------------------------------------
 def _fingerprint(policy: Any) -> str:
     if isinstance(policy, str | os.PathLike):
         path = Path(policy)
         if not path.is_file():
             raise FetchDataError(f"data policy checkpoint {path} does not exist")
-        return "sha256:" + _sha256(path)
+        return "sha256:" + sha256(path)
     fingerprint = getattr(policy, "fingerprint", None)
     if fingerprint is not None:
         return str(fingerprint)
@@ -680,33 +637,6 @@ def _shard_settings(config: FetchDataConfig) -> tuple[str, dict]:
     return hashlib.sha256(text.encode()).hexdigest()[:16], spec
 
 
-@dataclass
-class _SplitState:
-    name: str
-    quota: int
-    cap: int
-    done: dict[int, np.ndarray] = field(default_factory=dict)  # shard -> window starts [E]
-    next_index: int = 0
-    seconds: float = 0.0
-
-    def prefix(self) -> tuple[int, int, int]:
-        """(shards, episodes, windows) of the contiguous completed prefix."""
-        k = episodes = windows = 0
-        while k in self.done:
-            episodes += len(self.done[k])
-            windows += int((self.done[k] >= 0).sum())
-            k += 1
-        return k, episodes, windows
-
-    def filled(self) -> bool:
-        return self.prefix()[2] >= self.quota
-
-    def measured(self) -> tuple[int, int]:
-        """(episodes, windows) over all completed shards."""
-        eps = sum(len(w) for w in self.done.values())
-        return eps, int(sum((w >= 0).sum() for w in self.done.values()))
-
-
 @dataclass(frozen=True)
 class FetchDataResult:
     """What :func:`generate_fetch_dataset` did."""
@@ -742,18 +672,7 @@ def _windows(config: FetchDataConfig, arrays: dict[str, np.ndarray]) -> np.ndarr
     return window_starts(flags["grasped"], flags["object_moved"], arrays["seed"], config.dataset)
 
 
-def _want_more(config: FetchDataConfig, st: _SplitState, inflight: int) -> bool:
-    if st.filled() or st.next_index * config.shard_episodes >= st.cap:
-        return False
-    if not config.windowed:
-        return st.next_index * config.shard_episodes < st.quota
-    eps, wins = st.measured()
-    rate = wins / eps if eps else 1.0  # optimistic until the first shard is in
-    expected = st.measured()[1] + rate * inflight * config.shard_episodes
-    return expected < st.quota
-
-
-def _check_yield(config: FetchDataConfig, st: _SplitState) -> None:
+def _check_yield(config: FetchDataConfig, st: SplitQuota) -> None:
     """Fail early when the measured yield says the cap cannot fill the quota."""
     eps, wins = st.measured()
     need = st.quota - wins
@@ -819,12 +738,15 @@ def generate_fetch_dataset(
             export_minari(out)
         return FetchDataResult(out, 0, 0, {}, 0.0, up_to_date=True)
     (out / "meta.json").unlink(missing_ok=True)  # from here on the folder is not complete
-    store = _ShardStore(out / "shards", settings)
+    store = ShardStore(out / "shards", settings)
     states = {
-        split: _SplitState(split, size, config.episode_cap(split))
+        split: SplitQuota(split, size, config.episode_cap(split))
         for split, size in zip(SPLITS, config.sizes, strict=True)
     }
-    executor = _RayExecutor(workers, address) if backend == "ray" else _LocalExecutor()
+    if backend == "ray":
+        executor = RayExecutor(generate_shard, workers, address)
+    else:
+        executor = LocalExecutor(generate_shard)
     try:
         _run_shards(config, store, states, executor, progress)
     finally:
@@ -833,10 +755,10 @@ def generate_fetch_dataset(
     stats, episodes = {}, {}
     for split, st in states.items():
         arrays, stats[split] = _assemble(config, store, st)
-        _write_npz(out / f"{split}.npz", arrays)
+        write_npz(out / f"{split}.npz", arrays)
         episodes[split] = stats[split]["episodes_simulated"]
     meta = _meta(config, spec_hash, settings, settings_spec, stats, gen_seconds, states)
-    _write_json(out / "meta.json", meta)
+    write_json(out / "meta.json", meta)
     dsets.load_dataset(out)  # the files read back through the project's loader
     if not keep_shards:
         shutil.rmtree(out / "shards", ignore_errors=True)
@@ -848,11 +770,8 @@ def generate_fetch_dataset(
     return FetchDataResult(out, store.generated, store.reused, episodes, seconds)
 
 
-def _run_shards(config, store: _ShardStore, states: dict[str, _SplitState], executor, progress):
-    def record(spec: ShardSpec, arrays: dict[str, np.ndarray]) -> None:
-        st = states[spec.split]
-        st.done[spec.index] = _windows(config, arrays)
-        st.seconds += float(arrays["seconds"])
+def _run_shards(config, store: ShardStore, states: dict[str, SplitQuota], executor, progress):
+    def on_shard(spec: ShardSpec) -> None:
         if progress is not None:
             have = {s: [min(x.prefix()[2], x.quota), x.quota] for s, x in states.items()}
             progress({
@@ -862,33 +781,18 @@ def _run_shards(config, store: _ShardStore, states: dict[str, _SplitState], exec
                 "quota": have,
                 "shard": spec.name,
             })  # fmt: skip
-        if st.filled():
-            executor.drop(spec.split)
-        elif config.windowed:
-            _check_yield(config, st)
 
-    while True:
-        submitted = True
-        while submitted and executor.inflight() < executor.capacity:
-            submitted = False
-            for st in sorted(states.values(), key=lambda s: s.measured()[1] / s.quota):
-                if _want_more(config, st, executor.inflight(st.name)):
-                    spec = _spec(config, st.name, st.next_index)
-                    st.next_index += 1
-                    submitted = True
-                    if store.valid(spec):
-                        store.reused += 1
-                        record(spec, store.load(spec))
-                    else:
-                        executor.submit(spec)
-                    break
-        if executor.inflight() == 0:
-            break
-        spec, arrays = executor.next_done()
-        if states[spec.split].filled():
-            continue  # a late shard of a split that is already full
-        store.save(spec, arrays)
-        record(spec, arrays)
+    fill_quotas(
+        states,
+        store,
+        executor,
+        lambda split, index: _spec(config, split, index),
+        lambda arrays: _windows(config, arrays),
+        shard_episodes=config.shard_episodes,
+        filtered=config.windowed,
+        on_shard=on_shard,
+        check=lambda st: _check_yield(config, st),
+    )
     for st in states.values():
         if not st.filled():
             eps, wins = st.measured()
@@ -913,7 +817,7 @@ def _categories(flags: dict[str, np.ndarray], contacts: np.ndarray) -> dict[str,
     return {k: float(v.sum() / n) for k, v in cats.items()}
 
 
-def _assemble(config: FetchDataConfig, store: _ShardStore, st: _SplitState):
+def _assemble(config: FetchDataConfig, store: ShardStore, st: SplitQuota):
     """The split's arrays (first ``quota`` sequences in shard order) and statistics."""
     shards, _, _ = st.prefix()
     parts, all_stats = [], {"first": [], "cats": [], "geo": [], "source": [], "eps": 0}
@@ -966,7 +870,7 @@ def _histogram(first: np.ndarray) -> dict[str, int]:
     return {("none" if v < 0 else str(v)): int(c) for v, c in zip(values, counts, strict=True)}
 
 
-def _statistics(config, st: _SplitState, data: dict, acc: dict) -> dict:
+def _statistics(config, st: SplitQuota, data: dict, acc: dict) -> dict:
     flags = {k: np.concatenate([f[k] for f, _ in acc["cats"]]) for k in (*EVENTS, "obs")}
     contacts = np.concatenate([c for _, c in acc["cats"]])
     first = np.concatenate(acc["first"])
@@ -1112,78 +1016,6 @@ def replay(arrays: dict[str, np.ndarray], i: int, env=None) -> np.ndarray:
     return np.stack(out[start:])
 
 
-def export_minari(folder: str | Path, root: str | Path | None = None) -> dict[str, Path]:
-    """Export every split of a Fetch dataset as a Minari dataset (``minari`` 0.5, arrow).
-
-    Dataset ids ``gatelord/fetch-<dataset>/<split>-v0`` under ``root`` (default
-    ``folder/minari``); load one with ``MINARI_DATASETS_PATH=<root>`` and
-    ``minari.load_dataset(id)``, or ``minari.MinariDataset(<returned path>)``. Each sequence is
-    an episode: observations ``[T+1, 11]``, actions, reward 1.0 where the object is within 0.05 m
-    of the goal (as the env), truncated at the last step, infos ``grasped``, ``object_moved``,
-    ``finger_contact``, ``grasped_geometric``, ``state``; seed and window start as the episode's
-    seed and options. An existing export is replaced.
-
-    Returns:
-        {split: the Minari data path}.
-    """
-    import gymnasium as gym
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
-    folder = Path(folder)
-    meta, splits = dsets.load_dataset(folder)
-    root = Path(root) if root is not None else folder / "minari"
-    env = gym.make("FetchPickAndPlacePO-v0")
-    paths = {}
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
-    try:
-        for split, data in splits.items():
-            dataset_id = f"gatelord/fetch-{meta['dataset']}/{split}-v0"
-            shutil.rmtree(root / dataset_id, ignore_errors=True)
-            success = np.linalg.norm(data["obs"][:, 1:, 3:6] - data["goal"][:, None], axis=-1)
-            rewards = (success < 0.05).astype(np.float64)
-            steps = data["actions"].shape[1]
-            buffers = [
-                EpisodeBuffer(
-                    id=i,
-                    seed=int(data["seed"][i]),
-                    options={"window_start": int(data["window_start"][i])},
-                    observations=data["obs"][i].astype(np.float64),
-                    actions=data["actions"][i],
-                    rewards=rewards[i].tolist(),
-                    terminations=[False] * steps,
-                    truncations=[False] * (steps - 1) + [True],
-                    # 1-D infos as lists: minari 0.5.4 cannot read back [T+1] arrays
-                    infos={"state": data["state"][i]}
-                    | {name: data[name][i].tolist() for name in EVENTS},
-                )
-                for i in range(len(data["seed"]))
-            ]
-            with warnings.catch_warnings():  # its reminders to set author, permalink, ...
-                warnings.simplefilter("ignore", UserWarning)
-                minari.create_dataset_from_buffers(
-                    dataset_id,
-                    buffers,
-                    env=env,
-                    eval_env=env,
-                    algorithm_name=f"gatelord fetch_data ({meta['policy']})",
-                    author="gatelord",
-                    description=f"GateL0RD Fetch Pick&Place {meta['dataset']} {split} split "
-                    f"(spec {meta['spec_hash']})",
-                    data_format="arrow",
-                    requirements=["mujoco<3.12", "gymnasium-robotics==1.4.2"],
-                )
-            paths[split] = root / dataset_id / "data"
-    finally:
-        env.close()
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
-    return paths
-
-
 def source_from_path(path: str | Path, name: str = "distilled") -> PolicySource:
     """A :class:`PolicySource` of a ``fetch_policy`` checkpoint (loaded lazily by workers)."""
     path = Path(path)
@@ -1192,8 +1024,34 @@ def source_from_path(path: str | Path, name: str = "distilled") -> PolicySource:
     return PolicySource(name, str(path.resolve()))
 
 
+def policy_sources(
+    path: str | Path, expert_share: float = 0.0, expert: Any = None
+) -> tuple[PolicySource, ...]:
+    """The sources of the CLI: the distilled policy and a share of its guided expert.
+
+    Args:
+        path: the ``fetch_policy`` checkpoint.
+        expert_share: share of expert episodes in [0, 1] (:data:`EXPERT_SHARE` has the
+            defaults): ``distilled`` gets weight ``1 - expert_share``, ``expert``
+            (:class:`ExpertSource` of the same checkpoint) ``expert_share``; a source of weight
+            0 is left out, so 0 gives exactly :func:`source_from_path`'s single source.
+        expert: the expert's ``ExpertConfig`` (None: the default).
+    """
+    share = float(expert_share)
+    if not 0.0 <= share <= 1.0:
+        raise FetchDataError(f"expert_share must be in [0, 1], got {expert_share!r}")
+    distilled = source_from_path(path)
+    sources = [dataclasses.replace(distilled, weight=1.0 - share)] if share < 1.0 else []
+    if share > 0.0:
+        sources.append(PolicySource("expert", ExpertSource(distilled.policy, expert), share))
+    return tuple(sources)
+
+
 __all__: Sequence[str] = (
     "DATASETS",
+    "EXPERT_SHARE",
+    "ExpertActor",
+    "ExpertSource",
     "FetchDataConfig",
     "FetchDataError",
     "FetchDataResult",
@@ -1206,6 +1064,7 @@ __all__: Sequence[str] = (
     "generate_shard",
     "geometric_grasps",
     "object_moved",
+    "policy_sources",
     "replay",
     "run_episode",
     "source_from_path",
