@@ -13,7 +13,8 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning
+	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
+	fetch-planning
 
 setup: $(STAMP)
 
@@ -32,6 +33,24 @@ demo: $(STAMP)
 
 data: data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 	data/shepherd-colored/meta.json
+
+# Fetch Pick&Place (README "Fetch datasets"): the three full-size sets from the bundled data
+# policy, sharded and resumable (rerun after Ctrl-C), on a local Ray with $(FETCH_WORKERS) workers.
+FETCH_WORKERS ?= 2
+fetch-data: data/fetch-diverse/meta.json data/fetch-grasp/meta.json data/fetch-grasp-later/meta.json
+
+data/fetch-%/meta.json: | $(STAMP)
+	$(GATELORD) generate --task fetch --dataset $* --workers $(FETCH_WORKERS) --out data/fetch-$*
+
+# The distilled data policy: guided-iCEM expert episodes + behaviour cloning + DAgger
+# (environments/fetch_policy.py; ~40 min on one core here). Bundled as checkpoints/fetch-policy.pt.
+fetch-policy: | $(STAMP)
+	$(GATELORD) fetch-policy --out checkpoints/fetch-policy.pt --seed 0
+
+# The ground-truth planner on 20 unseen episodes at iCEM's Fetch budget (40 x 3, horizon 30).
+fetch-planning: | $(STAMP)
+	$(GATELORD) plan --task fetch --model oracle --episodes 20 --seed 100 \
+		--json results/fetch/oracle-s100.json
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time

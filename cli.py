@@ -8,6 +8,7 @@ them can be called in-process as ``main([...])``. Exit codes: 0 success, 1 runti
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -495,9 +496,25 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 # --- table ----------------------------------------------------------------------------------
+def cmd_fetch_policy(args: argparse.Namespace) -> int:
+    """Build the Fetch data policy and print its report."""
+    from environments.fetch_policy import build_policy
+
+    _set_threads(1)
+    report = build_policy(args.out, seed=args.seed, progress=sys.stderr.isatty())
+    print(json.dumps(report.get("summary", report), indent=2, default=str))
+    logger.info("wrote %s", args.out)
+    return 0
+
+
 def cmd_table(args: argparse.Namespace) -> int:
-    """Aggregate plan results into Markdown/CSV (and PNG) success-rate tables."""
+    """Aggregate plan results (or a sweep folder) into Markdown/CSV (and PNG) tables."""
+    from jobs.aggregate import is_sweep_folder, table_command
     from tasks.tables import write_tables
+
+    if len(args.results) == 1 and is_sweep_folder(args.results[0]):
+        out = None if args.out == Path("results/planning") else args.out  # default OUT/tables
+        return table_command(args.results[0], out, reference=args.reference)
 
     written = write_tables(args.results, args.out, with_plot=args.plot, reference=args.reference)
     print(written["md"].read_text(), end="")
@@ -784,7 +801,13 @@ def build_parser() -> argparse.ArgumentParser:
         "with the highest pooled success rate (the oracle, when present) unless --reference "
         "names one.",
     )
-    p.add_argument("results", nargs="+", type=Path, help="results JSON files")
+    p.add_argument(
+        "results",
+        nargs="+",
+        type=Path,
+        help="results JSON files, or one `gatelord sweep` output folder (evaluation and "
+        "planning tables over seeds, written to FOLDER/tables unless --out is given)",
+    )
     p.add_argument(
         "--out",
         type=Path,
@@ -802,6 +825,22 @@ def build_parser() -> argparse.ArgumentParser:
         "name is an error that lists the available ones",
     )
     p.set_defaults(func=cmd_table)
+
+    from jobs.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
+
+    p = sub.add_parser(
+        "fetch-policy",
+        help="build the Fetch data policy (APEX-style expert + distillation)",
+        description="Distil the policy that `generate --task fetch` runs from the guided iCEM "
+        "expert on the MuJoCo ground truth (environments/fetch_policy.py: behaviour-cloning "
+        "bootstrap, expert episodes, DAgger relabelling; about 40 min on one core) and write it "
+        "as a weights-only checkpoint with its report (expert and policy success rates).",
+    )
+    p.add_argument("--out", type=Path, default=DEFAULT_FETCH_POLICY, help="checkpoint to write")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training episodes (0-7)")
+    p.set_defaults(func=cmd_fetch_policy)
 
     return parser
 

@@ -1,0 +1,44 @@
+"""Experiment jobs that combine the layers below: sweeps over seeds and settings, their tables.
+
+``jobs`` sits at the downstream end of the data flow (DESIGN.md 2): it imports
+``environments``, ``world_models``, ``planner`` and ``tasks``; nothing there imports it (only
+``cli``). Modules:
+
+    :mod:`jobs.grid`       the grid (tasks x models x seeds x named variants) from the command
+                           line or a TOML file, its cells and their settings hashes.
+    :mod:`jobs.cell`       one cell: train -> evaluate -> plan into its own folder, resumable.
+    :mod:`jobs.sweep`      ``gatelord sweep``: run the cells locally or as Ray tasks.
+    :mod:`jobs.aggregate`  ``gatelord table SWEEP_FOLDER``: evaluation and planning tables.
+
+The names below are imported lazily, so ``import jobs`` does not import torch or Ray.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Cell": "jobs.grid",
+    "SweepError": "jobs.grid",
+    "SweepSpec": "jobs.grid",
+    "expand_grid": "jobs.grid",
+    "load_sweep_file": "jobs.grid",
+    "cell_status": "jobs.cell",
+    "run_cell": "jobs.cell",
+    "SweepResult": "jobs.sweep",
+    "add_sweep_parser": "jobs.sweep",
+    "cmd_sweep": "jobs.sweep",
+    "run_sweep": "jobs.sweep",
+    "is_sweep_folder": "jobs.aggregate",
+    "sweep_tables": "jobs.aggregate",
+    "table_command": "jobs.aggregate",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'jobs' has no attribute {name!r}")

@@ -1,0 +1,381 @@
+"""Tables of a sweep folder: evaluation (Tables 2-3 style) and planning success.
+
+:func:`sweep_tables` reads the finished cells of a sweep folder (their ``cell.json``, their
+``eval.json`` and ``plan.json``) and writes, into ``OUT/tables/`` by default:
+
+* ``evaluation.{md,csv,png}``: one row per task x model x variant with, over the seeds, the
+  mean ± sample std and the 95% t-interval (``mean ± t(0.975, n - 1) * std / sqrt(n)``,
+  scipy; none for one seed) of the autoregressive test MSE, the generalisation MSE (where the
+  sweep has ``gen_data``) and the gate hits / false alarms against the hidden event onsets
+  (GateL0RD; from the generalisation split if there is one, else the test split, as the
+  supplement's Table 2 does).
+* ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`tasks.tables`) of
+  the cells' ``plan.json`` files, one row per task x model x variant (row ``MODEL`` for the
+  variant ``base``, else ``MODEL-VARIANT``); only when some cell planned.
+
+A cell counts when it is finished (``OUT/NAME/cell.json``) and, where ``OUT/sweep.json``
+lists it, with the settings hash recorded there (the latest run's): results of settings that
+a later run changed but did not redo yet are left out and reported as stale.
+
+Hook for ``gatelord table`` (cli.py): when its single argument is a sweep folder, call
+:func:`table_command`::
+
+    def cmd_table(args):
+        from jobs.aggregate import is_sweep_folder, table_command
+
+        if len(args.results) == 1 and is_sweep_folder(args.results[0]):
+            out = None if args.out == Path("results/planning") else args.out  # default: OUT/tables
+            return table_command(args.results[0], out, reference=args.reference)
+        ...  # plan JSON files as before
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from jobs.grid import SweepError
+
+__all__ = [
+    "EvalRow",
+    "Stat",
+    "SweepTables",
+    "evaluation_rows",
+    "finished_cells",
+    "is_sweep_folder",
+    "mean_std_ci",
+    "sweep_tables",
+    "table_command",
+]
+
+_METRICS = ("test_mse", "gen_mse", "gate_hits", "gate_false_alarms")
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Mean, sample std and 95% t-interval of one metric over seeds (None where n < 2)."""
+
+    n: int
+    mean: float
+    std: float | None
+    ci95_lo: float | None
+    ci95_hi: float | None
+
+
+def mean_std_ci(values: list[float]) -> Stat | None:
+    """The :class:`Stat` of ``values`` (None when empty)."""
+    values = [float(v) for v in values if v is not None]
+    if not values:
+        return None
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return Stat(n, mean, None, None, None)
+    from scipy.stats import t
+
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    half = float(t.ppf(0.975, n - 1)) * std / math.sqrt(n)
+    return Stat(n, mean, std, mean - half, mean + half)
+
+
+@dataclass(frozen=True)
+class EvalRow:
+    """One task x model x variant row of the evaluation table."""
+
+    task: str
+    model: str
+    variant: str
+    label: str
+    seeds: tuple[int, ...]
+    test_mse: Stat | None
+    gen_mse: Stat | None
+    gate_hits: Stat | None
+    gate_false_alarms: Stat | None
+    gate_split: str | None
+    cells: tuple[str, ...] = field(default=())
+
+
+def is_sweep_folder(path: str | Path) -> bool:
+    """Whether ``path`` is a folder made by ``gatelord sweep`` (``sweep.json`` or cells)."""
+    path = Path(path)
+    return path.is_dir() and ((path / "sweep.json").is_file() or any(path.glob("*/cell.json")))
+
+
+def _load_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise SweepError(f"{path}: cannot read ({err})") from None
+
+
+def finished_cells(folder: str | Path) -> tuple[list[dict[str, Any]], dict[str, list[str]]]:
+    """The ``cell.json`` records that count, and ``{"stale": [...], "unfinished": [...]}``."""
+    from jobs.cell import read_record
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SweepError(f"{folder}: no such sweep folder")
+    listed: dict[str, Any] = {}
+    if (folder / "sweep.json").is_file():
+        listed = _load_json(folder / "sweep.json").get("cells") or {}
+    records, stale = [], []
+    for path in sorted(folder.glob("*/cell.json")):
+        record = read_record(path.parent)
+        if record is None:
+            continue
+        entry = listed.get(record["name"])
+        if entry is not None and entry.get("hash") != record["hashes"].get("cell"):
+            stale.append(record["name"])
+            continue
+        records.append({**record, "folder": str(path.parent)})
+    names = {r["name"] for r in records}
+    unfinished = sorted(n for n in listed if n not in names and n not in stale)
+    return records, {"stale": stale, "unfinished": unfinished}
+
+
+def _variant_order(folder: Path, records: list[dict[str, Any]]) -> list[str]:
+    order: list[str] = []
+    if (folder / "sweep.json").is_file():
+        order = list(_load_json(folder / "sweep.json").get("variants") or [])
+    return list(dict.fromkeys([*order, *(r["variant"] for r in records)]))
+
+
+def evaluation_rows(
+    records: list[dict[str, Any]], variants: list[str] | None = None
+) -> list[EvalRow]:
+    """Aggregates the cells' ``eval.json`` over seeds: one row per task x model x variant."""
+    from tasks.tables import MODEL_ORDER
+
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for record in records:
+        groups.setdefault((record["task"], record["model"], record["variant"]), []).append(record)
+    variants = list(dict.fromkeys([*(variants or []), *(k[2] for k in groups)]))
+
+    def order(key: tuple[str, str, str]):
+        task, model, variant = key
+        rank = MODEL_ORDER.index(model) if model in MODEL_ORDER else len(MODEL_ORDER)
+        return task, rank, model, variants.index(variant)
+
+    rows = []
+    for key in sorted(groups, key=order):
+        cells = sorted(groups[key], key=lambda r: r["seed"])
+        values: dict[str, list[float]] = {m: [] for m in _METRICS}
+        gate_split = None
+        for record in cells:
+            result = _load_json(Path(record["folder"]) / "eval.json")
+            splits = result.get("splits") or {}
+            test, gen = splits.get("test") or {}, splits.get("generalization")
+            values["test_mse"].append(test.get("mse"))
+            if gen:
+                values["gen_mse"].append(gen.get("mse"))
+            scored = gen or test
+            table = (scored.get("gates") or {}).get("table") or {}
+            if table.get("hits") is not None:
+                values["gate_hits"].append(table["hits"])
+                gate_split = "generalization" if gen else "test"
+            if table.get("false_alarms") is not None:
+                values["gate_false_alarms"].append(table["false_alarms"])
+        task, model, variant = key
+        rows.append(
+            EvalRow(
+                task=task,
+                model=model,
+                variant=variant,
+                label=cells[0].get("label") or model,
+                seeds=tuple(r["seed"] for r in cells),
+                gate_split=gate_split,
+                cells=tuple(r["name"] for r in cells),
+                **{m: mean_std_ci(v) for m, v in values.items()},
+            )
+        )
+    return rows
+
+
+def _cell(stat: Stat | None, fmt: str) -> str:
+    if stat is None:
+        return "-"
+    if stat.std is None:
+        return f"{stat.mean:{fmt}}"
+    return f"{stat.mean:{fmt}} ± {stat.std:{fmt}} [{stat.ci95_lo:{fmt}}, {stat.ci95_hi:{fmt}}]"
+
+
+def evaluation_markdown(rows: list[EvalRow]) -> str:
+    """The evaluation table as Markdown: mean ± std [95% t-interval] over seeds."""
+    lines = [
+        "| task | model | variant | seeds | test MSE | generalisation MSE | gate hits "
+        "| gate false alarms |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.task} | {r.model} | {r.variant} | {len(r.seeds)} | {_cell(r.test_mse, '.2e')} "
+            f"| {_cell(r.gen_mse, '.2e')} | {_cell(r.gate_hits, '.3f')} "
+            f"| {_cell(r.gate_false_alarms, '.3f')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def evaluation_csv(rows: list[EvalRow]) -> str:
+    """The evaluation table as CSV: per metric ``_mean, _std, _ci95_lo, _ci95_hi, _n``."""
+    header = ["task", "model", "variant", "label", "seeds", "gate_split"]
+    header += [f"{m}_{k}" for m in _METRICS for k in ("mean", "std", "ci95_lo", "ci95_hi", "n")]
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(header)
+    for r in rows:
+        line: list[Any] = [r.task, r.model, r.variant, r.label, " ".join(map(str, r.seeds))]
+        line.append(r.gate_split or "")
+        for m in _METRICS:
+            stat = getattr(r, m)
+            parts = (
+                (None,) * 5
+                if stat is None
+                else (stat.mean, stat.std, stat.ci95_lo, stat.ci95_hi, stat.n)
+            )
+            line.extend("" if v is None else v for v in parts)
+        writer.writerow(line)
+    return buf.getvalue()
+
+
+def evaluation_plot(rows: list[EvalRow], path: str | Path) -> Path:
+    """Test and generalisation MSE per row (log scale, 95% intervals), one panel per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r.task for r in rows))
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(max(4.5, 0.9 * len(rows) + 2) * len(tasks), 3.8), squeeze=False
+    )
+    for ax, task in zip(axes[0], tasks, strict=True):
+        sub = [r for r in rows if r.task == task]
+        x = list(range(len(sub)))
+        for offset, metric, name, color in (
+            (-0.2, "test_mse", "test", "#4a7ebb"),
+            (0.2, "gen_mse", "generalisation", "#d9822b"),
+        ):
+            stats = [getattr(r, metric) for r in sub]
+            if all(s is None for s in stats):
+                continue
+            means = [s.mean if s else float("nan") for s in stats]
+            lo = [s.mean - s.ci95_lo if s and s.ci95_lo is not None else 0.0 for s in stats]
+            hi = [s.ci95_hi - s.mean if s and s.ci95_hi is not None else 0.0 for s in stats]
+            ax.bar(
+                [i + offset for i in x],
+                means,
+                width=0.4,
+                yerr=[lo, hi],
+                capsize=3,
+                color=color,
+                label=name,
+            )
+        ax.set_xticks(x, [r.label for r in sub], rotation=30, ha="right")
+        ax.set_yscale("log")
+        ax.set_ylabel("autoregressive MSE")
+        ax.set_title(task)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class SweepTables:
+    """What :func:`sweep_tables` made."""
+
+    markdown: str
+    """Both tables as one Markdown text (what ``gatelord table`` prints)."""
+    written: dict[str, Path]
+    """``eval_md``, ``eval_csv``, ``eval_png``, ``plan_md``, ``plan_csv``, ``plan_png``."""
+    eval_rows: list[EvalRow]
+    plan_rows: list[Any]
+    """:class:`tasks.tables.Row` per task x model x variant that planned."""
+    excluded: dict[str, list[str]]
+    """Cell names left out: ``stale`` (other settings than the latest run) and ``unfinished``."""
+
+
+def sweep_tables(
+    folder: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    with_plot: bool = True,
+    reference: str | None = None,
+) -> SweepTables:
+    """Writes the evaluation and planning tables of a sweep folder (module docstring).
+
+    Args:
+        folder: the sweep folder (``gatelord sweep --out``).
+        out_dir: where to write (default ``FOLDER/tables``).
+        with_plot: also write the PNGs.
+        reference: planning row every other row of its task is tested against (Fisher exact
+            test; see :func:`tasks.tables.add_significance`; default: the task's best row).
+
+    Raises:
+        SweepError: if the folder holds no finished cell.
+    """
+    from tasks.tables import aggregate, load_results, plot, to_csv, to_markdown
+
+    folder = Path(folder)
+    records, excluded = finished_cells(folder)
+    if not records:
+        raise SweepError(
+            f"{folder}: no finished sweep cells (OUT/NAME/cell.json); run `gatelord sweep` first"
+        )
+    out = folder / "tables" if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = evaluation_rows(records, _variant_order(folder, records))
+    written = {"eval_md": out / "evaluation.md", "eval_csv": out / "evaluation.csv"}
+    eval_md = evaluation_markdown(rows)
+    written["eval_md"].write_text(eval_md)
+    written["eval_csv"].write_text(evaluation_csv(rows))
+    if with_plot:
+        written["eval_png"] = evaluation_plot(rows, out / "evaluation.png")
+    text = [
+        f"## Evaluation ({len(records)} cells; mean ± std [95% t-interval] over seeds)\n",
+        eval_md,
+    ]
+    plan_paths = [Path(r["folder"]) / "plan.json" for r in records if "plan" in r.get("stages", {})]
+    plan_rows: list[Any] = []
+    if plan_paths:
+        results = load_results(plan_paths)
+        plan_rows = aggregate(results, reference=reference)
+        written["plan_md"], written["plan_csv"] = out / "planning.md", out / "planning.csv"
+        plan_md = to_markdown(plan_rows)
+        written["plan_md"].write_text(plan_md)
+        written["plan_csv"].write_text(to_csv(plan_rows))
+        if with_plot:
+            written["plan_png"] = plot(plan_rows, out / "planning.png")
+        text += ["\n## Planning (success rate over seeds; pooled 95% Wilson interval)\n", plan_md]
+    notes = []
+    if excluded["stale"]:
+        notes.append(f"left out (settings changed, not redone yet): {', '.join(excluded['stale'])}")
+    if excluded["unfinished"]:
+        notes.append(f"not finished: {', '.join(excluded['unfinished'])}")
+    if notes:
+        text.append("\n" + "\n".join(f"- {n}" for n in notes) + "\n")
+    return SweepTables("".join(text), written, rows, plan_rows, excluded)
+
+
+def table_command(
+    folder: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    with_plot: bool = True,
+    reference: str | None = None,
+) -> int:
+    """``gatelord table SWEEP_FOLDER``: writes the tables, prints the Markdown, returns 0."""
+    tables = sweep_tables(folder, out_dir, with_plot=with_plot, reference=reference)
+    sys.stdout.write(tables.markdown)
+    for path in tables.written.values():
+        print(f"wrote {path}", file=sys.stderr)
+    return 0

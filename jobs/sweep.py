@@ -1,0 +1,686 @@
+"""``gatelord sweep``: a grid of train -> evaluate -> plan cells, locally or on Ray.
+
+A grid is tasks x model types x seeds x named variants; each cell trains a world model
+(``gatelord train``), scores it (``gatelord evaluate``) and, with ``plan_episodes`` > 0, plans
+with it (``gatelord plan``), into ``OUT/TASK-MODEL-VARIANT-sSEED/`` (layout and resume rules:
+:mod:`jobs.cell`). ``gatelord table OUT`` (:mod:`jobs.aggregate`) turns the folder into the
+evaluation and planning tables; ``gatelord sweep`` writes them too when it ends.
+
+Command line::
+
+    gatelord sweep --tasks rrc --models gatelord,gru --seeds 0,1 --data data/rrc-time
+        --gen-data data/rrc-random --out runs/sweeps/demo --epochs 20 --plan-episodes 5
+    gatelord sweep --config sweeps/smoke.toml              # the same grid from a file
+    gatelord sweep --config sweeps/smoke.toml --seeds 0-4  # the command line wins
+
+Cells run in-process (the project's functions, not the CLI in a subprocess): locally one after
+another (``--backend local``), or as Ray core tasks (``--backend ray``, the default when Ray
+is installed), one CPU and one torch thread each, ``max_retries`` = ``--retries`` (default 2)
+for workers that die (killed, out of memory, a lost node). Errors a cell raises are not
+retried: they are logged, counted as failed and listed at the end. Every cell works in
+``OUT/.partial/NAME`` and publishes its folder by a rename after writing ``cell.json``, so a
+killed worker leaves nothing that counts and its retry (or a rerun) resumes the training from
+its resume file. Ctrl-C cancels the Ray tasks (their workers are killed), shuts down a Ray
+started here and exits with code 130; rerun the same command to continue.
+
+Ray: ``--workers N`` starts a local Ray with N worker CPUs (default: all cores) - no dashboard,
+no usage statistics, ``OMP_NUM_THREADS=1`` in the workers. ``--address`` joins a running
+cluster instead::
+
+    ray start --head --port 6379 --num-cpus 16 --disable-usage-stats   # on the head machine
+    ray start --address HEAD_IP:6379 --num-cpus 16                      # on every other one
+    gatelord sweep --config sweeps/tables23.toml --address HEAD_IP:6379  # on the head
+
+Every machine needs the project installed at the same path (``make setup``) and the datasets
+and ``--out`` on a shared file system at the same paths (cells read and write there). A cell
+uses one CPU, so ``--num-cpus`` of ``ray start`` is the number of cells a machine runs at once.
+
+TOML format (``--config``; read with :mod:`tomllib`; relative paths are relative to the
+working directory; every table is optional, the command line fills or overrides it)::
+
+    [grid]
+    tasks = ["rrc"]                     # rrc, shepherd
+    models = ["gatelord", "gru"]        # gatelord, lstm, gru, elman, crnn
+    seeds = [0, 1]                      # or a string: "0-19", "0-2,7"
+    out = "runs/sweeps/smoke"           # the sweep folder
+
+    [data]                              # dataset per task: train/val for training, test for
+    rrc = "data/rrc-time"               # evaluation (or one string: data = "DIR")
+    [gen_data]                          # optional generalisation dataset per task
+    rrc = "data/rrc-random"
+
+    [settings]                          # every cell
+    schedule = "short"                  # short, paper, gap (RRC), plan (Shepherd)
+    epochs = 3
+    plan_episodes = 2
+
+    [variants.retanh]                   # named variants (none: one variant called "base")
+    [variants.sigmoid-l1]               # a variant's keys override [settings]
+    gate = "sigmoid"
+    gate_penalty = "l1"
+    models = ["gatelord"]               # optional: restrict the variant to part of the grid
+
+    [run]                               # optional defaults for the run options
+    backend = "ray"                     # ray, local
+    workers = 2
+    address = "HEAD_IP:6379"
+    retries = 2
+
+Setting keys (``[settings]``, ``[variants.NAME]``, ``--set KEY=VALUE``): every field of
+:class:`~world_models.config.ModelConfig` but the sizes of the task (``gate``,
+``gate_noise_std``, ``output_gate``, ``gate_penalty``, ``use_init``, ``num_layers``,
+``latent_dim``, ``impl``, ...) and of :class:`~world_models.train.TrainConfig` but seed and
+threads (``epochs``, ``lr``, ``gate_lambda``, ``p_min``, ``ss_decay``, ``batch_size``,
+``eval_every``, ``snapshots``, ...); ``schedule``; the aliases ``no_init``, ``no_output_gate``
+(true -> ``use_init`` / ``output_gate`` false) and ``gate_noise``; ``data``, ``gen_data``
+(a folder or a table per task; ``gen_data = ""`` drops it); ``train_size``, ``val_size``,
+``eval_size`` (use the first N sequences); ``plan_episodes``, ``plan_seed`` (default: the
+cell's seed), ``planner``, ``population``, ``horizon``, ``iterations``, ``elites``. An
+unknown key is an error that names it, its table and the nearest known key. Precedence:
+built-in defaults < ``[settings]`` < the variant < ``--epochs``/``--schedule``/
+``--plan-episodes``/``--set``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib.util
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from jobs.grid import (
+    Cell,
+    SweepError,
+    SweepSpec,
+    expand_grid,
+    load_sweep_file,
+    parse_path_map,
+    parse_seeds,
+    parse_setting,
+)
+
+logger = logging.getLogger("gatelord.sweep")
+
+__all__ = [
+    "SweepResult",
+    "add_sweep_parser",
+    "cmd_sweep",
+    "default_backend",
+    "format_summary",
+    "run_sweep",
+    "spec_from_args",
+]
+
+Runner = Callable[[Cell, Path], dict[str, Any]]
+_SWEEP_FILE = "sweep.json"
+_FAILURES_FILE = "failures.json"
+_PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the folder that holds `jobs/`
+
+
+def default_backend() -> str:
+    """``"ray"`` when Ray is installed, else ``"local"``."""
+    return "ray" if importlib.util.find_spec("ray") is not None else "local"
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did: outcomes of the cells it ran (see :func:`jobs.cell.run_cell`)."""
+
+    total: int
+    """Cells in the grid."""
+    skipped: list[str] = field(default_factory=list)
+    """Names of the cells that were done before (not run)."""
+    done: list[dict[str, Any]] = field(default_factory=list)
+    """Outcomes of the cells finished in this run."""
+    failed: list[dict[str, Any]] = field(default_factory=list)
+    """Outcomes of the failed cells (``error``, ``log``)."""
+    interrupted: bool = False
+    """Ctrl-C stopped the run; the cells left resume on a rerun."""
+    seconds: float = 0.0
+    """Wall time of the run."""
+
+
+# --- backends -------------------------------------------------------------------------------
+def _ray_entry(runner: Runner, cell: Cell, out: str) -> dict[str, Any]:
+    """Ray task body: one torch thread, then the runner."""
+    import torch
+
+    torch.set_num_threads(1)
+    return runner(cell, Path(out))
+
+
+class _LocalBackend:
+    """Runs the cells in this process, one per :meth:`wait`."""
+
+    capacity = 1
+
+    def __init__(self, runner: Runner, out: Path, on_progress: Callable[..., None] | None):
+        self.runner, self.out, self.on_progress = runner, out, on_progress
+        self.queue: list[Cell] = []
+
+    def submit(self, cell: Cell) -> None:
+        self.queue.append(cell)
+
+    def pending(self) -> int:
+        return len(self.queue)
+
+    def running(self) -> int:
+        return min(1, len(self.queue))
+
+    def wait(self, timeout: float) -> list[tuple[Cell, dict[str, Any]]]:
+        cell = self.queue.pop(0)
+        if self.on_progress is None:
+            return [(cell, self.runner(cell, self.out))]
+        self.on_progress(cell, "start", {})
+        report = self.on_progress
+
+        def on_progress(stage: str, info: dict[str, Any]) -> None:
+            report(cell, stage, info)
+
+        return [(cell, self.runner(cell, self.out, on_progress=on_progress))]
+
+    def cancel(self) -> None:
+        self.queue.clear()
+
+    def close(self) -> None:
+        pass
+
+
+class _RayBackend:
+    """Runs the cells as Ray core tasks (one CPU each) on a local or a joined cluster."""
+
+    def __init__(self, runner: Runner, out: Path, workers: int, address: str | None, retries: int):
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        import ray
+
+        self.ray, self.runner, self.out = ray, runner, str(out)
+        self.started = not ray.is_initialized()
+        if self.started:
+            path = os.pathsep.join(
+                p for p in (str(_PROJECT_ROOT), os.environ.get("PYTHONPATH")) if p
+            )
+            env_vars = {
+                "OMP_NUM_THREADS": "1",
+                "MKL_NUM_THREADS": "1",
+                "RAY_USAGE_STATS_ENABLED": "0",
+                "RERUN_DISABLE_ANALYTICS": "1",
+                "PYTHONPATH": path,
+            }
+            kwargs: dict[str, Any] = {"address": address} if address else {"num_cpus": workers}
+            try:
+                ray.init(
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    logging_level=logging.WARNING,
+                    runtime_env={"env_vars": env_vars},
+                    **kwargs,
+                )
+            except ConnectionError as err:
+                raise SweepError(
+                    f"--address {address}: cannot join the Ray cluster ({err})"
+                ) from None
+        self.capacity = max(1, int(ray.cluster_resources().get("CPU", workers)))
+        self.task = ray.remote(num_cpus=1, max_retries=retries)(_ray_entry)
+        self.refs: dict[Any, Cell] = {}
+
+    def submit(self, cell: Cell) -> None:
+        self.refs[self.task.remote(self.runner, cell, self.out)] = cell
+
+    def pending(self) -> int:
+        return len(self.refs)
+
+    def running(self) -> int:
+        return min(self.capacity, len(self.refs))
+
+    def wait(self, timeout: float) -> list[tuple[Cell, dict[str, Any]]]:
+        ready, _ = self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=timeout)
+        done = []
+        for ref in ready:
+            cell = self.refs.pop(ref)
+            try:
+                outcome = self.ray.get(ref)
+            except self.ray.exceptions.RayError as err:
+                text = " ".join(str(err).split())
+                outcome = {
+                    "name": cell.name,
+                    "status": "failed",
+                    "error": f"{type(err).__name__}: {text}"[:500],
+                }
+            done.append((cell, outcome))
+        return done
+
+    def cancel(self) -> None:
+        for ref in self.refs:
+            self.ray.cancel(ref, force=True)
+        self.refs.clear()
+
+    def close(self) -> None:
+        if self.started:
+            self.ray.shutdown()
+
+
+# --- the driver -----------------------------------------------------------------------------
+def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
+    """``OUT/sweep.json``: every cell ever run here with its current settings hash."""
+    from jobs.cell import read_json, write_json_atomic
+
+    path = out / _SWEEP_FILE
+    record = read_json(path) or {}
+    known = record.get("cells") if isinstance(record.get("cells"), dict) else {}
+    for cell in cells:
+        known[cell.name] = {**cell.to_dict(), "hash": cell.hashes()["cell"]}
+    record = {
+        "schema_version": 1,
+        "kind": "sweep",
+        "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "source": source,
+        "variants": list(dict.fromkeys([*record.get("variants", []), *(c.variant for c in cells)])),
+        "cells": known,
+    }
+    write_json_atomic(path, record)
+
+
+def run_sweep(
+    cells: list[Cell],
+    out: str | Path,
+    *,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    retries: int = 2,
+    runner: Runner | None = None,
+    show_progress: bool | None = None,
+    source: str = "",
+) -> SweepResult:
+    """Runs every cell that is not done, skips the done ones; never raises for a cell.
+
+    Args:
+        cells: the grid (:func:`jobs.grid.expand_grid`).
+        out: the sweep folder (created).
+        backend: ``"local"`` (in this process, one after another) or ``"ray"``.
+        workers: Ray CPUs of a local cluster (default: all cores).
+        address: join this Ray cluster instead of starting one.
+        retries: Ray ``max_retries`` of a cell whose worker dies.
+        runner: ``runner(cell, out) -> outcome``, default :func:`jobs.cell.run_cell`; must be
+            importable by Ray workers (tests pass wrappers that kill their worker).
+        show_progress: tqdm bar on stderr (default: when stderr is a terminal).
+        source: where the grid came from, recorded in ``OUT/sweep.json``.
+
+    Returns:
+        The :class:`SweepResult`; ``interrupted`` after Ctrl-C (Ray tasks cancelled, a Ray
+        started here shut down). Failures are also written to ``OUT/failures.json``.
+
+    Raises:
+        SweepError: bad backend options, or a Ray cluster that cannot be joined.
+    """
+    from tqdm import tqdm
+
+    from jobs.cell import cell_status, log_path, run_cell, write_json_atomic
+
+    if backend not in ("local", "ray"):
+        raise SweepError(f"--backend must be 'local' or 'ray', got {backend!r}")
+    if backend == "local" and (address or (workers or 1) > 1):
+        raise SweepError("--workers > 1 and --address need --backend ray")
+    if workers is not None and workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {workers}")
+    names = [c.name for c in cells]
+    if len(set(names)) != len(names):
+        raise SweepError("the grid holds a cell twice (variants with the same name?)")
+    out = Path(out).expanduser().resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    runner = runner or run_cell
+    start = time.perf_counter()
+    result = SweepResult(total=len(cells))
+    todo = []
+    for cell in cells:
+        if cell_status(cell, out) == "done":
+            result.skipped.append(cell.name)
+        else:
+            todo.append(cell)
+    _update_sweep_record(out, cells, source)
+    if result.skipped:
+        logger.info("%d of %d cells are done already: skipped", len(result.skipped), len(cells))
+    show = sys.stderr.isatty() if show_progress is None else show_progress
+    bar = tqdm(total=len(todo), desc="sweep", unit="cell", disable=not show, file=sys.stderr)
+
+    runner_state = {"running": 0}
+
+    def on_progress(cell: Cell, stage: str, info: dict[str, Any]) -> None:
+        where = f"epoch {info['epoch']}/{info['epochs']}" if "epoch" in info else stage
+        bar.set_postfix_str(f"{_counts(result, runner_state)} | {cell.name} {where}")
+
+    if backend == "ray" and todo:
+        executor: Any = _RayBackend(runner, out, workers or os.cpu_count() or 1, address, retries)
+    else:
+        executor = _LocalBackend(runner, out, on_progress if runner is run_cell else None)
+    try:
+        for cell in todo:
+            executor.submit(cell)
+        runner_state["running"] = executor.running()
+        bar.set_postfix_str(_counts(result, runner_state))
+        while executor.pending():
+            for cell, outcome in executor.wait(timeout=1.0):
+                outcome.setdefault("log", str(log_path(out, cell)))
+                if outcome.get("status") == "failed":
+                    result.failed.append(outcome)
+                    message = (
+                        f"cell {cell.name} failed: {outcome.get('error')} (log {outcome['log']})"
+                    )
+                    if show:
+                        bar.write(message, file=sys.stderr)
+                    else:
+                        logger.warning(message)
+                else:
+                    result.done.append(outcome)
+                    if not show:
+                        logger.info(
+                            "cell %s %s in %.1f s (%d/%d)",
+                            cell.name,
+                            outcome.get("status"),
+                            outcome.get("seconds", 0.0),
+                            len(result.done) + len(result.failed),
+                            len(todo),
+                        )
+                bar.update(1)
+            runner_state["running"] = executor.running()
+            bar.set_postfix_str(_counts(result, runner_state))
+    except KeyboardInterrupt:
+        result.interrupted = True
+        executor.cancel()
+    finally:
+        executor.close()
+        bar.close()
+        result.seconds = time.perf_counter() - start
+    with contextlib.suppress(OSError):
+        (out / ".partial").rmdir()  # only when empty
+    failures = out / _FAILURES_FILE
+    if result.failed:
+        write_json_atomic(failures, {"failed": result.failed})
+    else:
+        failures.unlink(missing_ok=True)
+    return result
+
+
+def _counts(result: SweepResult, state: dict[str, int]) -> str:
+    return (
+        f"done {len(result.done)}, running {state['running']}, failed {len(result.failed)}, "
+        f"skipped {len(result.skipped)}"
+    )
+
+
+def format_summary(result: SweepResult, out: str | Path) -> str:
+    """A few lines: counts, wall time, and every failed cell with its error and log."""
+    lines = [
+        f"sweep {out}: {result.total} cells, {len(result.skipped)} done before, "
+        f"{len(result.done)} finished now, {len(result.failed)} failed in {result.seconds:.1f} s"
+    ]
+    retried = [o for o in result.done if (o.get("attempt") or 1) > 1]
+    if retried:
+        lines.append(
+            "resumed after an earlier attempt: "
+            + ", ".join(f"{o['name']} (attempt {o['attempt']})" for o in retried)
+        )
+    if result.interrupted:
+        left = result.total - len(result.skipped) - len(result.done) - len(result.failed)
+        lines.append(f"interrupted: {left} cells left; rerun the same command to resume them")
+    if result.failed:
+        lines.append(f"failed cells (also in {Path(out) / _FAILURES_FILE}):")
+        lines.extend(
+            f"  {o['name']}: {o.get('error')}\n    log: {o.get('log')}" for o in result.failed
+        )
+    return "\n".join(lines)
+
+
+# --- command line ---------------------------------------------------------------------------
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(s for s in (p.strip() for p in text.split(",")) if s)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+_HELP_DESCRIPTION = """\
+Run a grid of tasks x model types x seeds x named variants. Every cell trains a
+world model, evaluates it and (with --plan-episodes) plans with it, into
+OUT/TASK-MODEL-VARIANT-sSEED/ (log: OUT/logs/NAME.log). A rerun skips finished
+cells, redoes cells whose settings changed (only the stages that changed) or
+whose files are partial, and resumes an interrupted training; Ctrl-C stops
+cleanly. Cells run as Ray tasks (one CPU each; a cell whose worker dies is
+retried) or one after another in this process. At the end the evaluation and
+planning tables are written to OUT/tables (again: `gatelord table OUT`)."""
+
+_HELP_EPILOG = """\
+examples:
+  gatelord sweep --tasks rrc --models gatelord,gru --seeds 0,1 --data data/rrc-time \\
+      --gen-data data/rrc-random --out runs/sweeps/demo --epochs 20 --plan-episodes 5
+  gatelord sweep --config sweeps/smoke.toml --backend local
+  gatelord sweep --config sweeps/smoke.toml --dry-run    # cells and their state
+
+on a Ray cluster (project installed and data + OUT at the same paths on every machine):
+  ray start --head --port 6379 --num-cpus 16 --disable-usage-stats   # head machine
+  ray start --address HEAD_IP:6379 --num-cpus 16                      # every other one
+  gatelord sweep --config sweeps/smoke.toml --address HEAD_IP:6379
+
+TOML file (--config; the command line overrides it):
+  [grid]      tasks = ["rrc"], models = ["gatelord", "gru"], seeds = "0-4", out = "DIR"
+  [data]      rrc = "data/rrc-time"        (dataset per task; [gen_data] likewise)
+  [settings]  every cell: epochs = 300, plan_episodes = 5, lr = 0.005, ...
+  [variants.NAME]  settings of one named variant, e.g. gate = "sigmoid"; optional
+              models = [...] / tasks = [...] restrict it to part of the grid
+  [run]       backend, workers, address, retries
+
+setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
+gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
+lr, gate_lambda, p_min, ss_decay, batch_size, eval_every, ...), schedule, no_init,
+no_output_gate, gate_noise, data, gen_data, train_size, val_size, eval_size,
+plan_episodes, plan_seed, planner, population, horizon, iterations, elites.
+The full description: jobs/sweep.py (module docstring)."""
+
+
+def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Adds the ``sweep`` subcommand to ``parser.add_subparsers()`` (func: :func:`cmd_sweep`)."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="run a grid of train -> evaluate -> plan cells (locally or on Ray)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=_HELP_DESCRIPTION,
+        epilog=_HELP_EPILOG,
+    )
+    grid = p.add_argument_group("grid")
+    grid.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="grid file (sweeps/*.toml); the options below override it",
+    )
+    grid.add_argument("--tasks", type=_names, default=None, help="comma-separated: rrc,shepherd")
+    grid.add_argument(
+        "--models",
+        type=_names,
+        default=None,
+        help="comma-separated model types: gatelord,lstm,gru,elman,crnn",
+    )
+    grid.add_argument("--seeds", default=None, help="seeds: 0,1,2 or 0-19")
+    grid.add_argument(
+        "--variants",
+        type=_names,
+        default=None,
+        help="run only these variants of the --config file (comma-separated)",
+    )
+    grid.add_argument(
+        "--data",
+        action="append",
+        default=[],
+        metavar="[TASK=]DIR",
+        help="dataset folder (train/val/test); TASK=DIR for one task of several; repeatable",
+    )
+    grid.add_argument(
+        "--gen-data",
+        action="append",
+        default=[],
+        metavar="[TASK=]DIR",
+        help="generalisation dataset (val: gen MSE in training; test: evaluated)",
+    )
+    grid.add_argument("--out", type=Path, default=None, help="sweep folder")
+    settings = p.add_argument_group("settings (override the file's, variants included)")
+    settings.add_argument("--epochs", type=_positive, default=None, help="training epochs")
+    settings.add_argument(
+        "--schedule",
+        choices=("short", "paper", "gap", "plan"),
+        default=None,
+        help="training schedule (see `gatelord train --help`)",
+    )
+    settings.add_argument(
+        "--plan-episodes",
+        type=_count,
+        default=None,
+        metavar="K",
+        help="plan K episodes with every trained model (default 0: no planning)",
+    )
+    settings.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any setting key (e.g. lr=0.001, gate=sigmoid, no_init=true, eval_size=500)",
+    )
+    run = p.add_argument_group("run")
+    run.add_argument(
+        "--backend",
+        choices=("ray", "local"),
+        default=None,
+        help="ray (default when installed) or local (one cell after another)",
+    )
+    run.add_argument(
+        "--workers",
+        type=_positive,
+        default=None,
+        help="CPUs of the local Ray cluster = cells at once (default: all cores)",
+    )
+    run.add_argument(
+        "--address",
+        default=None,
+        help="join a running Ray cluster (`ray start --head`), e.g. HOST:6379",
+    )
+    run.add_argument(
+        "--retries",
+        type=_count,
+        default=None,
+        help="Ray retries of a cell whose worker died (default 2)",
+    )
+    run.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the cells and their state (done/stale/partial/new); run nothing",
+    )
+    run.add_argument("--no-tables", action="store_true", help="do not write OUT/tables at the end")
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+def spec_from_args(args: argparse.Namespace) -> SweepSpec:
+    """The grid of ``--config`` (if any) with the command-line options on top."""
+    overrides: dict[str, Any] = dict(parse_setting(text) for text in args.set)
+    for key in ("epochs", "schedule", "plan_episodes"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    cli = SweepSpec(
+        tasks=args.tasks,
+        models=args.models,
+        seeds=parse_seeds(args.seeds) if args.seeds is not None else None,
+        data=parse_path_map(args.data, "--data"),
+        gen_data=parse_path_map(args.gen_data, "--gen-data"),
+        overrides=overrides,
+        out=str(args.out) if args.out is not None else None,
+        run={
+            "backend": args.backend,
+            "workers": args.workers,
+            "address": args.address,
+            "retries": args.retries,
+        },
+    )
+    spec = load_sweep_file(args.config).merged(cli) if args.config else cli
+    if args.variants:
+        if not spec.variants:
+            raise SweepError("--variants needs a --config file that defines [variants.NAME]")
+        unknown = [v for v in args.variants if v not in spec.variants]
+        if unknown:
+            raise SweepError(
+                f"--variants: unknown {', '.join(map(repr, unknown))}; the file defines "
+                f"{', '.join(spec.variants)}"
+            )
+        spec = dataclasses.replace(spec, variants={v: spec.variants[v] for v in args.variants})
+    return spec
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``gatelord sweep``: 0 when every cell is done, 1 if some failed, 130 after Ctrl-C."""
+    spec = spec_from_args(args)
+    if not spec.out:
+        raise SweepError("no sweep folder: pass --out DIR (or [grid] out = ... in the TOML file)")
+    cells = expand_grid(spec)
+    out = Path(spec.out)
+    run = spec.run
+    if args.dry_run:
+        from jobs.cell import cell_status
+
+        states = [(cell, cell_status(cell, out)) for cell in cells]
+        for cell, state in states:
+            print(f"{state:8s} {cell.name}")
+        counts = {s: sum(st == s for _, st in states) for s in ("done", "stale", "partial", "new")}
+        print(f"{len(cells)} cells: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+        return 0
+    backend = run.get("backend") or default_backend()
+    workers, address = run.get("workers"), run.get("address")
+    if backend == "local" and args.workers is None and args.address is None:
+        workers = address = None  # the file's Ray options do not apply to a local run
+    result = run_sweep(
+        cells,
+        out,
+        backend=backend,
+        workers=workers,
+        address=address,
+        retries=2 if run.get("retries") is None else int(run["retries"]),
+        source=spec.source,
+    )
+    print(format_summary(result, out))
+    if not args.no_tables and not result.interrupted:
+        from jobs.aggregate import sweep_tables
+
+        try:
+            tables = sweep_tables(out)
+        except SweepError as err:
+            logger.warning("no tables: %s", err)
+        else:
+            print(tables.markdown, end="")
+            for path in tables.written.values():
+                logger.info("wrote %s", path)
+    if result.interrupted:
+        return 130
+    return 1 if result.failed else 0

@@ -1,0 +1,130 @@
+"""Tables of a sweep folder from hand-made cell records: mean, std and t-interval by hand."""
+
+import csv
+import io
+import json
+import math
+
+import pytest
+
+from jobs.aggregate import is_sweep_folder, mean_std_ci, sweep_tables, table_command
+from jobs.grid import SweepError
+
+T_975_2 = 4.302652729749464  # t-distribution 97.5% quantile, 2 degrees of freedom
+T_975_1 = 12.706204736174707  # ... 1 degree of freedom
+
+
+def _cell(folder, task, model, variant, seed, *, test, gen=None, hits=None, fa=None, plan=None,
+          cell_hash="h"):  # fmt: skip
+    name = f"{task}-{model}-{variant}-s{seed}"
+    path = folder / name
+    path.mkdir(parents=True)
+    label = model if variant == "base" else f"{model}-{variant}"
+    stages = {"train": {}, "evaluate": {}}
+    splits = {"test": {"mse": test, "gates": None}}
+    if gen is not None:
+        splits["generalization"] = {"mse": gen, "gates": None}
+    if hits is not None:
+        scored = "generalization" if gen is not None else "test"
+        splits[scored]["gates"] = {"table": {"hits": hits, "false_alarms": fa}}
+    (path / "eval.json").write_text(json.dumps({"task": task, "splits": splits}))
+    if plan is not None:
+        stages["plan"] = {}
+        wins, n = plan
+        (path / "plan.json").write_text(json.dumps({
+            "kind": "plan", "task": task, "model": model, "label": label, "planner": "icem",
+            "success_rate": wins / n, "ms_per_step": 5.0,
+            "episodes": [{"success": i < wins} for i in range(n)],
+        }))  # fmt: skip
+    record = {
+        "kind": "sweep-cell", "name": name, "task": task, "model": model, "variant": variant,
+        "seed": seed, "label": label, "hashes": {"cell": cell_hash}, "stages": stages,
+    }  # fmt: skip
+    (path / "cell.json").write_text(json.dumps(record))
+    return name
+
+
+def test_mean_std_ci_by_hand():
+    stat = mean_std_ci([1.0, 2.0, 4.0])
+    mean = 7 / 3
+    std = math.sqrt(((1 - mean) ** 2 + (2 - mean) ** 2 + (4 - mean) ** 2) / 2)
+    half = T_975_2 * std / math.sqrt(3)
+    assert (stat.n, stat.mean, stat.std) == (3, pytest.approx(mean), pytest.approx(std))
+    assert (stat.ci95_lo, stat.ci95_hi) == (pytest.approx(mean - half), pytest.approx(mean + half))
+    one = mean_std_ci([5.0])
+    assert (one.n, one.mean, one.std, one.ci95_lo) == (1, 5.0, None, None)
+    assert mean_std_ci([]) is None
+
+
+def test_sweep_tables_from_hand_made_cells(tmp_path):
+    folder = tmp_path / "sweep"
+    for seed, (test, gen, hits, fa) in enumerate([(1.0, 10.0, 0.9, 0.1), (2.0, 20.0, 1.0, 0.3),
+                                                   (4.0, 40.0, 0.8, 0.2)]):  # fmt: skip
+        _cell(folder, "rrc", "gatelord", "base", seed, test=test, gen=gen, hits=hits, fa=fa,
+              plan=(seed, 2))  # fmt: skip
+    for seed, test in enumerate([3.0, 5.0]):
+        _cell(folder, "rrc", "gru", "base", seed, test=test, gen=2 * test, plan=(1, 2))
+    _cell(folder, "rrc", "gatelord", "sigmoid", 0, test=7.0, hits=0.5, fa=0.5)
+    assert is_sweep_folder(folder)
+
+    tables = sweep_tables(folder)
+    rows = {(r.model, r.variant): r for r in tables.eval_rows}
+    assert [(r.model, r.variant) for r in tables.eval_rows] == [
+        ("gatelord", "base"), ("gatelord", "sigmoid"), ("gru", "base"),
+    ]  # fmt: skip
+    g = rows["gatelord", "base"]
+    assert g.seeds == (0, 1, 2) and g.gate_split == "generalization"
+    assert g.test_mse.mean == pytest.approx(7 / 3) and g.gen_mse.mean == pytest.approx(70 / 3)
+    std = math.sqrt(((0.9 - 0.9) ** 2 + (1.0 - 0.9) ** 2 + (0.8 - 0.9) ** 2) / 2)
+    assert g.gate_hits.mean == pytest.approx(0.9) and g.gate_hits.std == pytest.approx(std)
+    assert g.gate_hits.ci95_hi == pytest.approx(0.9 + T_975_2 * std / math.sqrt(3))
+    gru = rows["gru", "base"]
+    gru_std = math.sqrt(2.0)  # values 3, 5
+    assert gru.test_mse.std == pytest.approx(gru_std)
+    assert gru.test_mse.ci95_lo == pytest.approx(4.0 - T_975_1 * gru_std / math.sqrt(2))
+    assert gru.gate_hits is None
+    sig = rows["gatelord", "sigmoid"]
+    assert sig.gate_split == "test" and sig.gen_mse is None and sig.test_mse.std is None
+
+    md = tables.written["eval_md"].read_text()
+    half = T_975_2 * math.sqrt(7 / 3) / math.sqrt(3)
+    assert (f"| rrc | gatelord | base | 3 | {7 / 3:.2e} ± {math.sqrt(7 / 3):.2e} "
+            f"[{7 / 3 - half:.2e}, {7 / 3 + half:.2e}] |") in md  # fmt: skip
+    assert "| rrc | gatelord | sigmoid | 1 | 7.00e+00 | - | 0.500 | 0.500 |" in md
+    csv_rows = list(csv.DictReader(io.StringIO(tables.written["eval_csv"].read_text())))
+    assert csv_rows[0]["test_mse_n"] == "3"
+    assert float(csv_rows[0]["test_mse_ci95_lo"]) == pytest.approx(7 / 3 - half)
+    assert csv_rows[1]["gen_mse_mean"] == ""
+    assert tables.written["eval_png"].stat().st_size > 0
+
+    # planning: tasks/tables.py rows, one per model x variant that planned
+    plan = {r.model: r for r in tables.plan_rows}
+    assert set(plan) == {"gatelord", "gru"}
+    assert (plan["gatelord"].successes, plan["gatelord"].episodes) == (3, 6)
+    assert plan["gatelord"].success_mean == pytest.approx(0.5)
+    assert plan["gru"].seeds == 2
+    assert tables.written["plan_png"].stat().st_size > 0
+    assert "## Planning" in tables.markdown and "| rrc | gru | icem |" in tables.markdown
+
+
+def test_stale_cells_are_left_out_and_reported(tmp_path, capsys):
+    folder = tmp_path / "sweep"
+    a = _cell(folder, "rrc", "gru", "base", 0, test=1.0, cell_hash="new")
+    b = _cell(folder, "rrc", "gru", "base", 1, test=9.0, cell_hash="old")
+    listed = {a: {"hash": "new"}, b: {"hash": "new"}, "rrc-gru-base-s2": {"hash": "new"}}
+    (folder / "sweep.json").write_text(json.dumps({"kind": "sweep", "cells": listed}))
+    out = tmp_path / "tables"
+    assert table_command(folder, out, with_plot=False) == 0
+    printed = capsys.readouterr().out
+    assert "| rrc | gru | base | 1 | 1.00e+00 |" in printed
+    assert f"left out (settings changed, not redone yet): {b}" in printed
+    assert "not finished: rrc-gru-base-s2" in printed
+    assert (out / "evaluation.md").is_file() and not (out / "planning.md").exists()
+
+
+def test_empty_or_missing_folder_is_an_error(tmp_path):
+    with pytest.raises(SweepError, match="no such sweep folder"):
+        sweep_tables(tmp_path / "nope")
+    with pytest.raises(SweepError, match="no finished sweep cells"):
+        sweep_tables(tmp_path)
+    assert not is_sweep_folder(tmp_path)
