@@ -1,16 +1,17 @@
 """Fetch Pick&Place datasets (supplement B.5, D.7, D.8; DESIGN.md 4 and 5).
 
 Every sequence comes from a 50-step episode of ``FetchPickAndPlacePO-v0`` driven by a *data
-policy*, any callable ``policy(state [B, 25] float64, goal [B, 3]) -> actions [B, 4]`` (an
-object with ``.act`` of that signature, a checkpoint path that
-:func:`environments.fetch_policy.load_policy` reads, or a source spec, works too). Per episode
-with seed s: ``env.reset(seed=s)``, then 50 steps of ``clip(policy(state_t, goal) + sigma *
-n_t, -1, 1)`` cast to float32, where ``n [50, 4]`` is colored noise (power 1 / f**3 over time,
-unit variance, ``colorednoise``) and sigma is drawn per episode from :data:`NOISE_SCALES` - no
-noise gives the policy's clean reach-grasp-lift, large noise pushes, slides and flicks. Noise,
-sigma and the source come from ``np.random.default_rng([s, 1])``, the env's object and goal
-from ``s``, so an episode is fixed by its seed, and its float32 actions replay it exactly
-through ``env.step``.
+policy* (:mod:`environments.fetch_sources`: a callable ``policy(state [B, 25] float64, goal
+[B, 3]) -> actions [B, 4]``, an object with ``.act``, a checkpoint path, or a source spec such
+as the guided expert, :class:`ExpertSource`). Per episode with seed s: ``env.reset(seed=s)``,
+then 50 steps of ``clip(policy(state_t, goal) + sigma * n_t, -1, 1)`` cast to float32, where
+``n [50, 4]`` is colored noise (power 1 / f**3 over time, unit variance, ``colorednoise``) and
+sigma is drawn per episode from :data:`NOISE_SCALES` - no noise gives the policy's clean
+reach-grasp-lift, large noise pushes, slides and flicks. Noise, sigma and the source come from
+``np.random.default_rng([s, 1])``, the env's object and goal from ``s`` (the expert reseeds
+from ``[s, 3]``), so an episode is fixed by its seed, and its float32 actions replay it exactly
+through ``env.step``. Expert episodes cost ~40 s against ~0.07 s for a policy episode, hence
+the small default shares of :data:`EXPERT_SHARE` (CLI ``--expert-share``).
 
 Datasets (:data:`DATASETS`): ``diverse`` - the 50-step episodes unfiltered (D.8), 12.8k / 6.4k /
 6.4k; ``grasp`` - 25-step windows cut from the episodes so that the first grasp lands at window
@@ -32,16 +33,6 @@ Per-step flags, aligned with the observations (``flag[:, t]`` is about o_t):
 - ``object_moved``: the object has been more than :data:`MOVE_TOLERANCE` = 2 mm from its start
   position at some o_t' with t' <= t.
 
-Expert episodes: a source may also be a *source spec*, a picklable, hashable object with
-``make_actor(env)`` that each worker process resolves once into an actor on its own env.
-:class:`ExpertSource` is one: ``PolicySource("expert", ExpertSource(path), weight=w)`` plans
-every step with ``fetch_policy.GuidedExpert`` (policy-guided iCEM on the env's live MuJoCo data,
-which the fast step steps), reset and reseeded per episode from ``[s, 3]``, so an expert episode
-too is fixed by its seed; its actions get the episode's colored noise like any source's (the
-expert replans from wherever the noise took it). It costs ~0.8 s per step (~40 s per episode)
-against ~0.07 s for a whole policy episode, hence the small default shares of
-:data:`EXPERT_SHARE` (CLI ``--expert-share``, :func:`policy_sources`).
-
 Generation is split by episodes into shards of :data:`SHARD_EPISODES` episodes, stored and
 resumed by :mod:`environments.shards` in ``OUT/shards`` (atomic files, a manifest with settings
 hash and sha256; a rerun reuses valid shards and regenerates missing, partial, corrupt or stale
@@ -59,14 +50,14 @@ the :data:`EVENTS` bool [S, T+1], ``goal`` [S, 3], ``seed`` [S] (env seed of the
 ``episode_actions`` float32 [S, 50, 4], so :func:`replay` re-simulates any sequence with
 ``env.step``. ``meta.json`` adds thresholds, noise, seed ranges, versions, generation time and
 per-split statistics (episode categories, first-grasp histogram, geometric vs contact pass
-rate, source shares, yield). CLI: ``gatelord generate --task fetch --dataset grasp --out DIR``.
+rate, source shares, yield), built by :mod:`environments.fetch_stats`. CLI: ``gatelord generate
+--task fetch --dataset grasp --out DIR``.
 
 Symbols: E = episodes, S = sequences, T = steps per sequence (50 or 25), B = batch.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -77,7 +68,6 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import colorednoise
 import numpy as np
@@ -85,13 +75,26 @@ import numpy as np
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
 from environments.fetch_minari import export_minari
+from environments.fetch_sources import (
+    EXPERT_SHARE,
+    ExpertActor,
+    ExpertSource,
+    FetchDataError,
+    Policy,
+    PolicySource,
+    policy_sources,
+    resolve_policy,
+    source_fingerprints,
+    source_from_path,
+    worker_cached,
+)
+from environments.fetch_stats import EpisodeTally, build_meta, first_true, split_statistics
 from environments.shards import (
     LocalExecutor,
     RayExecutor,
     ShardStore,
     SplitQuota,
     fill_quotas,
-    sha256,
     write_json,
     write_npz,
 )
@@ -122,6 +125,13 @@ LIFT_STEPS = 5  # the lift must come within this many steps of the contact onset
 MOVE_TOLERANCE = 0.002  # m from the start position before the object counts as moved
 GEOMETRIC_XY = 0.0005  # m, supplement B.5: |rel x|, |rel y| below this ...
 GEOMETRIC_Z = 0.15  # m ... and |rel z| below this
+_THRESHOLDS = {  # in meta.json and (their values) the spec hash
+    "lift_height_m": LIFT_HEIGHT,
+    "lift_steps": LIFT_STEPS,
+    "move_tolerance_m": MOVE_TOLERANCE,
+    "geometric_xy_m": GEOMETRIC_XY,
+    "geometric_z_m": GEOMETRIC_Z,
+}
 GRASP_CRITERIA = ("contact", "geometric")
 EVENTS = ("grasped", "object_moved", "finger_contact", "grasped_geometric")
 SHARD_EPISODES = 200
@@ -129,41 +139,8 @@ SEED_BLOCK = 10_000_000  # episode seeds per (seed, dataset, split) range
 MAX_EPISODES_FACTOR = 20  # default cap on episodes per split: this many per wanted sequence
 FORMAT_VERSION = 1
 SHARD_FORMAT = 1
-# Share of expert episodes (ExpertSource) next to the distilled policy, per dataset (CLI
-# --expert-share). An expert episode costs ~40 s of CPU (50 steps at ~0.8 s) against ~0.07 s for
-# a policy episode: 0.25 % of diverse's 25.6k episodes is ~64 expert episodes, ~43 CPU-minutes.
-# The grasp sets filter windows from up to 20x their size in episodes and take none: an expert
-# episode would buy at most one window there, and the policy's own grasps fill them.
-EXPERT_SHARE = {"diverse": 0.0025, "grasp": 0.0, "grasp-later": 0.0}
-_NOISE_STREAM, _WINDOW_STREAM, _EXPERT_STREAM = 1, 2, 3  # second seed word of an episode's rngs
-
-Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+_NOISE_STREAM, _WINDOW_STREAM = 1, 2  # second seed word of an episode's rngs (3: the expert's)
 Progress = Callable[[dict], None]
-
-
-class FetchDataError(ValueError):
-    """Bad settings, an unfillable quota or a broken data policy."""
-
-
-@dataclass(frozen=True)
-class PolicySource:
-    """One data policy and its share of the episodes.
-
-    Attributes:
-        name: recorded per episode (``source`` indexes ``meta["sources"]``).
-        policy: a callable ``(state [B, 25], goal [B, 3]) -> [B, 4]``, an object with ``.act``
-            of that signature, a checkpoint path for ``fetch_policy.load_policy`` (loaded
-            once per process, its sha256 part of the settings hash), or a source spec with
-            ``make_actor(env)`` such as :class:`ExpertSource` (resolved once per process on
-            its env). Callables and specs must pickle for Ray; their ``fingerprint``
-            attribute (else their qualified name) stands for them in the settings hash, so
-            give one that changes with their behaviour.
-        weight: relative share of the episodes.
-    """
-
-    name: str
-    policy: Any
-    weight: float = 1.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -313,11 +290,6 @@ def episode_flags(
     }
 
 
-def first_true(flags: np.ndarray) -> np.ndarray:
-    """``[E]`` index of the first true step per row, -1 where there is none."""
-    return np.where(flags.any(axis=1), flags.argmax(axis=1), -1)
-
-
 def window_starts(
     grasped: np.ndarray, moved: np.ndarray, seeds: np.ndarray, dataset: str
 ) -> np.ndarray:
@@ -398,127 +370,16 @@ class ShardSpec:
         return f"{self.split}-{self.index:05d}"
 
 
-_WORKER: dict[Any, Any] = {}  # per process: the env, its fast step, policies, actors
-
-
 def _worker_env():
-    if "env" not in _WORKER:
+    """This process's env and its fast step (made once per process)."""
+
+    def make():
         from environments.fetch import FetchPickAndPlacePOEnv
 
         env = FetchPickAndPlacePOEnv()
-        _WORKER["env"], _WORKER["fast"] = env, FastFetchStep(env)
-    return _WORKER["env"], _WORKER["fast"]
+        return env, FastFetchStep(env)
 
-
-def _load_policy(path: str | os.PathLike) -> Any:
-    """The policy of a ``fetch_policy`` checkpoint, loaded once per process."""
-    key = f"policy:{os.fspath(path)}"
-    if key not in _WORKER:
-        from environments.fetch_policy import load_policy
-
-        loaded = load_policy(path)
-        _WORKER[key] = loaded[0] if isinstance(loaded, tuple) else loaded
-    return _WORKER[key]
-
-
-def resolve_policy(policy: Any, env=None) -> Policy:
-    """The callable of a data policy (cached per process).
-
-    Args:
-        policy: a callable, an object with ``.act``, a checkpoint path, or a source spec with
-            ``make_actor(env)`` (its actor, built once per process and env, is returned as it
-            is: callable, maybe with ``begin_episode``).
-        env: the process's env; needed for source specs.
-    """
-    if isinstance(policy, str | os.PathLike):
-        policy = _load_policy(policy)
-    elif callable(getattr(policy, "make_actor", None)):
-        if env is None:
-            raise FetchDataError(f"resolve_policy: the source spec {policy!r} needs an env")
-        key = ("actor", policy, id(env))
-        if key not in _WORKER:
-            _WORKER[key] = policy.make_actor(env)
-        return _WORKER[key]
-    act = getattr(policy, "act", None)
-    if callable(act):
-        return act
-    if not callable(policy):
-        raise FetchDataError(f"a data policy must be callable or have .act, got {policy!r}")
-    return policy
-
-
-@dataclass(frozen=True)
-class ExpertSource:
-    """The guided expert of a distilled policy as a data source (a picklable source spec).
-
-    Use as ``PolicySource("expert", ExpertSource(path), weight=w)``. Each worker process turns
-    it once into an :class:`ExpertActor`: ``fetch_policy.GuidedExpert(env, policy, config,
-    seed)`` on the process's env, ``policy`` loaded from ``policy_path``. Its fingerprint (in the
-    settings hash and ``meta["sources"]``) holds the checkpoint's sha256 and the config.
-
-    Attributes:
-        policy_path: the guiding policy's ``fetch_policy`` checkpoint (made absolute).
-        config: the expert's ``fetch_policy.ExpertConfig``; None takes ``ExpertConfig()`` as it
-            is when the spec is fingerprinted and resolved.
-    """
-
-    policy_path: str
-    config: Any = None
-
-    def __post_init__(self):
-        object.__setattr__(self, "policy_path", str(Path(self.policy_path).resolve()))
-
-    def expert_config(self) -> Any:
-        """The ``ExpertConfig`` the expert runs with."""
-        from environments.fetch_policy import ExpertConfig
-
-        return ExpertConfig() if self.config is None else self.config
-
-    @property
-    def fingerprint(self) -> str:
-        """``expert-v1 sha256:<checkpoint> config:<ExpertConfig as JSON>``."""
-        path = Path(self.policy_path)
-        if not path.is_file():
-            raise FetchDataError(f"expert policy checkpoint {path} does not exist")
-        config = json.dumps(dataclasses.asdict(self.expert_config()), sort_keys=True)
-        return f"expert-v1 sha256:{sha256(path)} config:{config}"
-
-    def make_actor(self, env) -> ExpertActor:
-        """The expert on ``env`` (the worker's env, which the episodes step)."""
-        from environments.fetch_policy import GuidedExpert
-
-        expert = GuidedExpert(env, _load_policy(self.policy_path), self.expert_config(), seed=0)
-        return ExpertActor(expert)
-
-
-class ExpertActor:
-    """A ``GuidedExpert`` as a data policy whose episodes depend only on their seed.
-
-    :meth:`begin_episode` (called by :func:`run_episode` right after ``env.reset``) resets the
-    guidance weight to ``config.guidance_init``, forgets iCEM's warm start and reseeds the
-    planner's generator from ``np.random.default_rng([seed, 3])``; :meth:`act` plans from the
-    env's live MuJoCo data, which ``env.step`` and :class:`FastFetchStep` both advance.
-
-    Args:
-        expert: a ``fetch_policy.GuidedExpert``.
-    """
-
-    def __init__(self, expert):
-        self.expert = expert
-
-    def begin_episode(self, env, seed: int) -> None:
-        """Start the episode of env seed ``seed`` (``env`` must be the expert's env)."""
-        if env.unwrapped is not self.expert.env:
-            raise FetchDataError("ExpertActor: the episode's env is not the one the expert reads")
-        rng = np.random.default_rng([int(seed), _EXPERT_STREAM])
-        self.expert.weight = self.expert.config.guidance_init
-        self.expert.reset(int(rng.integers(2**63)))
-
-    def act(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """``[1, 4]`` the expert's action now (``state [1, 25]``, ``goal [1, 3]``: the env's)."""
-        return self.expert.plan()[None]
-
-    __call__ = act
+    return worker_cached("env", make)
 
 
 def run_episode(env, fast: FastFetchStep | None, policy: Policy, seed: int, noise: np.ndarray):
@@ -594,20 +455,6 @@ def generate_shard(spec: ShardSpec) -> dict[str, np.ndarray]:
 
 
 # --- the driver ----------------------------------------------------------------------------
-def _fingerprint(policy: Any) -> str:
-    if isinstance(policy, str | os.PathLike):
-        path = Path(policy)
-        if not path.is_file():
-            raise FetchDataError(f"data policy checkpoint {path} does not exist")
-        return "sha256:" + sha256(path)
-    fingerprint = getattr(policy, "fingerprint", None)
-    if fingerprint is not None:
-        return str(fingerprint)
-    kind = policy if isinstance(policy, type) or callable(policy) else type(policy)
-    name = getattr(kind, "__qualname__", type(kind).__qualname__)
-    return f"{getattr(kind, '__module__', '?')}.{name}"
-
-
 def _versions() -> dict[str, str]:
     from importlib.metadata import version
 
@@ -627,10 +474,7 @@ def _shard_settings(config: FetchDataConfig) -> tuple[str, dict]:
         "steps": EPISODE_STEPS,
         "noise_beta": NOISE_BETA,
         "noise_scales": list(config.noise_scales),
-        "sources": [
-            {"name": s.name, "weight": s.weight, "fingerprint": _fingerprint(s.policy)}
-            for s in config.sources
-        ],
+        "sources": source_fingerprints(config.sources),
         "versions": _versions(),
     }
     text = json.dumps(spec, sort_keys=True)
@@ -757,7 +601,25 @@ def generate_fetch_dataset(
         arrays, stats[split] = _assemble(config, store, st)
         write_npz(out / f"{split}.npz", arrays)
         episodes[split] = stats[split]["episodes_simulated"]
-    meta = _meta(config, spec_hash, settings, settings_spec, stats, gen_seconds, states)
+    meta = build_meta(
+        config,
+        stats,
+        format_version=FORMAT_VERSION,
+        steps=WINDOW_STEPS if config.windowed else EPISODE_STEPS,
+        episode_steps=EPISODE_STEPS,
+        events=EVENTS,
+        seed_ranges={
+            split: [episode_seed(config.seed, config.dataset, split, i) for i in (0, st.cap - 1)]
+            for split, st in states.items()
+        },
+        grasp_step=GRASP_STEP[config.dataset] if config.windowed else None,
+        thresholds=_THRESHOLDS,
+        noise_beta=NOISE_BETA,
+        spec_hash=spec_hash,
+        settings=settings,
+        settings_spec=settings_spec,
+        seconds=gen_seconds,
+    )
     write_json(out / "meta.json", meta)
     dsets.load_dataset(out)  # the files read back through the project's loader
     if not keep_shards:
@@ -802,44 +664,25 @@ def _run_shards(config, store: ShardStore, states: dict[str, SplitQuota], execut
             )
 
 
-def _categories(flags: dict[str, np.ndarray], contacts: np.ndarray) -> dict[str, float]:
-    """Fractions of episodes: grasp and lift / push or slide / untouched / other."""
-    grasp = contact_grasps(flags["obs"], flags["finger_contact"]).any(axis=1)
-    moved = flags["object_moved"][:, -1]
-    touched = contacts.any(axis=(1, 2))
-    cats = {
-        "grasp_lift": grasp,
-        "push_slide": moved & ~grasp,
-        "untouched": ~moved & ~touched & ~grasp,
-    }
-    cats["other"] = ~(cats["grasp_lift"] | cats["push_slide"] | cats["untouched"])
-    n = max(len(moved), 1)
-    return {k: float(v.sum() / n) for k, v in cats.items()}
-
-
 def _assemble(config: FetchDataConfig, store: ShardStore, st: SplitQuota):
     """The split's arrays (first ``quota`` sequences in shard order) and statistics."""
     shards, _, _ = st.prefix()
-    parts, all_stats = [], {"first": [], "cats": [], "geo": [], "source": [], "eps": 0}
+    parts, tally = [], EpisodeTally()
     need = st.quota
     for k in range(shards):
-        spec = _spec(config, st.name, k)
-        arrays = store.load(spec)
+        arrays = store.load(_spec(config, st.name, k))
         obs = arrays["state"][..., :OBS_DIM]
         flags = episode_flags(obs, arrays["contacts"], config.grasp_criterion)
-        flags["obs"] = obs
+        contact = contact_grasps(obs, flags["finger_contact"])  # whatever the criterion
+        tally.add(obs, flags, contact, arrays["contacts"], arrays["source"])
         starts = st.done[k]
-        all_stats["eps"] += len(starts)
-        all_stats["first"].append(first_true(flags["grasped"]))
-        all_stats["cats"].append((flags, arrays["contacts"]))
-        all_stats["source"].append(arrays["source"])
         keep = np.nonzero(starts >= 0)[0][:need]
         need -= len(keep)
         parts.append(_sequences(config, arrays, flags, keep, starts[keep]))
         if need == 0:
             break
     data = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
-    return data, _statistics(config, st, data, all_stats)
+    return data, split_statistics(config, st, data, tally)
 
 
 def _sequences(config, arrays, flags, keep: np.ndarray, starts: np.ndarray) -> dict:
@@ -864,54 +707,6 @@ def _sequences(config, arrays, flags, keep: np.ndarray, starts: np.ndarray) -> d
     return out
 
 
-def _histogram(first: np.ndarray) -> dict[str, int]:
-    """Counts of first-grasp steps (``"none"``: episodes without a grasp)."""
-    values, counts = np.unique(first, return_counts=True)
-    return {("none" if v < 0 else str(v)): int(c) for v, c in zip(values, counts, strict=True)}
-
-
-def _statistics(config, st: SplitQuota, data: dict, acc: dict) -> dict:
-    flags = {k: np.concatenate([f[k] for f, _ in acc["cats"]]) for k in (*EVENTS, "obs")}
-    contacts = np.concatenate([c for _, c in acc["cats"]])
-    first = np.concatenate(acc["first"])
-    hist = _histogram(first)
-    contact = contact_grasps(flags["obs"], flags["finger_contact"])
-    with_grasp = contact.any(axis=1)
-    geo_during = (contact & flags["grasped_geometric"]).any(axis=1)
-    held = flags["obs"][..., 6:8][contact]
-    names = [s.name for s in config.sources]
-    sources = np.concatenate(acc["source"])
-    n = len(data["seed"])
-    return {
-        "sequences": n,
-        "episodes_simulated": st.measured()[0],
-        "episodes_considered": int(acc["eps"]),
-        "yield": float(st.measured()[1] / max(st.measured()[0], 1)),
-        "simulated_episodes": _categories(flags, contacts),
-        "first_grasp_histogram": hist,
-        "grasp_criterion": config.grasp_criterion,
-        "geometric_vs_contact": {
-            "contact_grasp_episodes": int(with_grasp.sum()),
-            "geometric_pass_episodes": int(geo_during.sum()),
-            "pass_rate": float(geo_during.sum() / max(with_grasp.sum(), 1)),
-            "geometric_any_episodes": int(flags["grasped_geometric"].any(axis=1).sum()),
-            "median_abs_rel_xy_m_while_grasped": (
-                float(np.median(np.abs(held))) if held.size else None
-            ),
-        },
-        "source_share_simulated": {
-            name: float((sources == i).mean()) for i, name in enumerate(names)
-        },
-        "source_share": {name: float((data["source"] == i).mean()) for i, name in enumerate(names)},
-        "noise_scale_share": {
-            str(s): float(np.isclose(data["noise_scale"], s).mean()) for s in config.noise_scales
-        },
-        "sequences_with_grasp": float(data["grasped"].any(axis=1).mean()),
-        "first_grasp_in_window_histogram": _histogram(first_true(data["grasped"])),
-        "compute_seconds": st.seconds,
-    }
-
-
 def _dataset_hash(config: FetchDataConfig, settings: str) -> str:
     spec = {
         "format": FORMAT_VERSION,
@@ -921,57 +716,10 @@ def _dataset_hash(config: FetchDataConfig, settings: str) -> str:
         "seed": config.seed,
         "criterion": config.grasp_criterion,
         "shard_episodes": config.shard_episodes,
-        "thresholds": [LIFT_HEIGHT, LIFT_STEPS, MOVE_TOLERANCE, GEOMETRIC_XY, GEOMETRIC_Z],
+        "thresholds": list(_THRESHOLDS.values()),
         "window": [WINDOW_STEPS, GRASP_STEP.get(config.dataset)],
     }
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _meta(config, spec_hash, settings, settings_spec, stats, seconds, states) -> dict:
-    steps = WINDOW_STEPS if config.windowed else EPISODE_STEPS
-    ranges = {
-        split: [episode_seed(config.seed, config.dataset, split, 0),
-                episode_seed(config.seed, config.dataset, split, st.cap - 1)]
-        for split, st in states.items()
-    }  # fmt: skip
-    simulated = sum(s["episodes_simulated"] for s in stats.values())
-    compute = sum(s["compute_seconds"] for s in stats.values())
-    return {
-        "format_version": FORMAT_VERSION,
-        "task": "fetch",
-        "dataset": config.dataset,
-        "policy": "+".join(s.name for s in config.sources),
-        "sources": settings_spec["sources"],
-        "sizes": dict(zip(SPLITS, config.sizes, strict=True)),
-        "steps": steps,
-        "episode_steps": EPISODE_STEPS,
-        "obs_dim": OBS_DIM,
-        "act_dim": ACT_DIM,
-        "state_dim": STATE_DIM,
-        "events": list(EVENTS),
-        "seed": config.seed,
-        "episode_seed_ranges": ranges,
-        "grasp_criterion": config.grasp_criterion,
-        "grasp_step": list(GRASP_STEP[config.dataset]) if config.windowed else None,
-        "thresholds": {
-            "lift_height_m": LIFT_HEIGHT,
-            "lift_steps": LIFT_STEPS,
-            "move_tolerance_m": MOVE_TOLERANCE,
-            "geometric_xy_m": GEOMETRIC_XY,
-            "geometric_z_m": GEOMETRIC_Z,
-        },
-        "noise": {"beta": NOISE_BETA, "scales": list(config.noise_scales)},
-        "shard_episodes": config.shard_episodes,
-        "shard_settings": settings,
-        "spec_hash": spec_hash,
-        "versions": settings_spec["versions"],
-        "package_version": dsets._package_version(),
-        "generation_seconds": seconds,  # wall time of the run that completed the dataset
-        "episodes_simulated": simulated,
-        "compute_seconds": compute,  # summed over shards (also those of earlier runs)
-        "episodes_per_second_per_core": simulated / compute if compute > 0 else None,
-        "statistics": stats,
-    }
 
 
 def _check_folder(out: Path) -> None:
@@ -1014,37 +762,6 @@ def replay(arrays: dict[str, np.ndarray], i: int, env=None) -> np.ndarray:
         obs = env.step(actions[t])[0]
         out.append(obs)
     return np.stack(out[start:])
-
-
-def source_from_path(path: str | Path, name: str = "distilled") -> PolicySource:
-    """A :class:`PolicySource` of a ``fetch_policy`` checkpoint (loaded lazily by workers)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FetchDataError(f"data policy checkpoint {path} does not exist")
-    return PolicySource(name, str(path.resolve()))
-
-
-def policy_sources(
-    path: str | Path, expert_share: float = 0.0, expert: Any = None
-) -> tuple[PolicySource, ...]:
-    """The sources of the CLI: the distilled policy and a share of its guided expert.
-
-    Args:
-        path: the ``fetch_policy`` checkpoint.
-        expert_share: share of expert episodes in [0, 1] (:data:`EXPERT_SHARE` has the
-            defaults): ``distilled`` gets weight ``1 - expert_share``, ``expert``
-            (:class:`ExpertSource` of the same checkpoint) ``expert_share``; a source of weight
-            0 is left out, so 0 gives exactly :func:`source_from_path`'s single source.
-        expert: the expert's ``ExpertConfig`` (None: the default).
-    """
-    share = float(expert_share)
-    if not 0.0 <= share <= 1.0:
-        raise FetchDataError(f"expert_share must be in [0, 1], got {expert_share!r}")
-    distilled = source_from_path(path)
-    sources = [dataclasses.replace(distilled, weight=1.0 - share)] if share < 1.0 else []
-    if share > 0.0:
-        sources.append(PolicySource("expert", ExpertSource(distilled.policy, expert), share))
-    return tuple(sources)
 
 
 __all__: Sequence[str] = (
