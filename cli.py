@@ -393,7 +393,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             line += f"; latent dims changed {scores['latent'].get('dims_changed')}"
         print(line)
     if args.json:
-        from tasks.planning import write_json
+        from jobs.planning import write_json
 
         write_json(result, args.json)
         logger.info("wrote %s", args.json)
@@ -416,7 +416,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 # --- plan -----------------------------------------------------------------------------------
 def cmd_plan(args: argparse.Namespace) -> int:
     """Plan episodes with iCEM (or a baseline) and a model; print and write the results."""
-    from tasks.planning import plan_task, write_json
+    from jobs.planning import plan_task, write_json
 
     _set_threads(args.threads)
     bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
@@ -459,8 +459,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 # --- diagnose -------------------------------------------------------------------------------
 def cmd_diagnose(args: argparse.Namespace) -> int:
     """Plan episodes, replay every best plan on the ground truth, give per-episode verdicts."""
-    from tasks.diagnose import diagnose_task, summary_line, verdict_table
-    from tasks.planning import write_json
+    from jobs.diagnose import diagnose_task, summary_line, verdict_table
+    from jobs.planning import write_json
 
     _set_threads(args.threads)
     bar = _progress_bar(args.episodes, f"diagnose {args.task} {Path(args.model).stem}", "ep")
@@ -510,7 +510,7 @@ def cmd_fetch_policy(args: argparse.Namespace) -> int:
 def cmd_table(args: argparse.Namespace) -> int:
     """Aggregate plan results (or a sweep folder) into Markdown/CSV (and PNG) tables."""
     from jobs.aggregate import is_sweep_folder, table_command
-    from tasks.tables import write_tables
+    from jobs.tables import write_tables
 
     if len(args.results) == 1 and is_sweep_folder(args.results[0]):
         out = None if args.out == Path("results/planning") else args.out  # default OUT/tables

@@ -1,11 +1,18 @@
-"""Experiment jobs that combine the layers below: sweeps over seeds and settings, their tables.
+"""Experiment jobs: how an experiment runs, on top of the task definitions in :mod:`tasks`.
 
 ``jobs`` sits at the downstream end of the data flow (DESIGN.md 2): it imports
 ``environments``, ``world_models``, ``planner`` and ``tasks``; nothing there imports it (only
-``cli``). Modules:
+``cli``). A reader finds "what a task is" in :mod:`tasks` and "how an experiment runs" here.
+Modules:
 
+    :mod:`jobs.planning`   ``gatelord plan``: a task + a model (oracle, random or a checkpoint)
+                           + an optimizer -> the planning results JSON.
+    :mod:`jobs.recording`  Rerun recordings of planning episodes (``--rerun OUT.rrd``).
+    :mod:`jobs.diagnose`   ``gatelord diagnose``: model error or planner error, per episode.
+    :mod:`jobs.tables`     ``gatelord table RESULTS.json...``: planning success tables.
     :mod:`jobs.grid`       the grid (tasks x models x seeds x named variants) from the command
-                           line or a TOML file, its cells and their settings hashes.
+                           line or a TOML file (presets: ``sweeps/*.toml``), its cells and their
+                           settings hashes.
     :mod:`jobs.cell`       one cell: train -> evaluate -> plan into its own folder, resumable.
     :mod:`jobs.sweep`      ``gatelord sweep``: run the cells locally or as Ray tasks.
     :mod:`jobs.aggregate`  ``gatelord table SWEEP_FOLDER``: evaluation and planning tables.

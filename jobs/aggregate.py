@@ -9,7 +9,7 @@
   sweep has ``gen_data``) and the gate hits / false alarms against the hidden event onsets
   (GateL0RD; from the generalisation split if there is one, else the test split, as the
   supplement's Table 2 does).
-* ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`tasks.tables`) of
+* ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`jobs.tables`) of
   the cells' ``plan.json`` files, one row per task x model x variant (row ``MODEL`` for the
   variant ``base``, else ``MODEL-VARIANT``); only when some cell planned.
 
@@ -150,7 +150,7 @@ def evaluation_rows(
     records: list[dict[str, Any]], variants: list[str] | None = None
 ) -> list[EvalRow]:
     """Aggregates the cells' ``eval.json`` over seeds: one row per task x model x variant."""
-    from tasks.tables import MODEL_ORDER
+    from jobs.tables import MODEL_ORDER
 
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for record in records:
@@ -299,7 +299,7 @@ class SweepTables:
     """``eval_md``, ``eval_csv``, ``eval_png``, ``plan_md``, ``plan_csv``, ``plan_png``."""
     eval_rows: list[EvalRow]
     plan_rows: list[Any]
-    """:class:`tasks.tables.Row` per task x model x variant that planned."""
+    """:class:`jobs.tables.Row` per task x model x variant that planned."""
     excluded: dict[str, list[str]]
     """Cell names left out: ``stale`` (other settings than the latest run) and ``unfinished``."""
 
@@ -318,12 +318,12 @@ def sweep_tables(
         out_dir: where to write (default ``FOLDER/tables``).
         with_plot: also write the PNGs.
         reference: planning row every other row of its task is tested against (Fisher exact
-            test; see :func:`tasks.tables.add_significance`; default: the task's best row).
+            test; see :func:`jobs.tables.add_significance`; default: the task's best row).
 
     Raises:
         SweepError: if the folder holds no finished cell.
     """
-    from tasks.tables import aggregate, load_results, plot, to_csv, to_markdown
+    from jobs.tables import aggregate, load_results, plot, to_csv, to_markdown
 
     folder = Path(folder)
     records, excluded = finished_cells(folder)

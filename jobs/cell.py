@@ -503,7 +503,7 @@ def _evaluate(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any
 
 def _plan(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
     """``gatelord plan --json`` with the cell's checkpoint."""
-    from tasks.planning import plan_task
+    from jobs.planning import plan_task
 
     options = dict(cell.plan_options() or {})
     results = plan_task(cell.task, str(work / "model.pt"), **options)

@@ -444,7 +444,7 @@ class Cell:
         )
 
     def plan_options(self) -> dict[str, Any] | None:
-        """Keyword arguments of :func:`tasks.planning.plan_task`, None without planning."""
+        """Keyword arguments of :func:`jobs.planning.plan_task`, None without planning."""
         if not self.plan_episodes:
             return None
         s = self.settings

@@ -7,7 +7,9 @@ import torch
 
 from world_models.checkpoint import load_checkpoint
 
-CHECKPOINTS = sorted((Path(__file__).resolve().parents[1] / "checkpoints").glob("*.pt"))
+ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
+FETCH_POLICY = ROOT / "fetch-policy.pt"  # the Fetch data policy, not a world model
+CHECKPOINTS = sorted(p for p in ROOT.glob("*.pt") if p != FETCH_POLICY)
 TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3)}
 
 
@@ -15,6 +17,19 @@ def test_the_bundled_set_is_complete():
     names = {p.stem for p in CHECKPOINTS}
     expected = {f"{t}-{m}" for t in TASK_DIMS for m in ("gatelord", "gru", "lstm", "elman")}
     assert expected | {"rrc-gatelord-paper"} == names
+    assert FETCH_POLICY.is_file()
+
+
+def test_bundled_fetch_policy_loads_and_acts():
+    import numpy as np
+
+    from environments.fetch_policy import load_policy
+
+    policy, report = load_policy(FETCH_POLICY)
+    assert FETCH_POLICY.stat().st_size < 1_000_000
+    a = policy.act(np.zeros((2, 25)), np.zeros((2, 3)))
+    assert a.shape == (2, 4) and a.dtype == np.float32 and np.abs(a).max() <= 1
+    assert report  # the build report (expert and policy success rates) travels with it
 
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)

@@ -200,7 +200,7 @@ def test_train_evaluate_plan_with_a_checkpoint(tmp_path, capsys):
     )
     res = json.loads(res_path.read_text())
     assert res["model"] == "gatelord" and len(res["checkpoint_sha256"]) == 64
-    from tests.tasks.test_planning import read_rrd
+    from tests.jobs.test_planning import read_rrd
 
     ents = read_rrd(rrd)
     assert "/episode_000/model/gates_open" in ents and "/episode_000/model/latent/h0" in ents

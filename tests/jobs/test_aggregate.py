@@ -97,7 +97,7 @@ def test_sweep_tables_from_hand_made_cells(tmp_path):
     assert csv_rows[1]["gen_mse_mean"] == ""
     assert tables.written["eval_png"].stat().st_size > 0
 
-    # planning: tasks/tables.py rows, one per model x variant that planned
+    # planning: jobs/tables.py rows, one per model x variant that planned
     plan = {r.model: r for r in tables.plan_rows}
     assert set(plan) == {"gatelord", "gru"}
     assert (plan["gatelord"].successes, plan["gatelord"].episodes) == (3, 6)

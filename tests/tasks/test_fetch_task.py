@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+from jobs.planning import plan_task
 from tasks import get_task
 from tasks.fetch import GRIPPER_WEIGHT
-from tasks.planning import plan_task
 
 
 def _obs(gripper, obj):

@@ -6,7 +6,8 @@ from tasks import get_task, task_names
 
 def test_registry_lists_valid_choices():
     assert task_names() == ("fetch", "rrc", "shepherd")
-    with pytest.raises(ValueError, match="unknown task 'chess'; choose one of fetch, rrc, shepherd"):
+    expected = "unknown task 'chess'; choose one of fetch, rrc, shepherd"
+    with pytest.raises(ValueError, match=expected):
         get_task("chess")
 
 

@@ -74,10 +74,10 @@ import gymnasium as gym
 import torch
 
 from environments.oracle import OracleModel
+from jobs.planning import build_optimizer, load_planning_model, planner_overrides
 from planner import OPTIMIZERS, run_episode, summarize
 from planner.mpc import StepRecord
 from tasks.base import Task, get_task
-from tasks.planning import build_optimizer, load_planning_model, planner_overrides
 
 __all__ = [
     "DIVERGENCE_THRESHOLD",
@@ -565,7 +565,7 @@ def diagnose_task(
     seeds = [seed * 1000 + i for i in range(episodes)]
     recorder = None
     if rerun is not None:
-        from tasks.recording import EpisodeRecorder
+        from jobs.recording import EpisodeRecorder
 
         recorder = EpisodeRecorder(task, rerun)
     start = time.perf_counter()

@@ -5,8 +5,7 @@ import torch
 
 from cli import main
 from environments.oracle import OracleModel, OracleRollout
-from tasks.base import get_task
-from tasks.diagnose import (
+from jobs.diagnose import (
     OracleCheck,
     PlanCheck,
     diagnose_task,
@@ -14,6 +13,7 @@ from tasks.diagnose import (
     is_model_error,
     verdict,
 )
+from tasks.base import get_task
 
 SMALL = dict(population=16, iterations=1, elites=4)  # a reduced planner budget: seconds per run
 # Shepherd also with a shorter horizon: faster, and the oracle then fails some episodes
@@ -194,7 +194,7 @@ def test_a_model_that_misplaces_an_object_is_blamed(task_name, part):
 
 
 def test_rerun_logs_imagined_and_real_best_plans(tmp_path):
-    from tests.tasks.test_planning import read_rrd
+    from tests.jobs.test_planning import read_rrd
 
     rrd = tmp_path / "diag.rrd"
     res = diagnose_task("rrc", "oracle", episodes=1, seed=0, rerun=rrd, **SMALL)

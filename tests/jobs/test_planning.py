@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from tasks.planning import plan_task, write_json
+from jobs.planning import plan_task, write_json
 
 
 def read_rrd(path):

@@ -141,7 +141,7 @@ def plan_task(
     seeds = [seed * 1000 + i for i in range(episodes)]
     recorder = None
     if rerun is not None:
-        from tasks.recording import EpisodeRecorder
+        from jobs.recording import EpisodeRecorder
 
         recorder = EpisodeRecorder(task, rerun)
     on_step = None if recorder is None else (lambda step: recorder.log_step(step, env))

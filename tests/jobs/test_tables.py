@@ -7,8 +7,8 @@ from math import comb
 import pytest
 
 from cli import main
+from jobs.tables import aggregate, fisher_p, to_markdown
 from planner.mpc import wilson_interval
-from tasks.tables import aggregate, fisher_p, to_markdown
 
 
 def _result(model, seed, wins, label=None, n=4):

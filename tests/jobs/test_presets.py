@@ -1,0 +1,244 @@
+"""The sweep presets in sweeps/: each expands to the grid its header describes (no training).
+
+Every ``sweeps/*.toml`` is read with :func:`load_sweep_file` and expanded with
+:func:`expand_grid` against tiny datasets at the presets' relative paths (``data/rrc-time``,
+``data/rrc-random``, ``data/shepherd``, ``data/shepherd-colored`` under a temporary working
+directory), so a preset whose keys, values, datasets or cell counts rot fails here.
+"""
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from environments.datasets import GenerateConfig, generate_dataset
+from jobs.grid import expand_grid, load_sweep_file, setting_keys
+
+SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
+SEEDS = (0, 1, 2)
+RRC_MODELS = ("gatelord", "lstm", "gru", "elman")
+
+# preset -> (cells, {(task, model, variant), ...} per seed, seeds)
+EXPECTED = {
+    "smoke": (4, {("rrc", m, "base") for m in ("gatelord", "gru")}, (0, 1)),
+    "tables23": (12, {("rrc", m, "base") for m in RRC_MODELS}, SEEDS),
+    "d3": (
+        12,
+        {("rrc", "gatelord", "base")} | {("rrc", m, "lr1e-3") for m in RRC_MODELS[1:]},
+        SEEDS,
+    ),
+    "d4": (12, {("rrc", m, "base") for m in RRC_MODELS}, SEEDS),
+    "d6": (3, {("rrc", "crnn", "base")}, SEEDS),
+    "c1-gate-type": (
+        12,
+        {("rrc", "gatelord", v) for v in ("base", "sigmoid", "heaviside", "heaviside-lambda0")},
+        SEEDS,
+    ),
+    "c2-gate-noise": (
+        9,
+        {("rrc", "gatelord", v) for v in ("sigma0", "sigma0.1", "sigma0.2")},
+        SEEDS,
+    ),
+    "c3-no-init": (24, {("rrc", m, v) for m in RRC_MODELS for v in ("base", "no-init")}, SEEDS),
+    "c4-output-gate": (6, {("rrc", "gatelord", v) for v in ("base", "p-only")}, SEEDS),
+    "c5-penalty": (
+        9,
+        {("rrc", "gatelord", v) for v in ("base", "sigmoid-l1", "sigmoid-l2")},
+        SEEDS,
+    ),
+    "planning": (
+        27,
+        {("rrc", m, "short") for m in RRC_MODELS}
+        | {("rrc", "gatelord", "paper")}
+        | {("shepherd", m, "plan") for m in RRC_MODELS},
+        SEEDS,
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """A working directory with tiny versions of the four datasets the presets name."""
+    root = tmp_path_factory.mktemp("presets")
+    configs = {
+        "rrc-time": GenerateConfig(task="rrc", policy="time", sizes=(8, 4, 4), seed=0),
+        "rrc-random": GenerateConfig(task="rrc", policy="random", sizes=(8, 4, 4), seed=1),
+        "shepherd": GenerateConfig(task="shepherd", sizes=(8, 4, 4), seed=2, chunk=64),
+        "shepherd-colored": GenerateConfig(
+            task="shepherd", sizes=(8, 4, 4), seed=3, chunk=64, action_beta=3.0
+        ),
+    }
+    for name, config in configs.items():
+        generate_dataset(config, root / "data" / name)
+    return root
+
+
+@pytest.fixture
+def expand(data_root, monkeypatch):
+    """``expand(name)`` -> the preset's cells, relative paths read from ``data_root``."""
+    monkeypatch.chdir(data_root)
+    cache = {}
+
+    def run(name):
+        if name not in cache:
+            cache[name] = expand_grid(load_sweep_file(SWEEPS / f"{name}.toml"))
+        return cache[name]
+
+    return run
+
+
+def _by_variant(cells):
+    out = {}
+    for cell in cells:
+        out.setdefault(cell.variant, []).append(cell)
+    return out
+
+
+def _policy(cell, which="data"):
+    ident = cell.data_id if which == "data" else cell.gen_id
+    return (
+        None if ident is None else (ident["task"], ident["policy"], ident["config"]["action_beta"])
+    )
+
+
+def test_every_preset_in_sweeps_is_checked_here():
+    assert sorted(p.stem for p in SWEEPS.glob("*.toml")) == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_preset_expands_to_its_grid(name, expand):
+    count, combos, seeds = EXPECTED[name]
+    cells = expand(name)
+    assert len(cells) == count
+    assert {(c.task, c.model, c.variant) for c in cells} == combos
+    for seed in seeds:
+        assert {(c.task, c.model, c.variant) for c in cells if c.seed == seed} == combos
+    assert sorted({c.seed for c in cells}) == list(seeds)
+    assert len({c.name for c in cells}) == count
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_preset_uses_only_known_keys_and_documents_itself(name):
+    path = SWEEPS / f"{name}.toml"
+    doc = tomllib.loads(path.read_text())
+    known = setting_keys()
+    tables = [doc.get("settings", {}), *doc.get("variants", {}).values()]
+    used = {k.replace("-", "_") for t in tables for k in t} - {"tasks", "models"}
+    assert used <= set(known), sorted(used - set(known))
+    assert doc["grid"]["out"] == f"runs/sweeps/{name}"  # one sweep folder per preset
+    header = path.read_text().split("\n[")[0]
+    assert f"gatelord sweep --config sweeps/{name}.toml" in header
+    assert f"gatelord table runs/sweeps/{name}" in header
+    if name != "smoke":
+        assert "Seeds:" in header and "Schedule" in header and "Cost" in header
+        assert "--seeds 0-19" in header or "--seeds 0-9" in header  # the supplement's count
+
+
+def test_rrc_presets_train_with_the_gap_schedule(expand):
+    for name in ("tables23", "d3", "d4", "d6", "c1-gate-type", "c2-gate-noise", "c3-no-init",
+                 "c4-output-gate", "c5-penalty"):  # fmt: skip
+        for cell in expand(name):
+            train = cell.train_config()
+            assert train.schedule == "gap" and train.epochs == 3000, (name, cell.name)
+            assert train.ss_decay == 0.998 and train.p_min == 0.02 and train.eval_every == 50
+            assert cell.plan_episodes == 0
+
+
+def test_tables23_d3_d6_data_and_learning_rates(expand):
+    for name in ("tables23", "d3", "d6", "c1-gate-type", "c2-gate-noise", "c3-no-init",
+                 "c5-penalty"):  # fmt: skip
+        for cell in expand(name):
+            assert _policy(cell) == ("rrc", "time", 0.0), (name, cell.name)
+            assert _policy(cell, "gen") == ("rrc", "random", 0.0), (name, cell.name)
+    assert {c.train_config().lr for c in expand("tables23")} == {0.005}  # Table 1, Sec. 6.2
+    lrs = {(c.model, c.train_config().lr) for c in expand("d3")}  # Table 1, D.3
+    assert lrs == {("gatelord", 0.005), ("lstm", 0.001), ("gru", 0.001), ("elman", 0.001)}
+    for cell in expand("d6"):  # D.6: 3 clock modules with periods 1, 4, 8; lr 0.001
+        assert cell.model_config().crnn_periods == (1, 4, 8)
+        assert cell.train_config().lr == 0.001
+
+
+def test_d4_and_c4_train_and_test_on_d_random(expand):
+    for name in ("d4", "c4-output-gate"):
+        for cell in expand(name):
+            assert _policy(cell) == ("rrc", "random", 0.0) and cell.gen_data is None
+            assert cell.train_config().gate_lambda == 0.001
+    gates = {c.variant: c.model_config().output_gate for c in expand("c4-output-gate")}
+    assert gates == {"base": True, "p-only": False}
+
+
+def test_c1_has_the_three_gate_types(expand):
+    seen = {
+        (c.variant, c.model_config().gate, c.train_config().gate_lambda)
+        for c in expand("c1-gate-type")
+    }
+    assert seen == {
+        ("base", "retanh", 0.001),
+        ("sigmoid", "sigmoid", 0.0),
+        ("heaviside", "heaviside", 0.001),
+        ("heaviside-lambda0", "heaviside", 0.0),
+    }
+    assert {g for _, g, _ in seen} == {"retanh", "sigmoid", "heaviside"}
+
+
+def test_c2_gate_noise_at_lambda_0_01(expand):
+    cells = expand("c2-gate-noise")
+    noise = {c.variant: c.model_config().gate_noise_std for c in cells}
+    assert noise == {"sigma0": 0.0, "sigma0.1": 0.1, "sigma0.2": 0.2}
+    assert {c.train_config().gate_lambda for c in cells} == {0.01}
+    assert {c.model_config().gate for c in cells} == {"retanh"}
+
+
+def test_c3_drops_f_init_for_every_model(expand):
+    for variant, cells in _by_variant(expand("c3-no-init")).items():
+        assert {c.model for c in cells} == set(RRC_MODELS)
+        assert {c.model_config().use_init for c in cells} == {variant == "base"}
+
+
+def test_c5_l1_l2_penalties_with_sigmoid_gates(expand):
+    cells = expand("c5-penalty")
+    seen = {(c.variant, c.model_config().gate, c.model_config().gate_penalty) for c in cells}
+    assert seen == {
+        ("base", "retanh", "l0"),
+        ("sigmoid-l1", "sigmoid", "l1"),
+        ("sigmoid-l2", "sigmoid", "l2"),
+    }
+    assert {c.train_config().gate_lambda for c in cells} == {0.001}
+
+
+def test_planning_uses_the_bundled_schedules_and_plans(expand):
+    cells = expand("planning")
+    schedules = {(c.task, c.variant): c.train_config().schedule for c in cells}
+    assert schedules == {("rrc", "short"): "short", ("rrc", "paper"): "paper",
+                         ("shepherd", "plan"): "plan"}  # fmt: skip
+    epochs = {c.variant: c.train_config().epochs for c in cells}
+    assert epochs == {"short": 300, "paper": 5000, "plan": 1000}
+    for cell in cells:
+        options = cell.plan_options()
+        assert options["episodes"] == 50 and options["planner"] == "icem"
+        assert options["seed"] == cell.seed and options["population"] is None  # task defaults
+        if cell.task == "rrc":
+            assert _policy(cell) == ("rrc", "time", 0.0)
+            assert _policy(cell, "gen") == ("rrc", "random", 0.0)
+        else:
+            assert _policy(cell) == ("shepherd", "released", 3.0)  # data/shepherd-colored
+            assert _policy(cell, "gen") == ("shepherd", "released", 0.0)  # data/shepherd
+
+
+def test_shared_cells_have_the_same_hashes(expand):
+    """The cells the headers say can be copied between sweep folders are the same cells."""
+
+    def hashes(name, model=None, variant="base"):
+        return {
+            (c.model, c.seed): c.hashes()["cell"]
+            for c in expand(name)
+            if c.variant == variant and (model is None or c.model == model)
+        }
+
+    gatelord = hashes("tables23", "gatelord")
+    assert len(gatelord) == 3
+    for name in ("d3", "c1-gate-type", "c3-no-init", "c5-penalty"):
+        assert hashes(name, "gatelord") == gatelord, name
+    assert hashes("c3-no-init") == hashes("tables23")
+    assert hashes("c4-output-gate", "gatelord") == hashes("d4", "gatelord")
+    assert len(hashes("d4", "gatelord")) == 3
