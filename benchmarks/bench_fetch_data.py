@@ -97,8 +97,9 @@ def main() -> None:
     shard = max(2, n // 8)
     for dataset, sizes in (("diverse", (n, n // 4, n // 4)), ("grasp", (n // 2, n // 8, n // 8))):
         cfg = fd.FetchDataConfig(
-            dataset=dataset, sources=src, sizes=sizes, shard_episodes=shard, seed=1
-        )
+            dataset=dataset, sources=src, sizes=sizes, shard_episodes=shard, seed=1,
+            max_episodes=1_000_000,  # measure the rate, whatever the policy's grasp yield
+        )  # fmt: skip
         result, seconds = timed(lambda c=cfg, d=dataset: fd.generate_fetch_dataset(c, root / d))
         eps = sum(result.episodes.values())
         print(
