@@ -42,10 +42,50 @@ the expert's action (a plan from that state, guided by the current policy), aggr
 expert pairs, retrain. Each training stage continues from the previous weights (the normalisation
 is fixed after the bootstrap). Expert and DAgger episodes end ``HOLD_STEPS`` = 5 steps after the
 first success (the rest of a 50-step episode only holds the object), else after 50 steps.
-Training seeds are ``100_000 (seed + 1) + 10_000 stage + i``; the evaluation seeds are
-``EVAL_SEED_BASE + i`` = 900_000 + i, disjoint for seed <= 7. Policy success on held-out seeds is
+
+Labels (:func:`plan_labels`): the expert *executes* the first action of its best candidate, but
+the pairs are labelled (default ``label="mean"``) with the first action of iCEM's final sampling
+mean ``mu`` (``PlanResult.mean[0]``, ~ the mean of the elites' first actions): the best candidate
+of a 32-sample budget is one colored-noise draw, and cloning such draws averages noise into
+sloppy behaviour. ``"best"`` and ``"elites"`` (the elites' mean first action) are recorded too.
+Aggregation (:func:`aggregate`): the scripted bootstrap pairs stay in every later training set
+with total sampling weight ``boot_weight`` (default 1) relative to the expert pairs; they only
+anchor the policy, the expert pairs are what the planner adds. Selection (:func:`select_stage`):
+every stage is evaluated on the validation seeds ``VAL_SEED_BASE + i`` (900_000 + i); the
+checkpoint is the planner-derived stage (never the bootstrap) with the best (success_any,
+success_end, clean_grasp) there, ties to the later stage; only that policy is evaluated on the
+untouched test seeds ``TEST_SEED_BASE + i`` (950_000 + i), the reported number. Training seeds
+are ``100_000 (seed + 1) + 10_000 stage + i``, below both for seed <= 7. Policy success is
 reported both ways: ``info["is_success"]`` at any of the 50 steps (``success_any``) and at the
-last step (``success_end``).
+last step (``success_end``); ``clean_grasp`` counts episodes whose first (lifted contact) grasp
+comes with the object unmoved before it (:func:`clean_first_grasp`, the rule of the grasp
+datasets' windows in :mod:`environments.fetch_data`). The pairs go to ``DEFAULT_PAIRS_PATH``
+(``data/fetch-policy/pairs-seed{seed}.npz``, :func:`save_pairs`) so retraining needs no expert.
+
+Small-budget comparison (seed 0, bootstrap + 10 expert episodes = 239 pairs, 3000 BC steps from
+the bootstrap weights; validation seeds, success_any / clean_grasp of 50; the bootstrap clone
+itself 48 / 20): expert pairs alone, labels best 22 / 9, mean 20 / 9, elites 21 / 12; with the
+bootstrap pairs at weight 0.5: best 33 / 18, mean 41 / 19, elites 40 / 18; weight 1: mean
+43 / 19, elites 41 / 18; mean at weight 0.25: 36 / 17.
+
+Measured (``build_policy`` defaults: label ``mean``, boot_weight 1, 40 expert + 3 x 10 DAgger
+episodes; seed 0, one core of a shared 2-core machine, 19.6 min): expert 640 ms per step, 40/40
+expert episodes successful (968 pairs). Validation seeds 900_000..900_049, success_any /
+success_end / moved > 5 cm / grasped / clean_grasp: bootstrap 48/48/49/20/20, expert BC
+42/42/42/18/18, DAgger 1-3 (255, 302, 329 pairs): 35/35/38/17/17, 34/34/37/21/17,
+28/28/32/18/17. Selected: the expert stage. Test seeds 950_000..950_049 (the checkpoint):
+44/44/42/25/25, i.e. success 0.88, clean first grasp 0.50 per episode. The same pairs offline
+(cached npz, 3000 BC steps from the bootstrap weights, validation seeds, success_any /
+clean_grasp): expert pairs labelled best 38/17, mean 42/18, elites 43/20; mean on expert +
+all DAgger pairs 26/14. So the smoothed labels and the kept bootstrap pairs recover most of
+the loss, but DAgger's relabels of the policy's own states still degrade it (the short-horizon
+expert's answer there is often a push), and no planner stage beats the scripted clone on
+validation; the stage selection keeps the best planner stage.
+
+Previous version (labels = best first action, bootstrap pairs dropped, last stage kept, 40
+expert + 4 x 16 DAgger episodes, 35.9 min): 798 ms per expert step, 40/40 expert episodes
+successful; policy on the 50 seeds 900_000.. (success_any / success_end / moved > 5 cm):
+bootstrap 48/48/49, expert BC 35/32/42, DAgger 1-4: 30/25/47, 19/16/43, 24/20/48, 19/12/46.
 """
 
 from __future__ import annotations
@@ -73,19 +113,25 @@ IN_DIM = STATE_DIM + 2 * GOAL_DIM  # state, goal, goal - object
 GRIPPER_WEIGHT = 0.1  # the planning cost's weight on |gripper - object| (tasks.fetch)
 EPISODE_STEPS = 50
 HOLD_STEPS = 5
-EVAL_SEED_BASE = 900_000
+VAL_SEED_BASE = 900_000  # stage selection
+TEST_SEED_BASE = 950_000  # the reported number, never used for selection
+EVAL_SEED_BASE = VAL_SEED_BASE
 CHECKPOINT_KIND = "fetch-policy"
 CHECKPOINT_VERSION = 1
+DEFAULT_PAIRS_PATH = "data/fetch-policy/pairs-seed{seed}.npz"  # data/ is git-ignored
 
 __all__ = [
     "ExpertConfig",
     "FetchPolicy",
     "GuidedExpert",
     "build_policy",
+    "clean_first_grasp",
     "evaluate_policy",
     "load_policy",
     "save_policy",
+    "plan_labels",
     "scripted_action",
+    "select_stage",
     "update_guidance_weight",
 ]
 
@@ -160,6 +206,7 @@ def save_policy(policy: FetchPolicy, path: str | os.PathLike, report: dict | Non
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -291,6 +338,24 @@ def task_costs(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return (to_goal + GRIPPER_WEIGHT * to_object).sum(-1)
 
 
+LABELS = ("best", "mean", "elites")
+
+
+def plan_labels(result) -> dict[str, np.ndarray]:
+    """The candidate expert labels ``[4]`` (float32, in [-1, 1]) of one iCEM ``PlanResult``.
+
+    ``best``: the first action of the lowest-cost sequence (the one executed); ``mean``: the
+    first action of iCEM's final sampling mean ``mu``; ``elites``: the mean of the last
+    iteration's elites' first actions.
+    """
+    out = {
+        "best": result.action,
+        "mean": result.mean[0],
+        "elites": result.elites[:, 0].mean(0),
+    }
+    return {k: np.clip(v.numpy(), -1.0, 1.0).astype(np.float32) for k, v in out.items()}
+
+
 class GuidedExpert:
     """Policy-guided iCEM on the ground truth of a live ``FetchPickAndPlacePO-v0`` env.
 
@@ -402,6 +467,7 @@ class GuidedExpert:
             "weight": weight,
             "num_evaluated": int(result.num_evaluated),
             "best_seq": result.best_seq.numpy().copy(),
+            "labels": plan_labels(result),
         }
         return result.action.numpy().astype(np.float32)
 
@@ -450,29 +516,37 @@ def _pairs(states, goal, labels, success) -> dict:
     }
 
 
-def expert_episode(env: gym.Env, expert: GuidedExpert, seed: int, *, execute: str) -> dict:
+def expert_episode(
+    env: gym.Env, expert: GuidedExpert, seed: int, *, execute: str, label: str = "mean"
+) -> dict:
     """One episode labelled by the expert.
 
     Args:
         env: The env the expert plans on.
         expert: The guided expert.
         seed: Env seed (and planner seed).
-        execute: ``"expert"`` (execute the plans) or ``"policy"`` (DAgger: execute the expert's
-            policy, label the visited states with the plans).
+        execute: ``"expert"`` (execute the plans' best first action) or ``"policy"`` (DAgger:
+            execute the expert's policy, label the visited states with the plans).
+        label: Which of :data:`LABELS` becomes ``actions`` (:func:`plan_labels`).
 
     Returns:
-        ``states [T, 25]``, ``goals [T, 3]``, ``actions [T, 4]`` (the expert's), ``success`` (of
-        the executed controller), ``weights`` (guidance weight per step).
+        ``states [T, 25]``, ``goals [T, 3]``, ``actions [T, 4]`` (the expert's ``label``),
+        ``success`` (of the executed controller), ``weights`` (guidance weight per step) and
+        ``labels`` (every label of :data:`LABELS`, ``[T, 4]`` each).
     """
+    if label not in LABELS:
+        raise ValueError(f"label must be one of {LABELS}, got {label!r}")
     env = env.unwrapped
     _, info = env.reset(seed=seed)
     expert.reset(seed)
     goal = info["goal"]
-    states, labels, weights, success, since = [], [], [], False, None
+    states, weights, success, since = [], [], False, None
+    labels: dict[str, list] = {k: [] for k in LABELS}
     for t in range(EPISODE_STEPS):
         a = expert.plan()
         states.append(info["state"])
-        labels.append(a)
+        for k in LABELS:
+            labels[k].append(expert.last["labels"][k])
         weights.append(expert.last["weight"])
         run = a if execute == "expert" else expert.policy.act(info["state"], goal)
         _, _, _, _, info = env.step(run)
@@ -481,46 +555,108 @@ def expert_episode(env: gym.Env, expert: GuidedExpert, seed: int, *, execute: st
         success |= info["is_success"]
         if since is not None and t - since >= HOLD_STEPS:
             break
-    out = _pairs(states, goal, labels, success)
+    out = _pairs(states, goal, labels[label], success)
     out["weights"] = np.asarray(weights)
+    out["labels"] = {k: np.asarray(v, np.float32) for k, v in labels.items()}
     return out
 
 
+def clean_first_grasp(states: np.ndarray, contacts: np.ndarray) -> tuple[bool, bool]:
+    """``(grasped, clean)`` of one episode: any grasp; the first with the object unmoved before.
+
+    Args:
+        states: ``[T+1, 25]`` states (o_0 .. o_T; only the observation part is read).
+        contacts: ``[T+1, 2]`` right / left finger contacts.
+
+    The grasp and the move are :func:`environments.fetch_data.episode_flags`'s (contact grasp
+    confirmed by a lift, object moved > 2 mm), as the grasp datasets' windows use them.
+    """
+    from environments.fetch_data import episode_flags, first_true
+
+    flags = episode_flags(np.asarray(states)[None, :, :11], np.asarray(contacts, bool)[None])
+    t = int(first_true(flags["grasped"])[0])
+    if t < 0:
+        return False, False
+    return True, bool(t >= 1 and not flags["object_moved"][0, t - 1])
+
+
 def evaluate_policy(
-    policy: FetchPolicy, env: gym.Env | None = None, *, episodes: int = 50, progress: bool = False
+    policy: FetchPolicy,
+    env: gym.Env | None = None,
+    *,
+    episodes: int = 50,
+    seed_base: int = VAL_SEED_BASE,
+    progress: bool = False,
 ) -> dict:
-    """Success of the policy alone on the held-out seeds ``EVAL_SEED_BASE + i``.
+    """Success of the policy alone on the held-out seeds ``seed_base + i``.
 
     Returns:
         ``episodes``, ``success_any`` (is_success at any of the 50 steps), ``success_end`` (at
-        the last step), ``moved`` (object more than 5 cm from its start at the end) as counts,
-        their rates, and ``mean_final_distance`` (object to goal, metres).
+        the last step), ``moved`` (object more than 5 cm from its start at the end),
+        ``grasped`` (a lifted contact grasp at some step), ``clean_grasp`` (the first grasp
+        with the object unmoved before it, :func:`clean_first_grasp`) as counts, their rates,
+        ``mean_final_distance`` (object to goal, metres) and the seed range.
     """
     from tqdm import tqdm
 
     env = (env or gym.make("FetchPickAndPlacePO-v0")).unwrapped
-    any_, end, moved, dist = 0, 0, 0, []
+    any_, end, moved, grasped, clean, dist = 0, 0, 0, 0, 0, []
     for i in tqdm(range(episodes), desc="evaluate", disable=not progress, leave=False):
-        _, info = env.reset(seed=EVAL_SEED_BASE + i)
+        _, info = env.reset(seed=seed_base + i)
         start, goal, hit = info["state"][3:6].copy(), info["goal"], False
+        states, contacts = [info["state"]], [info["contacts"]]
         for _ in range(EPISODE_STEPS):
             _, _, _, _, info = env.step(policy.act(info["state"], goal))
             hit |= info["is_success"]
+            states.append(info["state"])
+            contacts.append(info["contacts"])
         any_ += hit
         end += info["is_success"]
         moved += _moved(start, info["state"][3:6])
+        g, c = clean_first_grasp(np.asarray(states), np.asarray(contacts))
+        grasped += g
+        clean += c
         dist.append(float(np.linalg.norm(info["state"][3:6] - goal)))
     return {
         "episodes": episodes,
         "success_any": any_,
         "success_end": end,
         "moved": moved,
+        "grasped": grasped,
+        "clean_grasp": clean,
         "success_any_rate": any_ / episodes,
         "success_end_rate": end / episodes,
         "moved_rate": moved / episodes,
+        "grasped_rate": grasped / episodes,
+        "clean_grasp_rate": clean / episodes,
         "mean_final_distance": float(np.mean(dist)),
-        "seeds": f"{EVAL_SEED_BASE}..{EVAL_SEED_BASE + episodes - 1}",
+        "seeds": f"{seed_base}..{seed_base + episodes - 1}",
     }
+
+
+def stage_score(ev: dict) -> tuple:
+    """Selection key of a validation result: (success_any, success_end, clean_grasp)."""
+    return (ev["success_any"], ev["success_end"], ev["clean_grasp"])
+
+
+def select_stage(stages: list[dict]) -> int:
+    """Index of the stage to keep (the best validation result among the planner stages).
+
+    The best :func:`stage_score` of ``stage["val"]`` among the planner-derived stages (every
+    stage but ``"bootstrap"``); ties go to the later stage.
+
+    Raises:
+        ValueError: If no stage is planner-derived.
+    """
+    best = None
+    for i, st in enumerate(stages):
+        if st["stage"] == "bootstrap":
+            continue
+        if best is None or stage_score(st["val"]) >= stage_score(stages[best]["val"]):
+            best = i
+    if best is None:
+        raise ValueError("no planner-derived stage to select")
+    return best
 
 
 def train_bc(
@@ -532,16 +668,26 @@ def train_bc(
     lr: float = 1e-3,
     seed: int = 0,
 ) -> float:
-    """Behaviour cloning (MSE on actions, Adam) for ``steps`` minibatches; returns the last loss."""
+    """Behaviour cloning (MSE on actions, Adam) for ``steps`` minibatches; returns the last loss.
+
+    Minibatches are drawn with replacement, uniformly, or proportionally to ``data["weight"]``
+    ``[M]`` where given (e.g. down-weighted bootstrap pairs).
+    """
     g = torch.Generator().manual_seed(seed)
     s = torch.from_numpy(data["states"])
     go = torch.from_numpy(data["goals"])
     a = torch.from_numpy(data["actions"]).clamp(-1, 1)
+    w = data.get("weight")
+    w = None if w is None else torch.as_tensor(w, dtype=torch.float64)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     policy.train()
     loss = torch.tensor(math.nan)
+    n = min(batch_size, len(s))
     for k in range(steps):
-        idx = torch.randint(len(s), (min(batch_size, len(s)),), generator=g)
+        if w is None:
+            idx = torch.randint(len(s), (n,), generator=g)
+        else:
+            idx = torch.multinomial(w, n, replacement=True, generator=g)
         for group in opt.param_groups:  # cosine decay to 10 %
             group["lr"] = lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * k / steps)))
         loss = ((policy(s[idx], go[idx]) - a[idx]) ** 2).mean()
@@ -552,8 +698,56 @@ def train_bc(
     return float(loss.detach())
 
 
+def aggregate(boot: dict, parts: list[dict], boot_weight: float) -> dict:
+    """Bootstrap pairs and expert pairs in one training set, with per-pair sampling weights.
+
+    The expert pairs weigh 1 each, the bootstrap pairs ``boot_weight`` in total relative to
+    them: each bootstrap pair weighs ``boot_weight * n_expert / n_boot`` (0: left out).
+    """
+    agg = _concat(parts)
+    n = len(agg["states"])
+    if boot_weight <= 0 or boot is None:
+        agg["weight"] = np.ones(n)
+        return agg
+    m = len(boot["states"])
+    out = _concat([boot, agg])
+    out["weight"] = np.concatenate([np.full(m, boot_weight * n / m), np.ones(n)])
+    return out
+
+
 def _concat(parts: list[dict]) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in ("states", "goals", "actions")}
+
+
+def save_pairs(path: str | os.PathLike, boot: dict, episodes: list[dict], stages: list[int]):
+    """Write the bootstrap pairs and the expert-labelled episodes to an ``.npz`` (atomically).
+
+    Keys: ``boot_states/goals/actions``; per expert pair ``states``, ``goals``, ``label_<name>``
+    for each of :data:`LABELS`, ``stage`` (1 expert, 2.. DAgger rounds) and ``episode``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"boot_{k}": boot[k] for k in ("states", "goals", "actions")}
+    if episodes:
+        arrays["states"] = np.concatenate([e["states"] for e in episodes])
+        arrays["goals"] = np.concatenate([e["goals"] for e in episodes])
+        for k in LABELS:
+            arrays[f"label_{k}"] = np.concatenate([e["labels"][k] for e in episodes])
+        arrays["stage"] = np.concatenate(
+            [np.full(len(e["states"]), st) for e, st in zip(episodes, stages, strict=True)]
+        )
+        arrays["episode"] = np.concatenate(
+            [np.full(len(e["states"]), i) for i, e in enumerate(episodes)]
+        )
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def build_policy(
@@ -563,14 +757,18 @@ def build_policy(
     scripted_episodes: int = 100,
     scripted_noise: float = 0.2,
     expert_episodes: int = 40,
-    dagger_rounds: int = 4,
-    dagger_episodes: int = 16,
-    eval_episodes: int = 50,
+    dagger_rounds: int = 3,
+    dagger_episodes: int = 10,
+    val_episodes: int = 50,
+    test_episodes: int = 50,
     train_steps: int = 3000,
+    label: str = "mean",
+    boot_weight: float = 1.0,
     expert: ExpertConfig | None = None,
+    pairs_path: str | os.PathLike | None = DEFAULT_PAIRS_PATH,
     progress: bool = True,
 ) -> dict:
-    """Bootstrap, distil and DAgger-refine a :class:`FetchPolicy`; save it to ``out_path``.
+    """Bootstrap, distil and DAgger-refine a :class:`FetchPolicy`; save the best stage.
 
     Args:
         out_path: The checkpoint to write (:func:`save_policy`, with the report).
@@ -580,16 +778,30 @@ def build_policy(
         expert_episodes: Guided-expert episodes (stage 2).
         dagger_rounds: DAgger rounds (stage 3).
         dagger_episodes: Policy episodes relabelled by the expert per round.
-        eval_episodes: Held-out episodes of the policy alone after each stage.
+        val_episodes: Validation episodes (seeds ``VAL_SEED_BASE + i``) of the policy alone
+            after each stage; they select the stage that is saved (:func:`select_stage`).
+        test_episodes: Test episodes (seeds ``TEST_SEED_BASE + i``) of the selected policy
+            only: the reported number.
         train_steps: Minibatches per behaviour-cloning stage.
+        label: Which expert action labels the pairs (:data:`LABELS`).
+        boot_weight: Total sampling weight of the bootstrap pairs relative to the expert pairs
+            in every planner stage (0: they are dropped after the bootstrap).
         expert: Budget and guidance of the expert.
+        pairs_path: ``.npz`` for the collected pairs (:func:`save_pairs`), rewritten after
+            every stage, so that retraining needs no expert; ``{seed}`` is filled in; relative
+            paths are relative to the working directory; None: not saved.
         progress: Show tqdm bars.
 
     Returns:
-        The report: settings, per stage pair counts, wall time, expert / policy success.
+        The report: settings, per stage pair counts, wall time, expert / policy success on the
+        validation seeds, the selected stage and its test result (``summary``).
     """
     from tqdm import tqdm
 
+    if label not in LABELS:
+        raise ValueError(f"label must be one of {LABELS}, got {label!r}")
+    if pairs_path is not None:
+        pairs_path = Path(str(pairs_path).format(seed=seed))
     cfg = expert or ExpertConfig()
     torch.manual_seed(seed)
     env = gym.make("FetchPickAndPlacePO-v0").unwrapped
@@ -602,32 +814,43 @@ def build_policy(
             "expert_episodes": expert_episodes,
             "dagger_rounds": dagger_rounds,
             "dagger_episodes": dagger_episodes,
-            "eval_episodes": eval_episodes,
+            "val_episodes": val_episodes,
+            "test_episodes": test_episodes,
+            "val_seeds": f"{VAL_SEED_BASE}..{VAL_SEED_BASE + val_episodes - 1}",
+            "test_seeds": f"{TEST_SEED_BASE}..{TEST_SEED_BASE + test_episodes - 1}",
             "train_steps": train_steps,
+            "label": label,
+            "boot_weight": boot_weight,
+            "pairs_path": None if pairs_path is None else str(pairs_path),
             "hold_steps": HOLD_STEPS,
             "expert": dataclasses.asdict(cfg),
             "policy_hidden": list(policy.hidden),
             "success": "policy: info['is_success'] at any of 50 steps (success_any) and at the "
             "last step (success_end); expert: is_success at any step of its episode",
+            "selection": "best (success_any, success_end, clean_grasp) on the validation seeds "
+            "among the planner stages (not the bootstrap), ties to the later stage; the test "
+            "seeds evaluate the selected policy only",
         },
         "stages": [],
     }
+    snapshots: list[dict] = []
 
     def stage(name: str, t0: float, pairs: int, total: int, **extra) -> dict:
         t1 = time.perf_counter()
-        ev = evaluate_policy(policy, env, episodes=eval_episodes, progress=progress)
+        ev = evaluate_policy(policy, env, episodes=val_episodes, progress=progress)
         entry = {
             "stage": name,
             "pairs": pairs,
             "total_pairs": total,
             "wall_s": round(t1 - t0, 1),
             "eval_wall_s": round(time.perf_counter() - t1, 1),
-            "policy": ev,
+            "val": ev,
             **extra,
         }
         report["stages"].append(entry)
+        snapshots.append({k: v.detach().clone() for k, v in policy.state_dict().items()})
         if progress:
-            print(json.dumps({k: v for k, v in entry.items()}), flush=True)
+            print(json.dumps(entry), flush=True)
         return entry
 
     t_all = time.perf_counter()
@@ -657,16 +880,18 @@ def build_policy(
     expert_eps, step_times = [], []
     for i in tqdm(range(expert_episodes), desc="expert", disable=not progress):
         ts = time.perf_counter()
-        ep = expert_episode(env, guide, _seed(seed, 2, i), execute="expert")
+        ep = expert_episode(env, guide, _seed(seed, 2, i), execute="expert", label=label)
         step_times.append((time.perf_counter() - ts) / len(ep["states"]))
         expert_eps.append(ep)
-    data = [e for e in expert_eps]
-    agg = _concat(data)
+    data, data_stage = list(expert_eps), [1] * len(expert_eps)
+    agg = aggregate(boot, data, boot_weight)
     loss = train_bc(policy, agg, steps=train_steps, seed=seed + 1)
+    if pairs_path is not None:
+        save_pairs(pairs_path, boot, data, data_stage)
     stage(
         "expert",
         t0,
-        len(agg["states"]),
+        sum(len(e["states"]) for e in data),
         len(agg["states"]),
         expert_success=sum(e["success"] for e in expert_eps),
         expert_episodes=expert_episodes,
@@ -680,12 +905,15 @@ def build_policy(
         t0 = time.perf_counter()
         guide.policy = policy
         new = [
-            expert_episode(env, guide, _seed(seed, 3 + r, i), execute="policy")
+            expert_episode(env, guide, _seed(seed, 3 + r, i), execute="policy", label=label)
             for i in tqdm(range(dagger_episodes), desc=f"dagger {r + 1}", disable=not progress)
         ]
         data += new
-        agg = _concat(data)
+        data_stage += [2 + r] * len(new)
+        agg = aggregate(boot, data, boot_weight)
         loss = train_bc(policy, agg, steps=train_steps, seed=seed + 2 + r)
+        if pairs_path is not None:
+            save_pairs(pairs_path, boot, data, data_stage)
         stage(
             f"dagger-{r + 1}",
             t0,
@@ -696,16 +924,36 @@ def build_policy(
             mean_guidance_weight=float(np.mean(np.concatenate([e["weights"] for e in new]))),
             loss=loss,
         )
-    last = report["stages"][-1]["policy"]
+
+    # 4. keep the best planner stage (validation seeds), report it on the test seeds
+    best = select_stage(report["stages"])
+    policy.load_state_dict(snapshots[best])
+    policy.eval()
+    test = evaluate_policy(
+        policy, env, episodes=test_episodes, seed_base=TEST_SEED_BASE, progress=progress
+    )
+    chosen = report["stages"][best]
     expert_stage = next(s for s in report["stages"] if s["stage"] == "expert")
+    report["test"] = test
     report["summary"] = {
         "expert_episodes": expert_episodes,
         "expert_successes": expert_stage["expert_success"],
         "ms_per_expert_step": expert_stage["ms_per_expert_step"],
-        "policy_eval_episodes": last["episodes"],
-        "policy_success_any": last["success_any"],
-        "policy_success_end": last["success_end"],
-        "policy_moved": last["moved"],
+        "label": label,
+        "boot_weight": boot_weight,
+        "selected_stage": chosen["stage"],
+        "val_seeds": chosen["val"]["seeds"],
+        "test_seeds": test["seeds"],
+        "val_success_any": chosen["val"]["success_any"],
+        "val_clean_grasp": chosen["val"]["clean_grasp"],
+        "policy_eval_episodes": test["episodes"],
+        "policy_success_any": test["success_any"],
+        "policy_success_end": test["success_end"],
+        "policy_moved": test["moved"],
+        "policy_grasped": test["grasped"],
+        "policy_clean_grasp": test["clean_grasp"],
+        "policy_clean_grasp_rate": test["clean_grasp_rate"],
+        "stages_val_success_any": {s["stage"]: s["val"]["success_any"] for s in report["stages"]},
         "wall_s": round(time.perf_counter() - t_all, 1),
     }
     save_policy(policy, out_path, report)
