@@ -29,7 +29,7 @@ def main() -> None:
     if args.policy.exists():
         from environments.fetch_policy import load_policy
 
-        policy = load_policy(args.policy)
+        policy, _ = load_policy(args.policy)
     env = gym.make("FetchPickAndPlacePO-v0", render_mode="rgb_array", width=320, height=320)
     steps = STEPS if policy is not None else (0,)
     fig, axes = plt.subplots(

@@ -22,6 +22,8 @@ Symbols: N = candidate action sequences, H = horizon.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from typing import Any, NamedTuple
 
@@ -292,9 +294,10 @@ class FetchPickAndPlacePOEnv(gym.Env):
         width: int = 480,
         height: int = 480,
     ):
-        from gymnasium_robotics.envs.fetch.pick_and_place import (
-            MujocoFetchPickAndPlaceEnv,
-        )
+        with contextlib.redirect_stderr(io.StringIO()):  # its import prints an Adroit notice
+            from gymnasium_robotics.envs.fetch.pick_and_place import (
+                MujocoFetchPickAndPlaceEnv,
+            )
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
