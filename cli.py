@@ -14,6 +14,8 @@ import os
 import sys
 from pathlib import Path
 
+from jobs.argtypes import positive_int as _positive_int
+
 logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd")
@@ -47,16 +49,6 @@ def _sizes(text: str) -> tuple[int, int, int]:
             f"--sizes must be three integers >= 2 as TRAIN,VAL,TEST, got {text!r}"
         )
     return sizes
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def _float_list(text: str) -> tuple[float, ...]:

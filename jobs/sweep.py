@@ -96,6 +96,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from jobs.argtypes import count, positive_int
 from jobs.grid import (
     Cell,
     SweepError,
@@ -444,26 +445,6 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(s for s in (p.strip() for p in text.split(",")) if s)
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
 _HELP_DESCRIPTION = """\
 Run a grid of tasks x model types x seeds x named variants. Every cell trains a
 world model, evaluates it and (with --plan-episodes) plans with it, into
@@ -549,7 +530,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     grid.add_argument("--out", type=Path, default=None, help="sweep folder")
     settings = p.add_argument_group("settings (override the file's, variants included)")
-    settings.add_argument("--epochs", type=_positive, default=None, help="training epochs")
+    settings.add_argument("--epochs", type=positive_int, default=None, help="training epochs")
     settings.add_argument(
         "--schedule",
         choices=("short", "paper", "gap", "plan"),
@@ -558,7 +539,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     settings.add_argument(
         "--plan-episodes",
-        type=_count,
+        type=count,
         default=None,
         metavar="K",
         help="plan K episodes with every trained model (default 0: no planning)",
@@ -579,7 +560,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--workers",
-        type=_positive,
+        type=positive_int,
         default=None,
         help="CPUs of the local Ray cluster = cells at once (default: all cores)",
     )
@@ -590,7 +571,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--retries",
-        type=_count,
+        type=count,
         default=None,
         help="Ray retries of a cell whose worker died (default 2)",
     )

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from collections.abc import Callable, Iterable
@@ -34,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from environments.shards import atomic_write
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
 from world_models.data import SequenceData, iter_batches
@@ -281,19 +281,9 @@ def resume_path(out: Path) -> Path:
     return Path(out).with_suffix(".state.pt")
 
 
-def _atomic_replace(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _write_metrics(path: Path, history: list[dict[str, Any]]) -> None:
     lines = "".join(json.dumps(record) + "\n" for record in history)
-    _atomic_replace(path, lambda tmp: tmp.write_text(lines))
+    atomic_write(path, lambda tmp: tmp.write_text(lines))
 
 
 def _validate(
@@ -489,11 +479,11 @@ def train(
             "history": history, "best_val_mse": best_val, "best_epoch": best_epoch,
             "train_s": train_s, "wall_s": wall_s,
         }  # fmt: skip
-        _atomic_replace(state_path, lambda tmp: torch.save(state, tmp))
+        atomic_write(state_path, lambda tmp: torch.save(state, tmp))
         _write_metrics(metrics_path, history)
         if epoch_done in config.snapshots:
             snap = snapshot_path(out, epoch_done)
-            _atomic_replace(snap, lambda tmp: shutil.copyfile(out, tmp))
+            atomic_write(snap, lambda tmp: shutil.copyfile(out, tmp))
         logger.info(
             "epoch %d/%d loss %.3g val_mse %.3g gen_mse %s gate_open %s p %.3f (%.2f s/epoch)",
             epoch_done, config.epochs, loss, val_mse, _fmt(gen_mse), _fmt(gate_rate), p,
