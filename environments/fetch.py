@@ -60,6 +60,7 @@ class FetchIds(NamedTuple):
     @classmethod
     def of(cls, model: mujoco.MjModel) -> FetchIds:
         """Look the indices up by name in ``model``."""
+
         def ident(kind, name):
             i = mujoco.mj_name2id(model, kind, name)
             if i < 0:
@@ -119,6 +120,17 @@ def apply_action(data: mujoco.MjData, ids: FetchIds, delta: np.ndarray, grip: fl
     data.mocap_quat[ids.mocap] = data.xquat[ids.welded_body]
     data.mocap_pos[ids.mocap] += delta
     data.mocap_quat[ids.mocap] += GRIPPER_ROTATION
+
+
+def step(model: mujoco.MjModel, data: mujoco.MjData, ids: FetchIds, action: np.ndarray) -> None:
+    """One env step of ``action [4]`` on ``data``: ``_set_action``, then 20 substeps.
+
+    The action is clipped to the box in its own dtype, exactly as ``env.step`` does, so the
+    result is bit-identical to it (float32 and float64 actions).
+    """
+    grip = float(np.clip(action[3], np.float32(-1.0), np.float32(1.0)))
+    apply_action(data, ids, position_deltas(action), grip)
+    mujoco.mj_step(model, data, nstep=SUBSTEPS)
 
 
 def observe(data: mujoco.MjData, ids: FetchIds, out: np.ndarray | None = None) -> np.ndarray:
@@ -209,16 +221,13 @@ class FetchSimulator:
                 f"FetchSimulator.rollout: actions must be [N, H, {ACT_DIM}], got {actions.shape}"
             )
         n, h = actions.shape[:2]
-        deltas = position_deltas(actions)
-        grips = np.clip(actions[..., 3], np.float32(-1.0), np.float32(1.0))
         out = np.empty((n, h, OBS_DIM))
         states = np.empty((n, h, STATE_DIM)) if return_states else None
         d, m, ids = self._scratch, self.model, self.ids
         for i in range(n):
             mujoco.mj_copyData(d, m, state)
             for t in range(h):
-                apply_action(d, ids, deltas[i, t], float(grips[i, t]))
-                mujoco.mj_step(m, d, nstep=SUBSTEPS)
+                step(m, d, ids, actions[i, t])
                 observe(d, ids, out[i, t])
                 if states is not None:
                     full_state(m, d, ids, states[i, t])

@@ -317,8 +317,8 @@ def window_starts(
 class FastFetchStep:
     """``env.step`` without the reward, goal and info bookkeeping; the same numbers.
 
-    Sets ctrl and mocap as the env's ``_set_action`` (:func:`environments.fetch.apply_action`),
-    runs the 20 substeps and computes the 25-dim state as its ``_get_obs``
+    Steps as the env does (:func:`environments.fetch.step`: ``_set_action``, 20 substeps) and
+    computes the 25-dim state as its ``_get_obs``
     (:func:`environments.fetch.full_state`); ``tests/environments/test_fetch_data.py`` checks it
     bit for bit against ``env.step`` for float32 actions.
     """
@@ -326,7 +326,6 @@ class FastFetchStep:
     def __init__(self, env):
         self.env = env.unwrapped
         self.model, self.data, self.ids = self.env.mj_model, self.env.mj_data, self.env.ids
-        self.substeps = self.env._inner.n_substeps
 
     def step(self, action: np.ndarray, state_out: np.ndarray) -> tuple[bool, bool]:
         """Apply ``action [4]`` (float32); write the state into ``state_out [25]``.
@@ -334,13 +333,9 @@ class FastFetchStep:
         Returns:
             (right, left) finger contacts with the object.
         """
-        import mujoco
-
         from environments import fetch
 
-        grip = float(np.clip(action[3], np.float32(-1.0), np.float32(1.0)))
-        fetch.apply_action(self.data, self.ids, fetch.position_deltas(action), grip)
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        fetch.step(self.model, self.data, self.ids, action)
         fetch.full_state(self.model, self.data, self.ids, state_out)
         return fetch.finger_contacts(self.data, self.ids)
 

@@ -106,7 +106,7 @@ import torch
 from torch import nn
 
 from environments import fetch
-from environments.fetch import ACT_DIM, STATE_DIM, SUBSTEPS
+from environments.fetch import ACT_DIM, STATE_DIM
 
 GOAL_DIM = 3
 IN_DIM = STATE_DIM + 2 * GOAL_DIM  # state, goal, goal - object
@@ -403,8 +403,7 @@ class GuidedExpert:
         for t in range(h):
             fetch.full_state(m, d, ids, state)
             acts[t] = self.policy.act(state, goal)
-            fetch.apply_action(d, ids, fetch.position_deltas(acts[t]), float(acts[t, 3]))
-            mujoco.mj_step(m, d, nstep=SUBSTEPS)
+            fetch.step(m, d, ids, acts[t])
             fetch.observe(d, ids, obs[t])
         return acts, obs
 
