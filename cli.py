@@ -18,10 +18,9 @@ from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
 
-TASK_CHOICES = ("rrc", "shepherd")
-GENERATE_TASK_CHOICES = (*TASK_CHOICES, "fetch")
+TASK_CHOICES = ("rrc", "shepherd", "fetch")
 DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
-PLAN_TASK_CHOICES = ("rrc", "shepherd", "fetch")
+DIAGNOSE_TASK_CHOICES = ("rrc", "shepherd")
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
 
@@ -291,7 +290,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["use_init"] = False
     if args.gate:
         overrides["gate"] = args.gate
-    model_config = default_model_config(args.task, args.model, **overrides)
+    if args.layers:
+        overrides["num_layers"] = args.layers
+    dataset = meta.get("dataset")
+    model_config = default_model_config(args.task, args.model, dataset, **overrides)
     train_overrides = {
         k: v
         for k, v in (
@@ -304,7 +306,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if v is not None
     }
     config = default_train_config(
-        args.task, args.model, args.schedule, seed=args.seed, **train_overrides
+        args.task, args.model, args.schedule, dataset, seed=args.seed, **train_overrides
     )
     import torch
 
@@ -358,7 +360,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """Score a checkpoint: autoregressive MSE per split, gate statistics, latent plots."""
     from environments.datasets import load_meta
     from world_models.checkpoint import load_checkpoint
-    from world_models.evaluate import evaluate_model
+    from world_models.evaluate import DEFAULT_EVENTS, evaluate_model
 
     _set_threads(args.threads)
     task = load_meta(args.data)["task"]
@@ -369,8 +371,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         splits["generalization"] = _load_sequences(args.gen_data, "test", task)[0]
     if args.size:
         splits = {k: v.subset(slice(0, args.size)) for k, v in splits.items()}
-    event = {"rrc": "controlled", "shepherd": "gate_open"}[task]
-    result = evaluate_model(model, splits, event=event, task=task, checkpoint=Path(args.model))
+    event = DEFAULT_EVENTS[task]
+    result = evaluate_model(model, splits, event=event, task=task, checkpoint=Path(args.model),
+                            window=args.window, lead=args.lead)
     for name, scores in result["splits"].items():
         line = f"{task} {model.config.model_type} {name}: MSE {scores['mse']:.3e}"
         gates = scores.get("gates")
@@ -542,7 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the first grasp at step 5 / 6-10; sharded, resumable (rerun the same command), "
         "optionally on Ray.",
     )
-    p.add_argument("--task", required=True, choices=GENERATE_TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument(
         "--dataset",
         default=None,
@@ -669,8 +672,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--schedule",
         choices=("short", "paper", "gap", "plan"),
         default="short",
-        help="short: fits this machine (RRC 300 epochs, Shepherd 80; default); paper: the "
-        "supplement's epochs (RRC 5000, Shepherd 10000); gap: RRC only, the paper's settings cut "
+        help="short: fits this machine (RRC 300 epochs, Shepherd 80, Fetch 1000 on the grasp "
+        "sets and 300 on the diverse set; default); paper: the supplement's epochs (RRC 5000, "
+        "Shepherd 10000, Fetch 5000); gap: RRC only, the paper's settings cut "
         "at the shortest length measured to show GateL0RD's generalisation gap over GRU; plan: "
         "Shepherd only, 1000 epochs with p at p_min from epoch 400 (models that plan, README)",
     )
@@ -692,6 +696,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="fused (default) or the per-step reference path",
     )
     p.add_argument("--gate", choices=("retanh", "sigmoid", "heaviside"), default=None)
+    p.add_argument(
+        "--layers",
+        type=int,
+        choices=(1, 2, 3),
+        default=None,
+        help="GateL0RD: depth of the g- and r-networks; baselines: stacked cells (default: the "
+        "supplement's for the task and dataset, e.g. 3 on the Fetch diverse set, else 1)",
+    )
     p.add_argument("--no-init", action="store_true", help="no f_init: h_0 = 0")
     p.add_argument("--train-size", type=_positive_int, default=None, help="use the first N")
     p.add_argument("--val-size", type=_positive_int, default=None, help="use the first N")
@@ -710,6 +722,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, type=Path, help="dataset folder (test split)")
     p.add_argument("--gen-data", type=Path, default=None, help="generalisation dataset")
     p.add_argument("--size", type=_positive_int, default=None, help="use the first N sequences")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="inputs after an event onset that still count a gate opening as a hit (default: "
+        "the task's, 0 as in the paper for RRC and Shepherd, 2 for the Fetch grasp)",
+    )
+    p.add_argument(
+        "--lead",
+        type=int,
+        default=None,
+        help="inputs before an event onset that count a gate opening as a hit (default: the "
+        "task's, 0 for RRC and Shepherd, 2 for the Fetch grasp)",
+    )
     p.add_argument("--json", type=Path, default=None, help="write the scores as JSON")
     p.add_argument("--plots", type=Path, default=None, help="folder for latent/training PNGs")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
@@ -724,7 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
         "iCEM optimises action sequences on the model's predictions, and the env executes the "
         "first action. Prints the success rate with a 95% interval and ms per planning step.",
     )
-    p.add_argument("--task", required=True, choices=PLAN_TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument(
         "--model",
         required=True,
@@ -756,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
         "own best, which did not look like success), 'both' or 'unclear'. Prints a summary "
         "line and a Markdown table.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=DIAGNOSE_TASK_CHOICES)
     p.add_argument("--model", required=True, help="'oracle' or a checkpoint .pt")
     _add_episode_options(
         p,

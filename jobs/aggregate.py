@@ -6,9 +6,11 @@
 * ``evaluation.{md,csv,png}``: one row per task x model x variant with, over the seeds, the
   mean ± sample std and the 95% t-interval (``mean ± t(0.975, n - 1) * std / sqrt(n)``,
   scipy; none for one seed) of the autoregressive test MSE, the generalisation MSE (where the
-  sweep has ``gen_data``) and the gate hits / false alarms against the hidden event onsets
+  sweep has ``gen_data``), their ratio per seed, and the gate hits / false alarms against the hidden event onsets
   (GateL0RD; from the generalisation split if there is one, else the test split, as the
   supplement's Table 2 does).
+* ``error_by_event.png``: the MSE per step against the time since the first event onset (e.g.
+  the Fetch grasp, supplement Fig. 22), per task and split, where the evaluations have it.
 * ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`jobs.tables`) of
   the cells' ``plan.json`` files, one row per task x model x variant (row ``MODEL`` for the
   variant ``base``, else ``MODEL-VARIANT``); only when some cell planned.
@@ -54,7 +56,7 @@ __all__ = [
     "table_command",
 ]
 
-_METRICS = ("test_mse", "gen_mse", "gate_hits", "gate_false_alarms")
+_METRICS = ("test_mse", "gen_mse", "gen_ratio", "gate_hits", "gate_false_alarms")
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,8 @@ class EvalRow:
     gate_false_alarms: Stat | None
     gate_split: str | None
     cells: tuple[str, ...] = field(default=())
+    gen_ratio: Stat | None = None
+    """Generalisation MSE / test MSE, per seed, over the seeds."""
 
 
 def is_sweep_folder(path: str | Path) -> bool:
@@ -174,6 +178,8 @@ def evaluation_rows(
             values["test_mse"].append(test.get("mse"))
             if gen:
                 values["gen_mse"].append(gen.get("mse"))
+                if gen.get("mse") is not None and test.get("mse"):
+                    values["gen_ratio"].append(gen["mse"] / test["mse"])
             scored = gen or test
             table = (scored.get("gates") or {}).get("table") or {}
             if table.get("hits") is not None:
@@ -208,15 +214,15 @@ def _cell(stat: Stat | None, fmt: str) -> str:
 def evaluation_markdown(rows: list[EvalRow]) -> str:
     """The evaluation table as Markdown: mean ± std [95% t-interval] over seeds."""
     lines = [
-        "| task | model | variant | seeds | test MSE | generalisation MSE | gate hits "
-        "| gate false alarms |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | model | variant | seeds | test MSE | generalisation MSE | gen / test "
+        "| gate hits | gate false alarms |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r.task} | {r.model} | {r.variant} | {len(r.seeds)} | {_cell(r.test_mse, '.2e')} "
-            f"| {_cell(r.gen_mse, '.2e')} | {_cell(r.gate_hits, '.3f')} "
-            f"| {_cell(r.gate_false_alarms, '.3f')} |"
+            f"| {_cell(r.gen_mse, '.2e')} | {_cell(r.gen_ratio, '.2f')} "
+            f"| {_cell(r.gate_hits, '.3f')} | {_cell(r.gate_false_alarms, '.3f')} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -289,6 +295,57 @@ def evaluation_plot(rows: list[EvalRow], path: str | Path) -> Path:
     return path
 
 
+def error_by_event_plot(records: list[dict[str, Any]], path: str | Path) -> Path | None:
+    """MSE per step against the time since the first hidden event (e.g. the Fetch grasp).
+
+    One panel per task and split, one curve per row label (mean over seeds, shaded: std), from
+    the cells' ``eval.json`` ``mse_by_event_offset``; None (nothing written) if no cell has it.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[tuple[str, str], dict[str, list[dict[int, float]]]] = {}
+    event = None
+    for record in records:
+        result = _load_json(Path(record["folder"]) / "eval.json")
+        for split, scores in (result.get("splits") or {}).items():
+            by = scores.get("mse_by_event_offset")
+            if not by:
+                continue
+            event = result.get("event") or event
+            label = record.get("label") or record["model"]
+            per_label = curves.setdefault((record["task"], split), {})
+            per_label.setdefault(label, []).append(dict(zip(by["offsets"], by["mse"], strict=True)))
+    if not curves:
+        return None
+    fig, axes = plt.subplots(1, len(curves), figsize=(4.6 * len(curves), 3.6), squeeze=False)
+    for ax, ((task, split), per_label) in zip(axes[0], curves.items(), strict=True):
+        for label, seeds in per_label.items():
+            offsets = sorted(set().union(*seeds))
+            values = [[s[o] for s in seeds if o in s] for o in offsets]
+            mean = [sum(v) / len(v) for v in values]
+            std = [math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
+                   for v, m in zip(values, mean, strict=True)]
+            (line,) = ax.plot(offsets, mean, label=f"{label} ({len(seeds)})")
+            ax.fill_between(offsets, [max(m - d, 1e-12) for m, d in zip(mean, std, strict=True)],
+                            [m + d for m, d in zip(mean, std, strict=True)],
+                            color=line.get_color(), alpha=0.2)
+        ax.axvline(0, color="grey", lw=0.8, ls="--")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"input t - first {event or 'event'} onset")
+        ax.set_ylabel("autoregressive MSE")
+        ax.set_title(f"{task}, {split}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 @dataclass
 class SweepTables:
     """What :func:`sweep_tables` made."""
@@ -296,7 +353,8 @@ class SweepTables:
     markdown: str
     """Both tables as one Markdown text (what ``gatelord table`` prints)."""
     written: dict[str, Path]
-    """``eval_md``, ``eval_csv``, ``eval_png``, ``plan_md``, ``plan_csv``, ``plan_png``."""
+    """``eval_md``, ``eval_csv``, ``eval_png``, ``event_png`` (where evaluations have an error
+    per time since the event), ``plan_md``, ``plan_csv``, ``plan_png``."""
     eval_rows: list[EvalRow]
     plan_rows: list[Any]
     """:class:`jobs.tables.Row` per task x model x variant that planned."""
@@ -340,6 +398,9 @@ def sweep_tables(
     written["eval_csv"].write_text(evaluation_csv(rows))
     if with_plot:
         written["eval_png"] = evaluation_plot(rows, out / "evaluation.png")
+        by_event = error_by_event_plot(records, out / "error_by_event.png")
+        if by_event is not None:
+            written["event_png"] = by_event
     text = [
         f"## Evaluation ({len(records)} cells; mean ± std [95% t-interval] over seeds)\n",
         eval_md,

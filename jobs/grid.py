@@ -44,7 +44,7 @@ __all__ = [
     "settings_hash",
 ]
 
-TASKS = ("rrc", "shepherd")
+TASKS = ("rrc", "shepherd", "fetch")
 """Tasks with world-model training (``gatelord train --task``)."""
 DEFAULT_VARIANT = "base"
 """Name of the one variant of a grid that defines none."""
@@ -387,7 +387,11 @@ def _dataset_identity(folder: str, task: str, where: str) -> dict[str, Any]:
     if meta["task"] != task:
         raise SweepError(f"{where}: dataset {folder} is for task {meta['task']!r}, not {task!r}")
     keys = ("task", "policy", "sizes", "steps", "seed", "config", "spec_hash")
-    return {k: meta.get(k) for k in keys}
+    identity = {k: meta.get(k) for k in keys}
+    # Fetch sets (environments.fetch_data) name their kind and record what they came from
+    extra = ("dataset", "sources", "episode_seed_ranges", "grasp_criterion", "grasp_step")
+    identity.update({k: meta[k] for k in extra if k in meta})
+    return identity
 
 
 @dataclass(frozen=True, eq=False)
@@ -420,6 +424,11 @@ class Cell:
         return self.model if self.variant == DEFAULT_VARIANT else f"{self.model}-{self.variant}"
 
     @property
+    def dataset(self) -> str | None:
+        """The training data's dataset name (Fetch: "grasp", "diverse", ...), None if unnamed."""
+        return self.data_id.get("dataset")
+
+    @property
     def plan_episodes(self) -> int:
         """Planning episodes (0: the cell does not plan)."""
         return int(self.settings.get("plan_episodes", 0))
@@ -430,7 +439,7 @@ class Cell:
 
         model_keys, _ = _config_fields()
         overrides = {k: v for k, v in self.settings.items() if k in model_keys}
-        return default_model_config(self.task, self.model, **overrides)
+        return default_model_config(self.task, self.model, self.dataset, **overrides)
 
     def train_config(self):
         """The :class:`~world_models.train.TrainConfig` of this cell (one torch thread)."""
@@ -440,7 +449,8 @@ class Cell:
         overrides = {k: v for k, v in self.settings.items() if k in train_keys and k != "schedule"}
         schedule = self.settings.get("schedule", "short")
         return default_train_config(
-            self.task, self.model, schedule, seed=self.seed, num_threads=1, **overrides
+            self.task, self.model, schedule, self.dataset, seed=self.seed, num_threads=1,
+            **overrides
         )
 
     def plan_options(self) -> dict[str, Any] | None:

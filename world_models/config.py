@@ -30,6 +30,14 @@ _TASK_SIZES: dict[str, dict[str, Any]] = {
     "fetch": dict(obs_dim=11, act_dim=4, latent_dim=16, init_layers=(32,), init_steps=1,
                   pre_layers=(64, 32, 16)),
 }
+# Sizes that depend on the dataset a task is trained on. Fetch (B.5, B.1): one-layer cells on the
+# filtered reach-grasp-lift sets (D.7), 3-layer g/r networks and 3 stacked baseline cells on the
+# diverse set (D.8). f_post stays linear for Fetch: the supplement's "a linear mapping two-layered
+# MLP f_post" is ambiguous and the authors' released Fetch settings use one read-out layer
+# (martius-lab/GateL0RD-paper, settings/FPP_grasping: postprocessing_layers 1).
+DATASET_SIZES: dict[tuple[str, str], dict[str, Any]] = {
+    ("fetch", "diverse"): dict(num_layers=3),
+}
 _TUPLE_FIELDS = ("init_layers", "pre_layers", "crnn_periods")
 
 
@@ -139,12 +147,15 @@ class ModelConfig:
         return cls(**values)
 
 
-def default_model_config(task: str, model_type: str, **overrides: Any) -> ModelConfig:
+def default_model_config(task: str, model_type: str, dataset: str | None = None,
+                         **overrides: Any) -> ModelConfig:
     """Returns the supplement's model sizes for ``task``, with ``overrides`` applied.
 
     Args:
         task: "rrc" (B.3), "shepherd" (B.4) or "fetch" (B.5).
         model_type: one of :data:`MODEL_TYPES`.
+        dataset: the dataset name in the training data's ``meta.json`` (e.g. Fetch "grasp" or
+            "diverse"); selects the sizes of :data:`DATASET_SIZES` where it differs.
         **overrides: any :class:`ModelConfig` field.
 
     Returns:
@@ -154,7 +165,8 @@ def default_model_config(task: str, model_type: str, **overrides: Any) -> ModelC
         ValueError: for an unknown task, model type or field.
     """
     _choice("task", task, TASKS, where="default_model_config")
-    fields = {**_TASK_SIZES[task], "model_type": model_type}
+    fields = {**_TASK_SIZES[task], **DATASET_SIZES.get((task, dataset), {}),
+              "model_type": model_type}
     known = {f.name for f in dataclasses.fields(ModelConfig)}
     unknown = sorted(set(overrides) - known)
     if unknown:

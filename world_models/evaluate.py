@@ -25,17 +25,25 @@ from world_models.data import SequenceData
 
 __all__ = [
     "DEFAULT_EVENTS",
+    "DEFAULT_WINDOWS",
     "SCHEMA_VERSION",
     "Prediction",
     "autoregressive_scores",
+    "error_by_event_offset",
     "evaluate_model",
     "gate_event_table",
     "predict",
 ]
 
 SCHEMA_VERSION = 1
-DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open"}
-"""The hidden event gates are scored against per task: control onset, gate (lever) opening."""
+DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open", "fetch": "grasped"}
+"""The hidden event gates are scored against per task: control onset, gate (lever) opening,
+the gripper grasping the object (both fingers touch it, MuJoCo contacts)."""
+DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2)}
+"""(lead, window) of the gate table per task: a gate opening up to ``lead`` inputs before or
+``window`` inputs after an event onset counts as a hit. 0 as in the paper for RRC and Shepherd;
+Fetch uses +/- 2 inputs: the fingers close over several steps and the contact flag is a
+threshold on them, so which input "is" the grasp is uncertain by about that much."""
 _EVAL_BATCH = 1024
 _ACTIVE_GATE_RATE = 0.01  # a latent dim "is used" if its gate opens in more than 1% of inputs
 _LATENT_CHANGE_TOL = 1e-3  # ... or if |h_t - h_0| ever exceeds this in some sequence
@@ -114,11 +122,14 @@ def predict(
     return Prediction(cat(0), cat(1), cat(2), cat(3))
 
 
-def _error_stats(pred_obs: Tensor, data: SequenceData) -> dict[str, Any]:
+def _error_stats(pred_obs: Tensor, data: SequenceData, event: str | None = None) -> dict[str, Any]:
     sq_err = (pred_obs.double() - data.obs[:, 1:].double()).pow(2).mean(dim=2)  # [S, T]
     per_seq = sq_err.mean(dim=1)  # [S]
     num = len(per_seq)
     std = per_seq.std().item() if num > 1 else 0.0
+    by_event = None
+    if event is not None and event in data.events:
+        by_event = error_by_event_offset(sq_err, data.event_onsets(event))
     return {
         "num_sequences": num,
         "horizon": data.horizon,
@@ -126,21 +137,25 @@ def _error_stats(pred_obs: Tensor, data: SequenceData) -> dict[str, Any]:
         "mse_std": std,
         "mse_ci95": 1.96 * std / math.sqrt(num),
         "mse_per_step": sq_err.mean(dim=0).tolist(),
+        "mse_by_event_offset": by_event,
     }
 
 
 def autoregressive_scores(
-    model: torch.nn.Module, data: SequenceData, *, batch_size: int = _EVAL_BATCH
+    model: torch.nn.Module, data: SequenceData, *, event: str | None = None,
+    batch_size: int = _EVAL_BATCH
 ) -> dict[str, Any]:
     """Fully autoregressive prediction error and gate-open rate on ``data``.
 
     Returns:
         {num_sequences, horizon, mse (mean over sequences, steps and dims), mse_std (std over
-        sequences of the per-sequence MSE), mse_ci95, mse_per_step [T], gate_open_rate (mean of
-        Theta(Lambda) over sequences, steps and dims; None without gates)}.
+        sequences of the per-sequence MSE), mse_ci95, mse_per_step [T], mse_by_event_offset
+        (:func:`error_by_event_offset` against the first onset of ``event``; None without
+        one), gate_open_rate (mean of Theta(Lambda) over sequences, steps and dims; None
+        without gates)}.
     """
     prediction = predict(model, data, teacher_prob=0.0, batch_size=batch_size)
-    scores = _error_stats(prediction.pred_obs, data)
+    scores = _error_stats(prediction.pred_obs, data, event)
     gates = prediction.gates
     scores["gate_open_rate"] = None if gates is None else (gates > 0).double().mean().item()
     return scores
@@ -150,22 +165,26 @@ def _rate(count: int, total: int) -> float | None:
     return count / total if total else None
 
 
-def gate_event_table(gate_open: Tensor, event_onset: Tensor, *, window: int = 0) -> dict[str, Any]:
+def gate_event_table(gate_open: Tensor, event_onset: Tensor, *, window: int = 0,
+                     lead: int = 0) -> dict[str, Any]:
     """Classifies inputs by gate opening and hidden-event onset (supplement Table 2).
 
     Hits = P(gate open | event), misses = P(gate closed | event), false alarms =
     P(gate open | no event), correct rejections = P(gate closed | no event), pooled over all
     inputs of all sequences. With ``window`` w > 0 an event also counts as hit when a gate opens
-    up to w inputs after it, and those w inputs are left out of the no-event class.
+    up to w inputs after it, with ``lead`` l > 0 also up to l inputs before it; those inputs
+    around an event are left out of the no-event class.
 
     Args:
         gate_open: [S, T] bool, any latent dim's gate open at input t.
         event_onset: [S, T] bool, the hidden event switches on at input t.
-        window: tolerance w in inputs (0 = same input only, as in the paper).
+        window: tolerance w in inputs after the onset (0 = same input only, as in the paper).
+        lead: tolerance l in inputs before the onset.
 
     Returns:
         {hits, misses, false_alarms, correct_rejections (rates, None for an empty class),
-        counts: {hits, misses, false_alarms, correct_rejections, event, no_event}, window}.
+        counts: {hits, misses, false_alarms, correct_rejections, event, no_event}, window,
+        lead}.
     """
     gate_open, event_onset = torch.as_tensor(gate_open).bool(), torch.as_tensor(event_onset).bool()
     if gate_open.shape != event_onset.shape or gate_open.ndim != 2:
@@ -173,14 +192,17 @@ def gate_event_table(gate_open: Tensor, event_onset: Tensor, *, window: int = 0)
             "gate_event_table: gate_open and event_onset must both be [S, T], got "
             f"{tuple(gate_open.shape)} and {tuple(event_onset.shape)}"
         )
-    if window < 0:
-        raise ValueError(f"gate_event_table: window must be >= 0, got {window}")
+    if window < 0 or lead < 0:
+        raise ValueError(f"gate_event_table: window and lead must be >= 0, got {window}, {lead}")
     opened_near = gate_open.clone()
-    after_event = torch.zeros_like(event_onset)
+    near_event = torch.zeros_like(event_onset)
     for shift in range(1, window + 1):
         opened_near[:, :-shift] |= gate_open[:, shift:]
-        after_event[:, shift:] |= event_onset[:, :-shift]
-    no_event = ~event_onset & ~after_event
+        near_event[:, shift:] |= event_onset[:, :-shift]
+    for shift in range(1, lead + 1):
+        opened_near[:, shift:] |= gate_open[:, :-shift]
+        near_event[:, :-shift] |= event_onset[:, shift:]
+    no_event = ~event_onset & ~near_event
     counts = {
         "hits": int((event_onset & opened_near).sum()),
         "misses": int((event_onset & ~opened_near).sum()),
@@ -196,11 +218,44 @@ def gate_event_table(gate_open: Tensor, event_onset: Tensor, *, window: int = 0)
         "correct_rejections": _rate(counts["correct_rejections"], counts["no_event"]),
         "counts": counts,
         "window": window,
+        "lead": lead,
+    }
+
+
+def error_by_event_offset(sq_err: Tensor, event_onset: Tensor) -> dict[str, Any] | None:
+    """Prediction error against the time since the first onset of an event in each sequence.
+
+    Args:
+        sq_err: [S, T] squared error of the prediction from input t (mean over dims).
+        event_onset: [S, T] bool onsets; sequences without one are left out.
+
+    Returns:
+        {offsets: [K] t - t_first_onset, mse: [K] mean over sequences at that offset, count: [K]
+        sequences with that offset, sequences: number used}, or None if no sequence has the
+        event.
+    """
+    has = event_onset.any(dim=1)
+    if not bool(has.any()):
+        return None
+    err, onset = sq_err[has].double(), event_onset[has].int().argmax(dim=1)  # first onset
+    steps = err.shape[1]
+    offsets = torch.arange(steps).unsqueeze(0) - onset.unsqueeze(1)  # [S', T]
+    lo = int(offsets.min())
+    index = (offsets - lo).flatten()
+    width = steps + int(onset.max())
+    total = torch.zeros(width, dtype=torch.float64).index_add_(0, index, err.flatten())
+    count = torch.zeros(width, dtype=torch.long).index_add_(0, index, torch.ones_like(index))
+    keep = count > 0
+    return {
+        "offsets": (torch.arange(width)[keep] + lo).tolist(),
+        "mse": (total[keep] / count[keep]).tolist(),
+        "count": count[keep].tolist(),
+        "sequences": int(has.sum()),
     }
 
 
 def _gate_stats(
-    gates: Tensor, data: SequenceData, event: str | None, window: int
+    gates: Tensor, data: SequenceData, event: str | None, window: int, lead: int
 ) -> dict[str, Any]:
     open_dims = gates > 0  # [S, T, L], Theta(Lambda_t)
     open_any = open_dims.any(dim=2)  # [S, T]
@@ -218,7 +273,8 @@ def _gate_stats(
         "table": None,
     }
     if event is not None and event in data.events:
-        stats["table"] = gate_event_table(open_any, data.event_onsets(event), window=window)
+        stats["table"] = gate_event_table(open_any, data.event_onsets(event), window=window,
+                                          lead=lead)
     return stats
 
 
@@ -248,7 +304,8 @@ def evaluate_model(
     event: str | None,
     task: str | None = None,
     checkpoint: Path | None = None,
-    window: int = 0,
+    window: int | None = None,
+    lead: int | None = None,
     batch_size: int = _EVAL_BATCH,
 ) -> dict[str, Any]:
     """Scores a model on named splits; the result is JSON-able.
@@ -268,14 +325,18 @@ def evaluate_model(
         event: hidden event for the gate table, e.g. ``DEFAULT_EVENTS[task]``; None skips it.
         task: task name to record.
         checkpoint: checkpoint file the model came from, recorded with its SHA-256.
-        window: tolerance in inputs for gate hits (0 as in the paper).
+        window: tolerance in inputs after an onset for gate hits; lead: before it. None: the
+            task's :data:`DEFAULT_WINDOWS` (0 and 0 without a task, as in the paper).
         batch_size: sequences per forward pass.
 
     Returns:
-        {schema_version, task, model_type, latent_dim, init_steps, checkpoint, event, window,
+        {schema_version, task, model_type, latent_dim, init_steps, checkpoint, event, window, lead,
         splits: {name: {...}}}.
     """
     config = model.config
+    default_lead, default_window = DEFAULT_WINDOWS.get(task, (0, 0))
+    window = default_window if window is None else window
+    lead = default_lead if lead is None else lead
     result: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
         "task": task,
@@ -285,17 +346,18 @@ def evaluate_model(
         "checkpoint": None,
         "event": event,
         "window": window,
+        "lead": lead,
         "splits": {},
     }
     if checkpoint is not None:
         result["checkpoint"] = {"path": str(checkpoint), "sha256": file_sha256(checkpoint)}
     for name, data in splits.items():
-        scores = autoregressive_scores(model, data, batch_size=batch_size)
+        scores = autoregressive_scores(model, data, event=event, batch_size=batch_size)
         filtered = predict(model, data, teacher_prob=1.0, batch_size=batch_size)
         scores["gates"] = None
         scores["latent"] = None
         if filtered.gates is not None:
-            scores["gates"] = _gate_stats(filtered.gates, data, event, window)
+            scores["gates"] = _gate_stats(filtered.gates, data, event, window, lead)
         if filtered.latent is not None:
             scores["latent"] = _latent_stats(filtered.latent, filtered.latent0)
         result["splits"][name] = scores

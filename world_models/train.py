@@ -61,18 +61,27 @@ _RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads", "snapshot
 _TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "rrc": {"lr": 0.005, "gate_lambda": 1e-3, "p_min": 0.02, "balance_key": "controlled"},
     "shepherd": {"lr": 0.001, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
+    # B.5: lambda 1e-4 (D.7, and the authors' settings/FPP_grasping), p_min 0.05; Table 1: 0.005
+    # on the filtered grasp sets, 0.001 on the diverse set (_DATASET_DEFAULTS)
+    "fetch": {"lr": 0.005, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
 }
 _LR_OVERRIDES = {("rrc", "crnn"): 0.001}
+_DATASET_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {("fetch", "diverse"): {"lr": 0.001}}
 # Paper: RRC 5k epochs (B.3; Table 2/3 report 5k-10k), Shepherd 10k (B.4).
 _PAPER = {
     "rrc": {"epochs": 5000, "eval_every": 50},
     "shepherd": {"epochs": 10000, "eval_every": 50},
+    "fetch": {"epochs": 5000, "eval_every": 50},
 }
 # Short: the slowest baseline (LSTM/GRU, per-step loop) takes about 10 minutes with one torch
 # thread on this 2-core machine: measured ~1.9 s/epoch on RRC (6.4k x 50, 50 batches) and
 # ~7.8 s/epoch on Shepherd (12.8k x 100, 100 batches); GateL0RD's fused path takes ~0.85 and
 # ~4 s/epoch. Every model type gets the same epochs so that runs compare epoch for epoch.
-_SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4}}
+# Fetch: 1000 epochs on the grasp sets (3.2k x 24, 25 batches: ~0.15 s/epoch, under 3 minutes
+# per model), 300 on the diverse set (12.8k x 49, 100 batches, 3 layers: ~1.5-2 s/epoch).
+_SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4},
+          "fetch": {"epochs": 1000, "eval_every": 20}}
+_SHORT_BY_DATASET = {("fetch", "diverse"): {"epochs": 300, "eval_every": 10}}
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
 # Gap: the cheapest RRC schedule measured to show the paper's generalisation gap (README,
 # "Bundled checkpoints and what they reach"): the paper's settings (ss_decay 0.998), cut at
@@ -191,7 +200,8 @@ class TrainConfig:
 
 
 def default_train_config(
-    task: str, model_type: str, schedule: str = "short", **overrides: Any
+    task: str, model_type: str, schedule: str = "short", dataset: str | None = None,
+    **overrides: Any
 ) -> TrainConfig:
     """Returns the training settings of the paper, or a short version, for a task and model.
 
@@ -207,9 +217,11 @@ def default_train_config(
     the final ``epochs``, so overriding ``epochs`` rescales it unless ``ss_decay`` is given.
 
     Args:
-        task: "rrc" or "shepherd".
+        task: "rrc", "shepherd" or "fetch".
         model_type: model type name (only the Clockwork RNN changes the RRC learning rate).
-        schedule: "short", "paper" or "gap".
+        schedule: "short", "paper", "gap" or "plan".
+        dataset: the training data's dataset name (``meta.json``); Fetch "diverse" trains with
+            Table 1's full-data rate 0.001 instead of 0.005.
         **overrides: any :class:`TrainConfig` field.
 
     Returns:
@@ -240,7 +252,10 @@ def default_train_config(
         raise ValueError(f"default_train_config: unknown TrainConfig fields {unknown}")
     values: dict[str, Any] = dict(_TASK_DEFAULTS[task])
     values["lr"] = _LR_OVERRIDES.get((task, model_type), values["lr"])
+    values.update(_DATASET_DEFAULTS.get((task, dataset), {}))
     values.update(_PRESETS[schedule][task])
+    if schedule == "short":
+        values.update(_SHORT_BY_DATASET.get((task, dataset), {}))
     values["schedule"] = schedule
     values.update(overrides)
     if schedule == "short" and "ss_decay" not in overrides and values["p_min"] > 0:

@@ -90,12 +90,17 @@ def test_sweep_tables_from_hand_made_cells(tmp_path):
     half = T_975_2 * math.sqrt(7 / 3) / math.sqrt(3)
     assert (f"| rrc | gatelord | base | 3 | {7 / 3:.2e} ± {math.sqrt(7 / 3):.2e} "
             f"[{7 / 3 - half:.2e}, {7 / 3 + half:.2e}] |") in md  # fmt: skip
-    assert "| rrc | gatelord | sigmoid | 1 | 7.00e+00 | - | 0.500 | 0.500 |" in md
+    assert "| rrc | gatelord | sigmoid | 1 | 7.00e+00 | - | - | 0.500 | 0.500 |" in md
+    # gen / test per seed: gatelord 10, 10, 10; gru 2, 2
+    assert g.gen_ratio.mean == pytest.approx(10.0) and g.gen_ratio.std == pytest.approx(0.0)
+    assert rows["gru", "base"].gen_ratio.mean == pytest.approx(2.0) and sig.gen_ratio is None
+    assert "| 10.00 ± 0.00 [10.00, 10.00] |" in md
     csv_rows = list(csv.DictReader(io.StringIO(tables.written["eval_csv"].read_text())))
     assert csv_rows[0]["test_mse_n"] == "3"
     assert float(csv_rows[0]["test_mse_ci95_lo"]) == pytest.approx(7 / 3 - half)
     assert csv_rows[1]["gen_mse_mean"] == ""
     assert tables.written["eval_png"].stat().st_size > 0
+    assert "event_png" not in tables.written  # no cell has an error by event offset
 
     # planning: jobs/tables.py rows, one per model x variant that planned
     plan = {r.model: r for r in tables.plan_rows}
@@ -128,3 +133,19 @@ def test_empty_or_missing_folder_is_an_error(tmp_path):
     with pytest.raises(SweepError, match="no finished sweep cells"):
         sweep_tables(tmp_path)
     assert not is_sweep_folder(tmp_path)
+
+
+def test_error_by_event_plot(tmp_path):
+    folder = tmp_path / "sweep"
+    for seed in (0, 1):
+        name = _cell(folder, "fetch", "gatelord", "base", seed, test=1.0, gen=2.0)
+        path = folder / name / "eval.json"
+        result = json.loads(path.read_text())
+        result["event"] = "grasped"
+        for split in ("test", "generalization"):
+            result["splits"][split]["mse_by_event_offset"] = {
+                "offsets": [-1, 0, 1], "mse": [1e-4, 2e-4 * (seed + 1), 1e-4], "count": [3, 3, 3],
+                "sequences": 3}
+        path.write_text(json.dumps(result))
+    tables = sweep_tables(folder)
+    assert tables.written["event_png"].stat().st_size > 0

@@ -2,8 +2,8 @@
 
 Every ``sweeps/*.toml`` is read with :func:`load_sweep_file` and expanded with
 :func:`expand_grid` against tiny datasets at the presets' relative paths (``data/rrc-time``,
-``data/rrc-random``, ``data/shepherd``, ``data/shepherd-colored`` under a temporary working
-directory), so a preset whose keys, values, datasets or cell counts rot fails here.
+``data/rrc-random``, ``data/shepherd``, ``data/shepherd-colored``, ``data/fetch-grasp``,
+``data/fetch-grasp-later``, ``data/fetch-diverse`` under a temporary working directory), so a preset whose keys, values, datasets or cell counts rot fails here.
 """
 
 import tomllib
@@ -11,8 +11,10 @@ from pathlib import Path
 
 import pytest
 
+import environments.fetch_data as fd
 from environments.datasets import GenerateConfig, generate_dataset
 from jobs.grid import expand_grid, load_sweep_file, setting_keys
+from tests.environments.test_fetch_data import config as fetch_data_config
 
 SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 SEEDS = (0, 1, 2)
@@ -53,6 +55,13 @@ EXPECTED = {
         | {("shepherd", m, "plan") for m in RRC_MODELS},
         SEEDS,
     ),
+    "fetch-d7": (12, {("fetch", m, "base") for m in RRC_MODELS}, SEEDS),
+    "fetch-d8": (
+        6,
+        {("fetch", m, "base") for m in RRC_MODELS}
+        | {("fetch", "gatelord", v) for v in ("lambda0", "lambda1e-3")},
+        (0,),
+    ),
 }
 
 
@@ -70,6 +79,9 @@ def data_root(tmp_path_factory):
     }
     for name, config in configs.items():
         generate_dataset(config, root / "data" / name)
+    for name in ("grasp", "grasp-later", "diverse"):
+        fd.generate_fetch_dataset(fetch_data_config(name, sizes=(2, 1, 1)),
+                                  root / "data" / f"fetch-{name}")
     return root
 
 
@@ -242,3 +254,21 @@ def test_shared_cells_have_the_same_hashes(expand):
     assert hashes("c3-no-init") == hashes("tables23")
     assert hashes("c4-output-gate", "gatelord") == hashes("d4", "gatelord")
     assert len(hashes("d4", "gatelord")) == 3
+
+
+def test_fetch_presets_d7_d8(expand):
+    for cell in expand("fetch-d7"):  # D.7: one-layer cells, filtered-data rate, 1000 epochs
+        assert cell.dataset == "grasp" and cell.gen_id["dataset"] == "grasp-later"
+        assert cell.model_config().num_layers == 1 and cell.model_config().latent_dim == 16
+        train = cell.train_config()
+        assert (train.lr, train.gate_lambda, train.epochs, train.p_min) == (0.005, 1e-4, 1000, 0.05)
+        assert cell.stage_settings()["evaluate"]["event"] == "grasped"
+    seen = set()
+    for cell in expand("fetch-d8"):  # D.8: 3 layers, full-data rate, lambda 0 / 1e-4 / 1e-3
+        assert cell.dataset == "diverse" and cell.gen_data is None
+        assert cell.model_config().num_layers == 3
+        train = cell.train_config()
+        assert (train.lr, train.epochs) == (0.001, 300)
+        seen.add((cell.model, cell.variant, train.gate_lambda))
+    assert {(v, lam) for m, v, lam in seen if m == "gatelord"} == {
+        ("base", 1e-4), ("lambda0", 0.0), ("lambda1e-3", 1e-3)}
