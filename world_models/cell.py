@@ -94,6 +94,20 @@ def mean_gate_penalty(gate: Tensor, kind: str = "l0") -> Tensor:
     return gate_penalty(gate, kind).mean()
 
 
+def gr_widths(hidden_size: int, gate_layers: int) -> tuple[int, ...]:
+    """Output widths of the ``gate_layers`` layers of g (and of r): 2^(L-1) H, ..., 2H, H.
+
+    As in the authors' released cell (martius-lab/GateL0RD): L = 1: H; L = 2: 2H, H;
+    L = 3: 4H, 2H, H. Layer l reads the previous layer's output (layer 0 reads [x, h]).
+
+    Examples::
+
+        >>> gr_widths(4, 1), gr_widths(4, 3)
+        ((4,), (16, 8, 4))
+    """
+    return tuple(hidden_size << (gate_layers - 1 - layer) for layer in range(gate_layers))
+
+
 class GateL0RDCell(nn.Module):
     r"""GateL0RD cell: a latent state that changes only where its gate opens.
 
@@ -107,9 +121,11 @@ class GateL0RDCell(nn.Module):
         h_t = \Lambda_t \odot \hat h_t + (1 - \Lambda_t) \odot h_{t-1} \\
         y_t = p(v_t) \odot o(v_t)
 
-    g is an MLP with tanh hidden layers and a linear output, r a tanh MLP (both with layer widths
-    (I+H) -> H -> ... -> H), p a tanh layer and o a sigmoid layer (both (I+H) -> O). The sparsity
-    loss is ``lambda * mean(Theta(Lambda))`` (:func:`gate_penalty`).
+    g is an MLP with tanh hidden layers and a linear output, r a tanh MLP, both with the layer
+    widths of the authors' released code, (I+H) -> 2^(L-1) H -> ... -> 2H -> H for L layers
+    (:func:`gr_widths`; L = 1: (I+H) -> H, L = 3: (I+H) -> 4H -> 2H -> H); p is a tanh layer and o
+    a sigmoid layer (both (I+H) -> O). The sparsity loss is ``lambda * mean(Theta(Lambda))``
+    (:func:`gate_penalty`).
 
     Args:
         input_size: I, size of x_t.
@@ -134,10 +150,12 @@ class GateL0RDCell(nn.Module):
         - **gate** of shape ``[B, H]``: gate activation Lambda_t.
 
     Attributes:
-        gr_weights: per layer l a ``[2, H, in_l]`` tensor with in_0 = I + H and in_l = H
-            afterwards; ``[0]`` belongs to g, ``[1]`` to r. Viewed as ``[2H, in_0]``, layer 0 is
-            the fused g/r projection of the fast path.
-        gr_biases: per layer a ``[2, H]`` tensor.
+        gr_weights: per layer l a ``[2, out_l, in_l]`` tensor with out_l = 2^(L-1-l) H
+            (:func:`gr_widths`), in_0 = I + H and in_l = out_{l-1}; ``[0]`` belongs to g, ``[1]``
+            to r. Viewed as ``[2 out_0, in_0]``, layer 0 is the fused g/r projection of the fast
+            path. The last layer has out = H.
+        gr_biases: per layer l a ``[2, out_l]`` tensor.
+        gr_widths: the out_l, ``(out_0, ..., H)``.
         po_weight: ``[2, O, I + H]`` (``[1, O, I + H]`` without output gate); ``[0]`` is p,
             ``[1]`` is o.
         po_bias: ``[2, O]`` (``[1, O]``).
@@ -181,12 +199,14 @@ class GateL0RDCell(nn.Module):
         self.gate_layers, self.gate_noise_std = gate_layers, float(gate_noise_std)
         self.gate, self.output_gate = gate, output_gate
         self.gate_fn = GATE_FUNCTIONS[gate]
-        widths = [input_size + hidden_size] + [hidden_size] * (gate_layers - 1)
+        self.gr_widths = gr_widths(hidden_size, gate_layers)  # out_l
+        ins = (input_size + hidden_size, *self.gr_widths[:-1])  # in_l
         self.gr_weights = nn.ParameterList(
-            [nn.Parameter(torch.empty(2, hidden_size, w)) for w in widths]
+            [nn.Parameter(torch.empty(2, n_out, n_in))
+             for n_out, n_in in zip(self.gr_widths, ins, strict=True)]
         )
         self.gr_biases = nn.ParameterList(
-            [nn.Parameter(torch.empty(2, hidden_size)) for _ in widths]
+            [nn.Parameter(torch.empty(2, n_out)) for n_out in self.gr_widths]
         )
         heads = 2 if output_gate else 1
         self.po_weight = nn.Parameter(torch.empty(heads, output_size, input_size + hidden_size))

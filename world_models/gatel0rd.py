@@ -2,7 +2,8 @@
 
 Symbols: T = time steps, B = batch, D = obs_dim, A = act_dim, I = input size of the cell (output
 of f_pre), H = latent size, O = output size of the cell (= H here), nO = 2 O (p and o; O without
-output gate), c = ``residual_scale``.
+output gate), c = ``residual_scale``, out_l = width of g/r layer l (2^(L-1-l) H for L layers,
+:func:`~world_models.cell.gr_widths`; the last one is H), G_l = 2 out_l (g and r stacked).
 
 The fast path unrolls f_pre -> :class:`~world_models.cell.GateL0RDCell` -> f_post with scheduled
 sampling, on the same parameters as the reference path, and is equivalent to the reference loop
@@ -19,7 +20,8 @@ Training cannot batch over time (predictions are fed back), so the cost is the n
 operations per step. What keeps it low:
 
 - g and r, and p and o, run as one matrix product each (the cell stores them stacked:
-  ``gr_weights[l]`` is ``[2, H, in]`` = ``[2H, in]``); deeper g/r layers use the block-diagonal.
+  ``gr_weights[l]`` is ``[2, out_l, in_l]`` = ``[G_l, in_l]``); deeper g/r layers use the
+  block-diagonal ``[G_l, G_{l-1}]``. The last layer's output is z = [s; r] (``2H`` rows).
   o = sigmoid(z) is computed as (1 + tanh(z / 2)) / 2 so that one tanh covers p and o.
 - The pre-activations of the first g/r layer and of p/o share one buffer, step after step
   (``_Workspace.xin``: ``[z_t; po_t]``, then ``[z_{t+1}; po_{t+1}]``): x_t enters z_t and po_t,
@@ -54,7 +56,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from world_models.cell import GateL0RDCell
+from world_models.cell import GateL0RDCell, gr_widths
 from world_models.fused_steps import HEAVISIDE, MIXED, OWN, REAL, RETANH, SIGMOID, loops
 from world_models.heads import TanhMLP
 from world_models.rnn import CoreStep, RecurrentCore, WorkspacePool, feed_mode
@@ -96,6 +98,11 @@ class _Spec(NamedTuple):
     n_gr: int  # g/r layers
 
     @property
+    def gr_widths(self) -> tuple[int, ...]:
+        """out_l of each g/r layer (the cell's ``gr_widths``); the last one is H."""
+        return gr_widths(self.hidden, self.n_gr)
+
+    @property
     def post_scale(self) -> float:
         """Scale of f_post on the stored y (2 y with output gate, see _Workspace.y)."""
         return self.scale / 2 if self.output_gate else self.scale
@@ -114,11 +121,11 @@ class _Weights(NamedTuple):
     w1a: Tensor  # [W1, A] action part
     b1: Tensor  # [W1, 1]
     pre: list[tuple[Tensor, Tensor]]  # f_pre layers 2..: weight [out, in], bias [out, 1]
-    wx: Tensor  # [2H + nO, I] input part of the first g/r layer (g rows, r rows) and of p/o
-    w0h: Tensor  # [2H, H] first g/r layer, latent part (for h_0; see wh)
-    gr: list[Tensor]  # deeper g/r layers: block-diagonal [2H, 2H]
-    biases: list[Tensor]  # [2H, 1] bias of each g/r layer
-    wh: Tensor  # [nO + 2H, H] latent parts of p/o (o rows halved) and of the first g/r layer
+    wx: Tensor  # [G_0 + nO, I] input part of the first g/r layer (g rows, r rows) and of p/o
+    w0h: Tensor  # [G_0, H] first g/r layer, latent part (for h_0; see wh)
+    gr: list[Tensor]  # deeper g/r layers l = 1..: block-diagonal [G_l, G_{l-1}]
+    biases: list[Tensor]  # [G_l, 1] bias of each g/r layer
+    wh: Tensor  # [nO + G_0, H] latent parts of p/o (o rows halved) and of the first g/r layer
     bpo: Tensor  # [nO, 1]
     halve: Tensor  # [nh] 1 for the p rows, 1/2 for the o rows
     cw: Tensor  # [D, O] f_post weight times post_scale
@@ -131,7 +138,7 @@ def _weights(spec: _Spec, params: Sequence[Tensor], obs_dim: int) -> _Weights:
     pre = [(w, b[:, None]) for w, b in [(next(it), next(it)) for _ in range(spec.n_pre - 1)]]
     gr = [(next(it), next(it)) for _ in range(spec.n_gr)]
     po_w, po_b, post_w, post_b = (next(it) for _ in range(4))
-    w0 = gr[0][0].flatten(0, 1)  # [2H, I + H], a view
+    w0 = gr[0][0].flatten(0, 1)  # [G_0, I + H], a view
     inp = w0.shape[1] - spec.hidden
     halve = po_b.new_tensor([1.0, 0.5][: po_b.shape[0]])
     wpo = (po_w * halve[:, None, None]).flatten(0, 1)  # [nO, I + H]
@@ -154,6 +161,7 @@ class _Workspace:
     def __init__(self, spec: _Spec, steps: int, batch: int, widths: list[int], obs_dim: int,
                  like: Tensor) -> None:
         hid, two = spec.hidden, 2 * spec.hidden  # O = H
+        self.gr_rows = gr_rows = [2 * n for n in spec.gr_widths]  # G_l; G_{L-1} = 2H
         self.spec, self.widths, self.like = spec, widths, like.new_zeros(())
         self.steps, self.batch, self.obs_dim = steps, batch, obs_dim
         new = self._new
@@ -163,12 +171,13 @@ class _Workspace:
         # [first g/r layer; p/o] per step, T + 1 rows: x_t enters the first g/r layer and p/o at
         # t, h_t enters p/o at t and the first g/r layer at t + 1 - both pairs are adjacent in
         # memory ("xin" and "hz" views), so each is one product per step; row T is scratch
-        self.xin = new(two + n_po, steps + 1)
-        first, self.po = self.xin[:steps, :two], self.xin[:steps, two:]  # po: [p; q]
-        if spec.n_gr == 1:  # the first g/r layer is the last one
+        g0 = gr_rows[0]
+        self.xin = new(g0 + n_po, steps + 1)
+        first, self.po = self.xin[:steps, :g0], self.xin[:steps, g0:]  # po: [p; q]
+        if spec.n_gr == 1:  # the first g/r layer is the last one (G_0 = 2H)
             self.mid, self.z = [], first
-        else:  # hidden g/r activations, the first one in xin; z: the last layer
-            self.mid, self.z = [first, *(new(two) for _ in range(spec.n_gr - 2))], new(two)
+        else:  # hidden g/r activations (G_l rows), the first one in xin; z: the last layer
+            self.mid, self.z = [first, *(new(n) for n in gr_rows[1:-1])], new(two)
         # z = [tanh(s) (retanh) or s; r]
         self.y = new(hid) if spec.output_gate else self.po  # p (1 + q) = 2 y; p without o
         self.pred = new(obs_dim)  # o_hat_{t+1}
@@ -179,7 +188,7 @@ class _Workspace:
         v = self.views
         v["s"], v["r"] = self.z[:, :hid].unbind(0), self.z[:, hid:].unbind(0)
         v["p"], v["q"] = self.po[:, :hid].unbind(0), self.po[:, hid:].unbind(0)
-        v["hz"] = _shifted(self.xin, two).unbind(0)
+        v["hz"] = _shifted(self.xin, g0).unbind(0)
         self.has_backward = False
 
     def _new(self, width: int, steps: int | None = None) -> Tensor:
@@ -196,21 +205,22 @@ class _Workspace:
         if self.has_backward:
             return
         new, two, hid = self._new, 2 * self.spec.hidden, self.spec.hidden
+        g0 = self.gr_rows[0]
         self.d_gate = new(hid)
         self.k_gr, self.g_gr, self.keep_old, self.g_lat = (new(two) for _ in range(4))
         self.d_po = new(self.n_po)
-        self.d_mid = [new(two) for _ in self.mid]
+        self.d_mid = [new(n) for n in self.gr_rows[:-1]]  # the layout of mid
         self.d_pre, self.dz_pre = [new(w) for w in self.widths], [new(w) for w in self.widths]
-        self.dxin = new(two + self.n_po, self.steps + 1)  # gradients in the layout of xin
-        self.dz_po = self.dxin[: self.steps, two:]
-        self.dz_gr = [self.dxin[: self.steps, :two], *(new(two) for _ in self.mid)]
+        self.dxin = new(g0 + self.n_po, self.steps + 1)  # gradients in the layout of xin
+        self.dz_po = self.dxin[: self.steps, g0:]
+        self.dz_gr = [self.dxin[: self.steps, :g0], *(new(n) for n in self.gr_rows[1:])]
         self.d_o = new(self.obs_dim)
         self.dh = self.like.new_zeros(two, self.batch)  # dL/dh carried as [dh; dh]
         self.d_oin = self.like.new_zeros(self.obs_dim, self.batch)
         self.one = self.like.new_ones(())
         self._add_views(("k_gr", "g_gr", "keep_old", "g_lat", "d_po", "dxin", "dz_po", "d_o"),
                         ("d_mid", "d_pre", "dz_pre", "dz_gr"))
-        self.views["dhz"] = _shifted(self.dxin, two).unbind(0)
+        self.views["dhz"] = _shifted(self.dxin, g0).unbind(0)
         self.has_backward = True
 
 
@@ -378,18 +388,20 @@ def _param_grads(spec: _Spec, w: _Weights, ws: _Workspace, act: Tensor) -> list[
         out += [_outer(d, a), bias(d)]
     # the first g/r layer and p/o in their interleaved layout (_Workspace.xin): one product for
     # their x parts; one for their h parts (h_t meets p/o at t and the g/r layer at t + 1)
-    two = 2 * hid
+    outs = spec.gr_widths
+    g0 = 2 * outs[0]
     dxin = ws.dxin[:-1]
-    g_x, b_xin = _outer(dxin, x), bias(dxin)  # [2H + nO, I], [2H + nO]
-    g_h = _outer(_shifted(ws.dxin, two), h)  # [nO + 2H, H]: p/o rows, then g/r rows
+    g_x, b_xin = _outer(dxin, x), bias(dxin)  # [G_0 + nO, I], [G_0 + nO]
+    g_h = _outer(_shifted(ws.dxin, g0), h)  # [nO + G_0, H]: p/o rows, then g/r rows
     g_h0 = torch.mm(ws.dz_gr[0][0], ws.h[0].t())  # the g/r layer at t = 0 meets h_0
-    out += [torch.cat([g_x[:two], g_h[-two:] + g_h0], dim=1).view(2, hid, -1),
-            b_xin[:two].view(2, hid)]
-    for d, a in zip(ws.dz_gr[1:], ws.mid, strict=True):  # the diagonal blocks of block_diag
-        out += [torch.stack([_outer(d[:, :hid], a[:, :hid]), _outer(d[:, hid:], a[:, hid:])]),
-                bias(d).view(2, hid)]
-    g_po = torch.cat([g_x[two:], g_h[:-two]], dim=1).view(heads, hid, -1)
-    out += [g_po.mul_(w.halve[:, None, None]), b_xin[two:].view(heads, hid).mul_(w.halve[:, None])]
+    out += [torch.cat([g_x[:g0], g_h[-g0:] + g_h0], dim=1).view(2, outs[0], -1),
+            b_xin[:g0].view(2, outs[0])]
+    # deeper layers: the diagonal blocks of block_diag, [out_l, out_{l-1}] each
+    for d, a, n, m in zip(ws.dz_gr[1:], ws.mid, outs[1:], outs[:-1], strict=True):
+        out += [torch.stack([_outer(d[:, :n], a[:, :m]), _outer(d[:, n:], a[:, m:])]),
+                bias(d).view(2, n)]
+    g_po = torch.cat([g_x[g0:], g_h[:-g0]], dim=1).view(heads, hid, -1)
+    out += [g_po.mul_(w.halve[:, None, None]), b_xin[g0:].view(heads, hid).mul_(w.halve[:, None])]
     out += [_outer(ws.d_o, ws.y).mul_(spec.post_scale), bias(ws.d_o).mul_(spec.scale)]
     return out
 

@@ -181,10 +181,33 @@ def test_output_gate_off_gives_p_only():
     torch.testing.assert_close(y, cell.p(torch.cat([x, h_new], 1)))
 
 
-def test_deep_g_and_r_widths():
-    cell = GateL0RDCell(3, 4, 2, gate_layers=3)
-    assert [tuple(w.shape) for w in cell.gr_weights] == [(2, 4, 7), (2, 4, 4), (2, 4, 4)]
-    assert cell.g(torch.zeros(1, 7)).shape == (1, 4)
+@pytest.mark.parametrize("layers,weights,biases", [
+    (1, [(2, 4, 9)], [(2, 4)]),
+    (2, [(2, 8, 9), (2, 4, 8)], [(2, 8), (2, 4)]),
+    (3, [(2, 16, 9), (2, 8, 16), (2, 4, 8)], [(2, 16), (2, 8), (2, 4)]),
+])
+def test_g_and_r_widths_follow_the_released_cell(layers, weights, biases):
+    # I = 5, H = 4: widths 4H, 2H, H (L = 3), 2H, H (L = 2), H (L = 1), as the authors' code
+    cell = GateL0RDCell(5, 4, 3, gate_layers=layers)
+    assert [tuple(w.shape) for w in cell.gr_weights] == weights
+    assert [tuple(b.shape) for b in cell.gr_biases] == biases
+    assert cell.gr_widths == tuple(w[1] for w in weights)
+    assert tuple(cell.po_weight.shape) == (2, 3, 9)
+    assert sum(p.numel() for p in cell.parameters()) == {1: 140, 2: 292, 3: 724}[layers]
+
+
+@pytest.mark.parametrize("layers", [2, 3])
+def test_deep_g_and_r_are_tanh_mlps_with_linear_g_output(layers):
+    cell = GateL0RDCell(5, 4, 3, gate_layers=layers).double()
+    u = torch.randn(6, 9, dtype=torch.float64)
+    a_g = a_r = u
+    for layer, (w, b) in enumerate(zip(cell.gr_weights, cell.gr_biases, strict=True)):
+        if layer > 0:
+            a_g, a_r = a_g.tanh(), a_r.tanh()
+        a_g, a_r = a_g @ w[0].T + b[0], a_r @ w[1].T + b[1]
+    assert a_g.shape == (6, 4)
+    torch.testing.assert_close(cell.g(u), a_g, rtol=0, atol=1e-15)
+    torch.testing.assert_close(cell.r(u), a_r.tanh(), rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("kwargs,match", [
@@ -216,13 +239,17 @@ def _run(model, obs, act, teacher_prob, seed):
     return out, {n: p.grad for n, p in model.named_parameters()}
 
 
-_VARIANTS = [
+_VARIANTS = [  # num_layers: layers of g and r (gate_layers); every gate type with 1, 2 and 3
     dict(gate="retanh"),
+    dict(gate="retanh", num_layers=2),
     dict(gate="retanh", num_layers=3),
     dict(gate="retanh", num_layers=2, output_gate=False, init_steps=2),
     dict(gate="sigmoid", gate_penalty="l1"),
     dict(gate="sigmoid", num_layers=2, gate_penalty="l2", init_steps=2),
+    dict(gate="sigmoid", num_layers=3, output_gate=False),
     dict(gate="heaviside", output_gate=False),
+    dict(gate="heaviside", num_layers=2),
+    dict(gate="heaviside", num_layers=3, output_gate=False),
     dict(gate="retanh", use_init=False, gate_noise_std=0.3),
 ]
 

@@ -10,12 +10,14 @@ import torch
 
 from world_models import build_model, default_model_config, fused_steps
 
-_VARIANTS = [
+_VARIANTS = [  # num_layers: layers of g and r (gate_layers)
     dict(gate="retanh"),
     dict(gate="retanh", num_layers=3),
     dict(gate="retanh", num_layers=2, output_gate=False, init_steps=2),
     dict(gate="sigmoid", gate_penalty="l1"),
+    dict(gate="sigmoid", num_layers=3),
     dict(gate="heaviside", output_gate=False),
+    dict(gate="heaviside", num_layers=2),
 ]
 
 
