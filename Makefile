@@ -14,7 +14,7 @@ GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
 	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
-	fetch-planning
+	fetch-planning fetch-checkpoints
 
 setup: $(STAMP)
 
@@ -86,6 +86,23 @@ checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
 		--schedule plan --snapshots 80,300,600 --out runs/shepherd-$*-colored-plan-s0/model.pt
 	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
+
+# Fetch world models (README "Fetch world models"): the D.7 models on the grasp set (short
+# schedule: 1000 epochs, ~3-5 min each), and GateL0RD / GRU on the diverse set (D.8 sizes, 300
+# epochs, ~10 min each) for planning Fetch with a learned model.
+FETCH_CHECKPOINTS := $(foreach m,$(MODELS),checkpoints/fetch-$(m).pt) \
+	checkpoints/fetch-diverse-gatelord.pt checkpoints/fetch-diverse-gru.pt
+fetch-checkpoints: $(FETCH_CHECKPOINTS)
+
+checkpoints/fetch-diverse-%.pt: | data/fetch-diverse/meta.json
+	$(GATELORD) train --task fetch --model $* --data data/fetch-diverse --seed 0 \
+		--out runs/fetch-diverse-$*-s0/model.pt
+	cp runs/fetch-diverse-$*-s0/model.pt $@
+
+checkpoints/fetch-%.pt: | data/fetch-grasp/meta.json data/fetch-grasp-later/meta.json
+	$(GATELORD) train --task fetch --model $* --data data/fetch-grasp \
+		--gen-data data/fetch-grasp-later --seed 0 --out runs/fetch-grasp-$*-s0/model.pt
+	cp runs/fetch-grasp-$*-s0/model.pt $@
 
 # Score every bundled checkpoint (supplement Tables 2 and 3) and print the Markdown table.
 evaluate-checkpoints: $(STAMP) data

@@ -3,13 +3,15 @@
 Usage::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world_models.py [--repeats 8]
-        [--rounds 6] [--tasks rrc shepherd] [--scaling] [--no-rollout] [--compile]
+        [--rounds 6] [--tasks rrc shepherd fetch fetch-diverse] [--scaling] [--no-rollout]
+        [--compile]
 
 Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1e-4; the same
 ``make_optimizer`` / ``clip_and_step`` as ``gatelord train``: fused Adam, foreach norm), B=128,
 teacher_prob 0.5, training mode (gate noise on), gate_reg weight 1e-3, with each task's sizes
 from ``default_model_config``: RRC T=49 (f_pre 32-16-8, f_init 16), Shepherd T=99 (f_pre
-64-32-16, f_init 64-32-16 on two inputs). Every model type is timed on its fast path (``fused``;
+64-32-16, f_init 64-32-16 on two inputs), Fetch on the grasp sets T=24 (latent 16, one-layer
+cells, D.7) and on the diverse set T=49 (3-layer g/r networks, 3 stacked baseline cells, D.8). Every model type is timed on its fast path (``fused``;
 the Clockwork RNN has only the reference path) and its plain per-step reference path
 (``reference``: the cell looped in Python; for the baselines PyTorch's ``nn.GRUCell`` etc.),
 and ``fused-python`` runs the fast path's time loops in Python instead of compiled. Each
@@ -39,7 +41,11 @@ from world_models import MODEL_TYPES, build_model, default_model_config, fused_s
 from world_models.train import clip_and_step, default_train_config, make_optimizer
 
 B, N, H = 128, 256, 100
-STEPS = {"rrc": 49, "shepherd": 99}
+# benchmark name -> (task, dataset, T): the sizes default_model_config gives for that data
+SIZES = {"rrc": ("rrc", None, 49), "shepherd": ("shepherd", None, 99),
+         "fetch": ("fetch", "grasp", 24), "fetch-diverse": ("fetch", "diverse", 49)}
+STEPS = {name: steps for name, (_, _, steps) in SIZES.items()}
+SCALING = ("rrc", "shepherd")  # --scaling compares these two tasks' sizes at T=49 and T=99
 FUSED = ("gatelord", "lstm", "gru", "elman")  # model types with a fast path
 TRAIN_CONFIG = default_train_config("rrc", "gatelord", lr=1e-3)  # Adam eps 1e-4, clip 0.1
 
@@ -134,10 +140,15 @@ def _bench_compile(repeats: int) -> None:
         )
 
 
+def _config(name: str, model_type: str):
+    task, dataset, _ = SIZES[name]
+    return default_model_config(task, model_type, dataset)
+
+
 def _task_configs(task: str, loops: str) -> dict[str, tuple[object, int, str]]:
     steps, configs = STEPS[task], {}
     for model_type in MODEL_TYPES:
-        cfg = default_model_config(task, model_type)
+        cfg = _config(task, model_type)
         if model_type in FUSED:
             configs[f"{model_type}/fused"] = (cfg, steps, loops)
             if loops == "native":
@@ -166,7 +177,7 @@ def _report_train(task: str, per_round: dict[str, list[float]]) -> None:
 
 def _scaling_configs(loops: str) -> dict[str, tuple[object, int, str]]:
     configs = {}
-    for task in STEPS:
+    for task in SCALING:
         for model_type in ("gatelord", "gru"):
             for steps in (49, 99):
                 configs[f"{task}/{model_type}/T={steps}"] = (
@@ -176,7 +187,7 @@ def _scaling_configs(loops: str) -> dict[str, tuple[object, int, str]]:
 
 def _report_scaling(per_round: dict[str, list[float]]) -> None:
     print("== like with like: each task's sizes at T=49 and T=99 (fused), median ms per step:")
-    for task in STEPS:
+    for task in SCALING:
         for model_type in ("gatelord", "gru"):
             short, long = f"{task}/{model_type}/T=49", f"{task}/{model_type}/T=99"
             print(f"  {task:8s} {model_type:9s} T=49 {statistics.median(per_round[short]):7.2f} "
@@ -216,7 +227,7 @@ def main() -> None:
             print(f"== {task}: rollout throughput, N={N} H={H}, eval, rollouts/s "
                   f"(fused, reference, fused / reference):")
             for model_type in MODEL_TYPES:
-                cfg = default_model_config(task, model_type)
+                cfg = _config(task, model_type)
                 fast = _bench_rollout(cfg, args.repeats, args.rounds)
                 ref = _bench_rollout(dataclasses.replace(cfg, impl="reference"), args.repeats,
                                      args.rounds)
