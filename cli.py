@@ -20,7 +20,7 @@ logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd", "fetch")
 DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
-DIAGNOSE_TASK_CHOICES = ("rrc", "shepherd")
+DIAGNOSE_TASK_CHOICES = TASK_CHOICES  # every task has a ground-truth simulator
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
 

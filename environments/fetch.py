@@ -15,7 +15,10 @@ closes (-) both fingers; one step = 20 MuJoCo substeps of 2 ms.
 :class:`FetchSimulator` is the ground truth for planning: the same step on copies of the MuJoCo
 data (``mujoco.mj_copyData``), bit-identical to ``env.step``. ``mj_setState`` + ``mj_forward`` is
 not exact here: the mocap target of the next step is read from body poses that ``mj_step``
-leaves one substep behind, and a forward pass overwrites them.
+leaves one substep behind, and a forward pass overwrites them. The env's ``get_state`` /
+``set_state`` are such copies too, and ``simulator()`` gives the batched ``step(state,
+actions [N, 4])`` / ``observe(state) -> [N, 11]`` protocol of the torch simulators on them
+(``gatelord diagnose`` replays plans with it).
 
 Symbols: N = candidate action sequences, H = horizon.
 """
@@ -25,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the renderer
@@ -187,8 +191,29 @@ def finger_contacts(data: mujoco.MjData, ids: FetchIds) -> tuple[bool, bool]:
     return right, left
 
 
+FetchStates = mujoco.MjData | Sequence[mujoco.MjData]
+"""A batch of simulator states: one ``MjData`` (N = 1) or a sequence of N."""
+
+
+def _as_batch(state: FetchStates) -> list[mujoco.MjData]:
+    if isinstance(state, mujoco.MjData):
+        return [state]
+    datas = list(state)
+    if not datas or not all(isinstance(d, mujoco.MjData) for d in datas):
+        raise TypeError(
+            "FetchSimulator: a state is a mujoco.MjData or a non-empty sequence of them, got "
+            f"{type(state).__name__}"
+        )
+    return datas
+
+
 class FetchSimulator:
     """The ground-truth Fetch step on private copies of an env's MuJoCo data.
+
+    A state is a ``mujoco.MjData`` (:meth:`FetchPickAndPlacePOEnv.get_state`); :meth:`step`
+    and :meth:`observe` are the batched simulator protocol of the torch simulators (a batch is
+    a sequence of ``MjData``), :meth:`rollout` the fast path of the oracle (numpy, many
+    candidates from one state).
 
     Args:
         model: the env's ``MjModel`` (shared, read-only).
@@ -205,6 +230,42 @@ class FetchSimulator:
         copy = mujoco.MjData(self.model)
         mujoco.mj_copyData(copy, self.model, data)
         return copy
+
+    def step(self, state: FetchStates, actions: torch.Tensor | np.ndarray) -> list[mujoco.MjData]:
+        """One env step of every row of ``actions [N, 4]`` from ``state``: N new states.
+
+        ``state`` is one ``MjData`` (batch 1, broadcast over the N actions, as the torch
+        simulators broadcast a batch-1 state) or a sequence of N of them; it is left unchanged.
+        Each result is a :meth:`snapshot` of its start advanced by the module's :func:`step`, so
+        a chain of these steps is bit-identical to ``env.step`` with the same actions.
+        """
+        datas = _as_batch(state)
+        acts = actions.detach().cpu().numpy() if torch.is_tensor(actions) else np.asarray(actions)
+        if acts.ndim != 2 or acts.shape[-1] != ACT_DIM:
+            raise ValueError(
+                f"FetchSimulator.step: actions must be [N, {ACT_DIM}], got {tuple(acts.shape)}"
+            )
+        if len(datas) == 1:
+            datas = datas * len(acts)
+        elif len(datas) != len(acts):
+            raise ValueError(
+                f"FetchSimulator.step: {len(datas)} states for {len(acts)} actions "
+                "(pass one state or one per action)"
+            )
+        out = []
+        for data, action in zip(datas, acts, strict=True):
+            nxt = self.snapshot(data)
+            step(self.model, nxt, self.ids, action)
+            out.append(nxt)
+        return out
+
+    def observe(self, state: FetchStates) -> torch.Tensor:
+        """``[N, 11]`` float32 observations of one ``MjData`` (N = 1) or a sequence of N."""
+        datas = _as_batch(state)
+        out = np.empty((len(datas), OBS_DIM))
+        for i, data in enumerate(datas):
+            observe(data, self.ids, out[i])
+        return torch.from_numpy(out).to(torch.float32)
 
     def rollout(
         self, state: mujoco.MjData, actions: np.ndarray, *, return_states: bool = False
@@ -273,9 +334,20 @@ class FetchOracle:
     def rollout(
         self, o_t: torch.Tensor, action_seqs: torch.Tensor, state: Any = None
     ) -> FetchRollout:
-        """Simulate ``action_seqs [N, H, 4]`` from ``state`` (default: the env's present)."""
+        """Simulate ``action_seqs [N, H, 4]`` from ``state`` (default: the env's present).
+
+        ``state`` is an ``MjData`` (from :meth:`observe` or the env's ``get_state``) or a
+        sequence of exactly one.
+        """
         if state is None:
             state = self._env.mj_data
+        elif not isinstance(state, mujoco.MjData):
+            datas = _as_batch(state)
+            if len(datas) != 1:
+                raise ValueError(
+                    f"FetchOracle.rollout: state must be one MjData, got a batch of {len(datas)}"
+                )
+            state = datas[0]
         actions = action_seqs.detach().cpu().numpy()
         obs = self.sim.rollout(state, actions)
         return FetchRollout(torch.from_numpy(obs).to(torch.float32))
@@ -337,6 +409,34 @@ class FetchPickAndPlacePOEnv(gym.Env):
     def oracle(self) -> FetchOracle:
         """The ground-truth world model of this env."""
         return FetchOracle(self)
+
+    def get_state(self) -> mujoco.MjData:
+        """The full simulator state now: an exact copy of the MuJoCo data (``mj_copyData``).
+
+        Not ``mj_getState``: a restore from it plus ``mj_forward`` drifts (module docstring).
+        """
+        if not self._ready:
+            raise RuntimeError("FetchPickAndPlacePOEnv: call reset() before get_state()")
+        copy = mujoco.MjData(self.mj_model)
+        mujoco.mj_copyData(copy, self.mj_model, self.mj_data)
+        return copy
+
+    def set_state(self, state: mujoco.MjData) -> None:
+        """Overwrite the live MuJoCo data with ``state`` (from :meth:`get_state`), exactly.
+
+        The goal and the time limit's step count are not part of the state: restore states of
+        the present episode.
+        """
+        if not isinstance(state, mujoco.MjData):
+            raise TypeError(
+                f"FetchPickAndPlacePOEnv.set_state: state must be a mujoco.MjData, got "
+                f"{type(state).__name__}"
+            )
+        mujoco.mj_copyData(self.mj_data, self.mj_model, state)
+
+    def simulator(self) -> FetchSimulator:
+        """The ground-truth simulator of this env (``step``/``observe`` on ``MjData`` states)."""
+        return FetchSimulator(self.mj_model)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset the underlying env (object and goal drawn by its own sampler)."""

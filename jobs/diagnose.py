@@ -1,11 +1,17 @@
 """Diagnosing planning failures: is it the model or the planner? (``gatelord diagnose``).
 
 :func:`diagnose_task` plans episodes exactly as ``gatelord plan`` does (the same MPC loop,
-:func:`planner.run_episode`, the same model, optimizer and seeds) and checks every MPC step:
+:func:`planner.run_episode`, the same model, optimizer, planner budget - the task's
+``planner_defaults`` under the command-line options - and seeds) and checks every MPC step.
+Tasks: Robot Remote Control (``rrc``) and Shepherd (``shepherd``) on their batched torch
+simulators, and Fetch Pick&Place (``fetch``) on MuJoCo (``FetchSimulator`` of
+:mod:`environments.fetch`, a state being an exact copy of the ``MjData``; the goal, hidden from
+the observations, is bound per episode with :meth:`tasks.base.Task.for_episode`, for these
+checks as for the MPC loop):
 
 1. **Replay.** The best sequence of the step's plan (the one whose first action is executed)
    is replayed in the ground-truth simulator from the *true* env state before that step (a
-   batch-1 oracle rollout from ``env.get_state()``).
+   batch-1 rollout of ``env.simulator()`` from ``env.get_state()``).
 2. **Costs.** ``imagined_cost`` is ``task.cost`` of the model's predicted observations for that
    sequence, ``real_cost`` is ``task.cost`` of the simulator's observations for the same
    actions, both over the whole horizon H.
@@ -17,22 +23,24 @@
 4. **Divergence.** ``diverge_step`` is the first plan step ``h`` (0-based: the prediction of
    ``o_{t+h+1}``) where ``max |predicted - real|`` over the observation dims exceeds
    ``threshold`` (default :data:`DIVERGENCE_THRESHOLD` = 0.05 observation units; one step
-   moves the agent by up to 0.1 arena units, in Shepherd 0.05 observation units in x), and
-   ``diverge_part`` the observation part with the largest difference at that step
-   (``task.obs_parts``: Shepherd agent / sheep / cage / wall, RRC agent / robot). A masked
-   (hidden) sheep against a visible one always diverges.
+   moves the agent by up to 0.1 arena units, in Shepherd 0.05 observation units in x; Fetch
+   observations are metres, and 0.05 m is its success radius), and ``diverge_part`` the
+   observation part with the largest difference at that step (``task.obs_parts``: Shepherd
+   agent / sheep / cage / wall, RRC agent / robot, Fetch gripper / object / relative /
+   fingers). A masked (hidden) sheep against a visible one always diverges.
 
-The planner-error test re-plans with the **oracle** at two steps of every failed episode,
-``start`` (t = 0) and ``lowest imagined cost`` (the step whose best plan had the lowest
-imagined cost; once if that is t = 0): a fresh optimizer of the same kind and budget
-(population, iterations, elites, horizon) makes one cold-start ``plan()`` call from the true
-state with the episode's seed - at t = 0 exactly what the MPC loop's first call is - and its
-best sequence is replayed as above. The oracle's plan is also scored with the model's eyes
-(``model_cost``: ``task.cost`` of the model's prediction for it from the model's state at that
-step): ``model_prefers_oracle_plan`` (``model_cost <=`` the model's own best imagined cost)
-says that the optimizer missed a plan its own objective prefers - the planner's fault; where it
-is False the model rates a really succeeding plan worse than its own failing one, so even a
-perfect optimizer of the model's objective would not pick it - the model's fault.
+The planner-error test re-plans with the **oracle** (:func:`environments.oracle.make_oracle`)
+at two steps of every failed episode, ``start`` (t = 0) and ``lowest imagined cost`` (the step
+whose best plan had the lowest imagined cost; once if that is t = 0): a fresh optimizer of the
+same kind and budget (population, iterations, elites, horizon) makes one cold-start ``plan()``
+call from the true state with the episode's seed - at t = 0 exactly what the MPC loop's first
+call is - and its best sequence is replayed as above. The oracle's plan is also scored with
+the model's eyes (``model_cost``: ``task.cost`` of the model's prediction for it from the
+model's state at that step): ``model_prefers_oracle_plan`` (``model_cost <=`` the model's own
+best imagined cost) says that the optimizer missed a plan its own objective prefers - the
+planner's fault; where it is False the model rates a really succeeding plan worse than its own
+failing one, so even a perfect optimizer of the model's objective would not pick it - the
+model's fault.
 
 Verdicts (:func:`verdict`), for an episode that did not succeed:
 
@@ -73,7 +81,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-from environments.oracle import OracleModel
+from environments.oracle import make_oracle
 from jobs.planning import build_optimizer, load_planning_model, planner_overrides
 from planner import OPTIMIZERS, run_episode, summarize
 from planner.mpc import StepRecord
@@ -349,7 +357,7 @@ def oracle_steps(checks: Sequence[PlanCheck]) -> dict[int, str]:
 
 def oracle_check(
     task: Task,
-    oracle: OracleModel,
+    oracle: Any,
     optimizer: Any,
     state: Any,
     check: PlanCheck,
@@ -362,7 +370,8 @@ def oracle_check(
 
     Args:
         task: the task.
-        oracle: the ground-truth model of the env.
+        oracle: the ground-truth model of the env (:func:`environments.oracle.make_oracle`:
+            ``.sim`` its simulator, ``rollout(o_t, seqs, state)`` from a simulator state).
         optimizer: a fresh optimizer of the MPC loop's kind and budget (reset here).
         state: the true env state before step ``check.t`` (batch 1).
         check: the step's :class:`PlanCheck`.
@@ -447,22 +456,33 @@ def _diagnose_episode(
     optimizer: Any,
     oracle_optimizer: Any,
     *,
+    index: int,
     seed: int,
     threshold: float,
     recorder: Any = None,
 ) -> tuple[dict[str, Any], Any]:
     """Run one MPC episode, check every step, re-plan with the oracle if it failed.
 
+    The MPC loop binds its own copy of the task to the episode's goal after ``env.reset``
+    (:meth:`tasks.base.Task.for_episode`); the checks here use the same binding, from a reset
+    with the same seed (deterministic per seed) before the episode runs.
+
     Returns:
         (the episode's JSON-able dict with its verdict, its ``planner.EpisodeRecord``).
     """
+    _, info = env.reset(seed=seed)  # the episode's goal; run_episode resets with the same seed
+    if recorder is not None:
+        recorder.start_episode(index, seed, env)
+    episode_task = task.for_episode(info)
     simulator = env.unwrapped.simulator()
     checks: list[PlanCheck] = []
     history = _History()
 
     def on_step(step: StepRecord) -> None:
         history.add(step)
-        check, real_obs = check_step(task, simulator, step, env.states[step.t], threshold=threshold)
+        check, real_obs = check_step(
+            episode_task, simulator, step, env.states[step.t], threshold=threshold
+        )
         checks.append(check)
         if recorder is not None:
             recorder.log_step(step, env)
@@ -479,11 +499,11 @@ def _diagnose_episode(
     )
     oracle_checks: list[OracleCheck] = []
     if not record.success:
-        oracle = OracleModel(env)
+        oracle = make_oracle(env)
         for t, why in oracle_steps(checks).items():
             oracle_checks.append(
                 oracle_check(
-                    task,
+                    episode_task,
                     oracle,
                     oracle_optimizer,
                     env.states[t],
@@ -525,15 +545,16 @@ def diagnose_task(
     """Plan and diagnose ``episodes`` episodes; returns the results dict.
 
     Args:
-        task_name: ``rrc`` or ``shepherd``.
+        task_name: ``rrc``, ``shepherd`` or ``fetch``.
         model_spec: ``oracle`` or a checkpoint path (as ``gatelord plan --model``).
         planner: ``icem``, ``cem`` or ``random_shooting``.
         episodes: number of episodes (>= 1); episode ``i`` uses env seed ``seed * 1000 + i``,
             as ``gatelord plan`` does, so the episodes are the ones ``plan`` ran.
         seed: base seed.
-        population: candidates per iteration N (default 256).
+        population: candidates per iteration N (default: the task's ``planner_defaults``,
+            else 256; Fetch 40).
         horizon: planning horizon (default: the task's).
-        iterations: optimizer iterations (iCEM/CEM; default 3).
+        iterations: optimizer iterations (iCEM/CEM; default: the task's, else 3).
         elites: number of elites (default 10).
         threshold: divergence threshold in observation units (see :func:`first_divergence`).
         rerun: write a Rerun recording with imagined and real best plans to this ``.rrd`` file.
@@ -553,7 +574,11 @@ def diagnose_task(
     """
     task = _validate(task_name, model_spec, planner, episodes, horizon, threshold)
     horizon = task.horizon if horizon is None else horizon
-    overrides = planner_overrides(planner, population, iterations, elites)
+    # the task's budget under the command-line options, as gatelord plan
+    overrides = {
+        **task.planner_defaults,
+        **planner_overrides(planner, population, iterations, elites),
+    }
     env = _TrueStates(task.make_env(planning=True))
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     oracle_optimizer = build_optimizer(env, planner, horizon, seed, overrides)
@@ -572,12 +597,9 @@ def diagnose_task(
     episode_dicts, records = [], []
     try:
         for index, s in enumerate(seeds):
-            if recorder is not None:
-                env.reset(seed=s)  # only to draw the scene; run_episode resets with the same seed
-                recorder.start_episode(index, s, env)
             out, record = _diagnose_episode(
                 env, model, task, optimizer, oracle_optimizer,
-                seed=s, threshold=threshold, recorder=recorder,
+                index=index, seed=s, threshold=threshold, recorder=recorder,
             )  # fmt: skip
             if recorder is not None:
                 recorder.end_episode(record)

@@ -21,7 +21,8 @@ Per episode ``e`` the recording holds, under ``episode_{e:03d}/``:
 Time lines: ``step`` (env step within the episode) and ``env_step`` (across episodes).
 
 Positions are drawn in 2D or 3D as the task's visuals give them: RRC and Shepherd in the
-plane, Fetch in space (table, goal, gripper, object and the predicted trajectories, metres).
+plane, Fetch in space (table, goal, gripper, object and the predicted trajectories - with
+``gatelord diagnose`` also the replayed real ones - in metres).
 """
 
 from __future__ import annotations

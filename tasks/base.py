@@ -50,6 +50,11 @@ class Task:
             ``(pred_obs [N, H, obs_dim], goal) -> [N, H]``; :meth:`for_episode` binds the goal
             that the env reports as ``info["goal"]`` after ``reset``. ``step_cost`` is then
             only a placeholder.
+        goal_success: the same for success: ``(obs [N, H, obs_dim], goal) -> [N, H]`` bool,
+            whether observations show the goal reached; :meth:`for_episode` binds the goal
+            (float64, as the env reports it) into ``obs_success`` and ``state_success`` (the
+            latter on ``simulator.observe(state)``); the task without a goal leaves those two
+            unset.
         planner_defaults: optimizer settings of this task's documented budget (e.g. Fetch:
             ``num_samples`` 40) that the command-line options override.
     """
@@ -72,20 +77,34 @@ class Task:
     goal_cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = field(
         default=None, repr=False
     )
+    goal_success: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = field(
+        default=None, repr=False
+    )
 
     planner_defaults: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def for_episode(self, info: dict[str, Any]) -> Task:
-        """The task of one episode: with a ``goal_cost``, the cost towards ``info["goal"]``.
+        """The task of one episode, towards ``info["goal"]``.
 
-        The planner loop calls this after ``env.reset``; tasks with a fixed goal return self.
+        With a ``goal_cost`` the cost is bound to the goal (float32), with a ``goal_success``
+        ``obs_success`` and ``state_success`` (float64 goal). The planner loop calls this after
+        ``env.reset``; tasks with a fixed goal return self.
         """
-        if self.goal_cost is None:
+        if self.goal_cost is None and self.goal_success is None:
             return self
         if "goal" not in info:
             raise ValueError(f"{self.name}.for_episode: the env's reset info has no 'goal'")
-        goal = torch.as_tensor(np.asarray(info["goal"]), dtype=torch.float32)
-        return dataclasses.replace(self, step_cost=functools.partial(self.goal_cost, goal=goal))
+        changes: dict[str, Any] = {}
+        if self.goal_cost is not None:
+            goal = torch.as_tensor(np.asarray(info["goal"]), dtype=torch.float32)
+            changes["step_cost"] = functools.partial(self.goal_cost, goal=goal)
+        if self.goal_success is not None:
+            goal64 = torch.as_tensor(np.asarray(info["goal"]), dtype=torch.float64)
+            changes["obs_success"] = functools.partial(_obs_goal_success, self.goal_success, goal64)
+            changes["state_success"] = functools.partial(
+                _state_goal_success, self.goal_success, goal64
+            )
+        return dataclasses.replace(self, **changes)
 
     def make_env(self, planning: bool = True, render_mode: str | None = None) -> gym.Env:
         """The task's env; ``planning=True`` gives the planning variant (radii x1.5)."""
@@ -127,7 +146,7 @@ class Task:
             ValueError: If the shapes are wrong or the task defines no ``obs_success``.
         """
         if self.obs_success is None:
-            raise ValueError(f"{self.name}.predicts_success: the task defines no obs_success")
+            raise ValueError(f"{self.name}.predicts_success: {self._no_success('obs_success')}")
         if obs.dim() != 3 or obs.shape[-1] != self.obs_dim:
             raise ValueError(
                 f"{self.name}.predicts_success: obs must be [N, H, obs_dim={self.obs_dim}], "
@@ -152,8 +171,24 @@ class Task:
             ValueError: If the task defines no ``state_success``.
         """
         if self.state_success is None:
-            raise ValueError(f"{self.name}.true_success: the task defines no state_success")
+            raise ValueError(f"{self.name}.true_success: {self._no_success('state_success')}")
         return self.state_success(simulator, state)
+
+    def _no_success(self, name: str) -> str:
+        if self.goal_success is not None:
+            return "success needs the episode's goal; use task.for_episode(info) first"
+        return f"the task defines no {name}"
+
+
+def _obs_goal_success(goal_success, goal, obs: torch.Tensor, action_seqs: torch.Tensor):
+    """``obs_success`` of a per-episode goal: ``goal_success(obs, goal)`` (actions unused)."""
+    return goal_success(obs, goal)
+
+
+def _state_goal_success(goal_success, goal, simulator: Any, state: Any) -> torch.Tensor:
+    """``state_success`` of a per-episode goal: ``goal_success`` on ``simulator.observe``."""
+    obs = simulator.observe(state)  # [N, obs_dim]
+    return goal_success(obs[:, None], goal)[:, 0]
 
 
 Color = tuple[int, int, int]

@@ -8,7 +8,8 @@ holds, as a robot's planner would score its predictions against a commanded targ
 
 Optimised, per predicted step: ``|object - goal| + 0.1 |gripper - object|`` (metres), summed
 over the horizon; the second term leads the gripper to the object before it has moved.
-Success = object within 0.05 m of the goal (the env's ``is_success``) within 50 steps.
+Success = object within 0.05 m of the goal (the env's ``is_success``) within 50 steps; the
+same test on (predicted) observations is :func:`goal_success`, bound per episode as well.
 
 Budget: iCEM as in Pinneri et al.'s Fetch settings - 40 candidates, 3 iterations, horizon 30,
 colored noise beta 3.
@@ -37,6 +38,18 @@ def goal_cost(pred_obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     to_goal = (obj - goal.to(pred_obs)).norm(dim=-1)
     to_object = pred_obs[..., 6:9].norm(dim=-1)
     return to_goal + GRIPPER_WEIGHT * to_object
+
+
+def goal_success(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``[N, H]`` bool: the object of observations ``[N, H, 11]`` is within 0.05 m of ``goal``.
+
+    As the env's ``is_success`` (gymnasium-robotics ``_is_success``: ``goal_distance < 0.05``,
+    strictly), computed in float64; float32 observations differ from the env's float64 ones
+    by their rounding (< 1e-7 m).
+    """
+    obj = obs[..., 3:6].to(torch.float64)
+    distance = torch.linalg.vector_norm(obj - goal.to(obj), dim=-1)
+    return distance < fetch.SUCCESS_DISTANCE
 
 
 def _no_goal(pred_obs: torch.Tensor) -> torch.Tensor:
@@ -86,6 +99,7 @@ def make_task() -> Task:
         visuals=VISUALS,
         obs_parts=dict(fetch.OBS_PARTS),
         goal_cost=goal_cost,
+        goal_success=goal_success,
         planner_defaults=PLANNER_DEFAULTS,
     )
 

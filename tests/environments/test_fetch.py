@@ -187,3 +187,76 @@ def test_render_headless(tmp_path):
         e2 = gym.make("FetchPickAndPlacePO-v0").unwrapped
         e2.reset(seed=0)
         e2.render()
+
+
+# --- the simulator protocol of gatelord diagnose (get_state / set_state / simulator) -------
+@pytest.mark.parametrize("seed", [2, 11])
+def test_simulator_step_from_get_state_equals_env_step_exactly(env, seed):
+    env.reset(seed=seed)
+    base = env.unwrapped
+    sim = base.simulator()
+    rng = np.random.default_rng(seed)
+    actions = torch.from_numpy(rng.uniform(-1.3, 1.3, (40, 4)).astype(np.float32))
+    state = [base.get_state()]  # a batch of one
+    for t, a in enumerate(actions):
+        before = state[0]
+        qpos = before.qpos.copy()
+        state = sim.step(state, a[None])
+        obs, *_ = env.step(a.numpy())
+        np.testing.assert_array_equal(before.qpos, qpos)  # the input state is left unchanged
+        assert len(state) == 1 and state[0] is not before
+        pred = sim.observe(state)
+        assert pred.shape == (1, 11) and pred.dtype == torch.float32
+        assert torch.equal(pred[0], torch.from_numpy(obs).to(torch.float32)), f"step {t}"
+        # the state itself, not only the observation: a fresh copy of the env's data
+        np.testing.assert_array_equal(state[0].qpos, base.get_state().qpos)
+        np.testing.assert_array_equal(state[0].qvel, base.get_state().qvel)
+        np.testing.assert_array_equal(fetch.observe(state[0], base.ids), obs)
+
+
+def test_get_state_is_a_copy_and_set_state_restores_exactly(env):
+    env.reset(seed=6)
+    base = env.unwrapped
+    for _ in range(4):
+        env.step(np.array([0.4, -0.3, 0.2, -0.5], dtype=np.float32))
+    saved = base.get_state()
+    assert isinstance(saved, mujoco.MjData) and saved is not base.mj_data
+    actions = np.random.default_rng(6).uniform(-1, 1, (12, 4)).astype(np.float32)
+    first = np.stack([env.step(a)[0] for a in actions])
+    assert not np.array_equal(saved.qpos, base.mj_data.qpos)  # the env moved on, the copy not
+    base.set_state(saved)
+    np.testing.assert_array_equal(base.mj_data.qpos, saved.qpos)
+    again = np.stack([env.step(a)[0] for a in actions])
+    np.testing.assert_array_equal(again, first)
+    with pytest.raises(TypeError, match="MjData"):
+        base.set_state(saved.qpos)
+    with pytest.raises(RuntimeError, match="reset"):
+        fetch.FetchPickAndPlacePOEnv().get_state()
+
+
+def test_simulator_batches_broadcast_and_match_rollout(env):
+    env.reset(seed=3)
+    base = env.unwrapped
+    sim = base.simulator()
+    state = base.get_state()
+    acts = torch.tensor([[0.5, 0.0, 0.0, 1.0], [-0.5, 0.3, 0.2, -1.0], [0.0, 0.0, 0.0, 0.0]])
+    batch = sim.step(state, acts)  # one state broadcast over three actions
+    assert len(batch) == 3
+    rollout = sim.rollout(state, acts.numpy()[:, None])  # [3, 1, 11]
+    torch.testing.assert_close(sim.observe(batch), torch.from_numpy(rollout[:, 0]).float(),
+                               rtol=0, atol=0)  # fmt: skip
+    nxt = sim.step(batch, acts)  # one state per action
+    rollout = sim.rollout(state, np.repeat(acts.numpy()[:, None], 2, axis=1))
+    assert torch.equal(sim.observe(nxt), torch.from_numpy(rollout[:, 1]).float())
+    with pytest.raises(ValueError, match="3 states for 2 actions"):
+        sim.step(batch, acts[:2])
+    with pytest.raises(ValueError, match=r"\[N, 4\]"):
+        sim.step(state, acts[0])
+    with pytest.raises(TypeError, match="MjData"):
+        sim.observe([])
+    oracle = FetchOracle(env)  # the oracle takes the env's state, or a batch of one
+    seqs = acts[None, :2]
+    obs = torch.from_numpy(base.get_state().qpos)  # unused by the oracle with a state
+    assert torch.equal(oracle.rollout(obs, seqs, [state]).obs, oracle.rollout(obs, seqs, state).obs)
+    with pytest.raises(ValueError, match="batch of 3"):
+        oracle.rollout(obs, seqs, batch)

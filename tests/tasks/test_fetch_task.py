@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from environments import fetch
 from jobs.planning import plan_task
 from tasks import get_task
 from tasks.fetch import GRIPPER_WEIGHT
@@ -64,3 +65,96 @@ def test_rerun_recording_is_3d(tmp_path):
         assert "LineStrips3D:strips" in columns[f"{root}/plan/best/{name}"]
     assert "Points3D:positions" in columns[f"{root}/scene/goal"]
     assert "Boxes3D:half_sizes" in columns[f"{root}/scene/table"]
+
+
+# --- success on observations and simulator states (gatelord diagnose) ----------------------
+def _success(task, obj, goal):
+    obs = torch.tensor(_obs([1.3, 0.75, 0.6], obj)[None, None])  # float64 [1, 1, 11]
+    bound = task.for_episode({"goal": np.asarray(goal, dtype=np.float64)})
+    return bool(bound.predicts_success(obs, torch.zeros(1, 1, 4))[0, 0])
+
+
+def test_goal_success_is_strictly_within_0_05_as_the_env():
+    """The env's ``_is_success`` is ``goal_distance < distance_threshold`` (0.05): pinned here
+    on the same numbers for both, an object exactly 0.05 m away is no success."""
+    import gymnasium as gym
+
+    task = get_task("fetch")
+    inner = gym.make("FetchPickAndPlacePO-v0").unwrapped._inner
+    assert inner.distance_threshold == fetch.SUCCESS_DISTANCE == 0.05
+
+    def env_says(obj, goal):
+        return bool(inner._is_success(np.asarray(obj, float), np.asarray(goal, float)))
+
+    zero = [0.0, 0.0, 0.0]
+    just_in, just_out = np.nextafter(0.05, 0.0), np.nextafter(0.05, 1.0)
+    cases = [([0.05, 0, 0], False), ([0, 0, -0.05], False), ([just_in, 0, 0], True),
+             ([0, just_out, 0], False), ([0.03, 0.0399, 0.0], True), ([0.03, 0.0401, 0], False),
+             (zero, True)]  # fmt: skip
+    for obj, expected in cases:
+        assert env_says(obj, zero) is expected, obj
+        assert _success(task, obj, zero) is expected, obj
+    # a realistic goal: the two agree for distances a few ulps around 0.05, either way
+    goal = np.array([1.3, 0.75, 0.55])
+    below = above = goal[2] + 0.05
+    zs = []
+    for _ in range(4):
+        below, above = np.nextafter(below, 0.0), np.nextafter(above, 2.0)
+        zs += [below, above]
+    answers = set()
+    for z in zs:
+        o = [goal[0], goal[1], z]
+        answers.add(env_says(o, goal))
+        assert _success(task, o, goal) is env_says(o, goal), z
+    assert answers == {True, False}  # the boundary lies among them
+    # the unbound task has no goal to succeed at
+    with pytest.raises(ValueError, match="for_episode"):
+        task.predicts_success(torch.zeros(1, 1, 11), torch.zeros(1, 1, 4))
+    with pytest.raises(ValueError, match="for_episode"):
+        task.true_success(None, None)
+
+
+def test_for_episode_binds_success_hand_computed():
+    task = get_task("fetch")
+    bound = task.for_episode({"goal": np.array([1.0, 1.0, 1.3])})
+    assert bound.goal_success is task.goal_success and task.obs_success is None
+    # object 0.04 and 0.06 below the goal, then on it (float32 predictions)
+    objs = [[1.0, 1.0, 1.26], [1.0, 1.0, 1.24], [1.0, 1.0, 1.3]]
+    pred = torch.tensor(np.stack([_obs([1.2, 1.0, 1.3], o) for o in objs])[None]).float()
+    hits = bound.predicts_success(pred, torch.zeros(1, 3, 4))
+    assert hits.tolist() == [[True, False, True]]
+    other = task.for_episode({"goal": np.array([1.0, 1.0, 1.24])})  # a second episode's goal
+    # 0.02 m, 0 m and 0.06 m from it
+    assert other.predicts_success(pred, torch.zeros(1, 3, 4)).tolist() == [[True, True, False]]
+
+
+def test_true_success_reads_the_simulator_state_as_the_env_info():
+    import gymnasium as gym
+
+    task = get_task("fetch")
+    env = gym.make("FetchPickAndPlacePO-v0")
+    sim = env.unwrapped.simulator()
+    seen = set()
+    for seed in (0, 1, 2, 78, 84):  # 78 and 84 put the goal next to the object: success at t = 0
+        _, info = env.reset(seed=seed)
+        bound = task.for_episode(info)
+        state = env.unwrapped.get_state()
+        ok = bound.true_success(sim, state)
+        assert ok.shape == (1,) and ok.dtype == torch.bool
+        assert bool(ok[0]) is info["is_success"], seed
+        seen.add(info["is_success"])
+        if seed < 3:  # and along a few random steps, batched states too
+            rng = np.random.default_rng(seed)
+            for a in rng.uniform(-1, 1, (10, 4)).astype(np.float32):
+                state = sim.step(state, torch.from_numpy(a)[None])
+                info = env.step(a)[4]
+                assert bool(bound.true_success(sim, state)[0]) is info["is_success"]
+            two = sim.step(state, torch.zeros(2, 4))
+            assert bound.true_success(sim, two).shape == (2,)
+    assert seen == {True, False}
+    # the object's own position as the goal: success; 0.05 m above it: not
+    state = env.unwrapped.get_state()
+    obj = fetch.observe(state, env.unwrapped.ids)[3:6]
+    assert bool(task.for_episode({"goal": obj}).true_success(sim, state)[0])
+    assert not bool(task.for_episode({"goal": obj + [0, 0, 0.05]}).true_success(sim, state)[0])
+    env.close()
