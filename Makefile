@@ -87,22 +87,21 @@ checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 		--schedule plan --snapshots 80,300,600 --out runs/shepherd-$*-colored-plan-s0/model.pt
 	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
 
-# Fetch world models (README "Fetch world models"): the D.7 models on the grasp set (short
-# schedule: 1000 epochs, ~3-5 min each), and GateL0RD / GRU on the diverse set (D.8 sizes, 300
-# epochs, ~10 min each) for planning Fetch with a learned model.
+# Fetch world models (README "Fetch world models"): the seed-0 cells of the D.7 sweep (grasp set,
+# short schedule: 1000 epochs, 3-6 min each) and of the D.8 sweep (diverse set, 3 layers, 300
+# epochs, 15-20 min each; GateL0RD and GRU, the models that plan Fetch). The sweeps are resumable
+# and skip finished cells, so with the sweeps already run this only copies.
 FETCH_CHECKPOINTS := $(foreach m,$(MODELS),checkpoints/fetch-$(m).pt) \
 	checkpoints/fetch-diverse-gatelord.pt checkpoints/fetch-diverse-gru.pt
 fetch-checkpoints: $(FETCH_CHECKPOINTS)
 
 checkpoints/fetch-diverse-%.pt: | data/fetch-diverse/meta.json
-	$(GATELORD) train --task fetch --model $* --data data/fetch-diverse --seed 0 \
-		--out runs/fetch-diverse-$*-s0/model.pt
-	cp runs/fetch-diverse-$*-s0/model.pt $@
+	$(GATELORD) sweep --config sweeps/fetch-d8.toml --models $* --variants base --seeds 0
+	cp runs/sweeps/fetch-d8/fetch-$*-base-s0/model.pt $@
 
 checkpoints/fetch-%.pt: | data/fetch-grasp/meta.json data/fetch-grasp-later/meta.json
-	$(GATELORD) train --task fetch --model $* --data data/fetch-grasp \
-		--gen-data data/fetch-grasp-later --seed 0 --out runs/fetch-grasp-$*-s0/model.pt
-	cp runs/fetch-grasp-$*-s0/model.pt $@
+	$(GATELORD) sweep --config sweeps/fetch-d7.toml --models $* --seeds 0
+	cp runs/sweeps/fetch-d7/fetch-$*-base-s0/model.pt $@
 
 # Score every bundled checkpoint (supplement Tables 2 and 3) and print the Markdown table.
 evaluate-checkpoints: $(STAMP) data
