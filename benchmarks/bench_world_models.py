@@ -11,8 +11,9 @@ Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1
 teacher_prob 0.5, training mode (gate noise on), gate_reg weight 1e-3, with each task's sizes
 from ``default_model_config``: RRC T=49 (f_pre 32-16-8, f_init 16), Shepherd T=99 (f_pre
 64-32-16, f_init 64-32-16 on two inputs), Fetch on the grasp sets T=24 (latent 16, one-layer
-cells, D.7) and on the diverse set T=49 (3-layer g/r networks, 3 stacked baseline cells, D.8). Every model type is timed on its fast path (``fused``;
-the Clockwork RNN has only the reference path) and its plain per-step reference path
+cells, D.7) and on the diverse set T=49 (3-layer g/r networks, 3 stacked baseline cells, D.8).
+Every model type is timed on its fast path (``fused``; the Clockwork RNN has only the reference
+path) and its plain per-step reference path
 (``reference``: the cell looped in Python; for the baselines PyTorch's ``nn.GRUCell`` etc.),
 and ``fused-python`` runs the fast path's time loops in Python instead of compiled. Each
 configuration is timed in ``--rounds`` interleaved rounds of ``--repeats`` steps after warm-up,

@@ -6,9 +6,9 @@
 * ``evaluation.{md,csv,png}``: one row per task x model x variant with, over the seeds, the
   mean ± sample std and the 95% t-interval (``mean ± t(0.975, n - 1) * std / sqrt(n)``,
   scipy; none for one seed) of the autoregressive test MSE, the generalisation MSE (where the
-  sweep has ``gen_data``), their ratio per seed, and the gate hits / false alarms against the hidden event onsets
-  (GateL0RD; from the generalisation split if there is one, else the test split, as the
-  supplement's Table 2 does).
+  sweep has ``gen_data``), their ratio per seed, and the gate hits / false alarms against the
+  hidden event onsets (GateL0RD; from the generalisation split if there is one, else the test
+  split, as the supplement's Table 2 does).
 * ``error_by_event.png``: the MSE per step against the time since the first event onset (e.g.
   the Fetch grasp, supplement Fig. 22), per task and split, where the evaluations have it.
 * ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`jobs.tables`) of
@@ -256,6 +256,8 @@ def evaluation_plot(rows: list[EvalRow], path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from jobs.tables import save_figure
+
     tasks = list(dict.fromkeys(r.task for r in rows))
     fig, axes = plt.subplots(
         1, len(tasks), figsize=(max(4.5, 0.9 * len(rows) + 2) * len(tasks), 3.8), squeeze=False
@@ -287,12 +289,7 @@ def evaluation_plot(rows: list[EvalRow], path: str | Path) -> Path:
         ax.set_ylabel("autoregressive MSE")
         ax.set_title(task)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def error_by_event_plot(records: list[dict[str, Any]], path: str | Path) -> Path | None:
@@ -305,6 +302,8 @@ def error_by_event_plot(records: list[dict[str, Any]], path: str | Path) -> Path
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from jobs.tables import save_figure
 
     curves: dict[tuple[str, str], dict[str, list[dict[int, float]]]] = {}
     event = None
@@ -338,12 +337,7 @@ def error_by_event_plot(records: list[dict[str, Any]], path: str | Path) -> Path
         ax.set_ylabel("autoregressive MSE")
         ax.set_title(f"{task}, {split}")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 @dataclass

@@ -219,6 +219,18 @@ def to_csv(rows: list[Row]) -> str:
     return buf.getvalue()
 
 
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Lays out a pyplot figure, writes it as PNG (folders made as needed) and closes it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot(rows: list[Row], path: str | Path) -> Path:
     """Bar chart of success rates per task and model with 95% intervals, saved as PNG."""
     import matplotlib
@@ -243,12 +255,7 @@ def plot(rows: list[Row], path: str | Path) -> Path:
         ax.set_title(task)
         ax.set_ylabel("success rate")
         ax.tick_params(axis="x", rotation=30)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_tables(

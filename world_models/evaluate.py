@@ -325,8 +325,9 @@ def evaluate_model(
         event: hidden event for the gate table, e.g. ``DEFAULT_EVENTS[task]``; None skips it.
         task: task name to record.
         checkpoint: checkpoint file the model came from, recorded with its SHA-256.
-        window: tolerance in inputs after an onset for gate hits; lead: before it. None: the
-            task's :data:`DEFAULT_WINDOWS` (0 and 0 without a task, as in the paper).
+        window: tolerance in inputs after an onset for gate hits. None: the task's
+            :data:`DEFAULT_WINDOWS` (0 without a task, as in the paper).
+        lead: tolerance in inputs before an onset for gate hits; None as for ``window``.
         batch_size: sequences per forward pass.
 
     Returns:

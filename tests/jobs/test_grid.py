@@ -142,7 +142,8 @@ def test_unknown_task_or_model_lists_the_choices(rrc_data):
         r"gatelord, lstm, gru, elman, crnn",
     ):
         expand_grid(spec_of([*base, "--tasks", "rrc", "--models", "gru,transformer"]))
-    with pytest.raises(SweepError, match=r"unknown task 'billiard'; choose from rrc, shepherd, fetch"):
+    with pytest.raises(SweepError,
+                       match=r"unknown task 'billiard'; choose from rrc, shepherd, fetch"):
         expand_grid(spec_of([*base, "--tasks", "billiard", "--models", "gru"]))
     with pytest.raises(SweepError, match=r"dataset .* is for task 'rrc', not 'fetch'"):
         expand_grid(spec_of([*base, "--tasks", "fetch", "--models", "gru"]))

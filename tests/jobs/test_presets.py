@@ -3,7 +3,8 @@
 Every ``sweeps/*.toml`` is read with :func:`load_sweep_file` and expanded with
 :func:`expand_grid` against tiny datasets at the presets' relative paths (``data/rrc-time``,
 ``data/rrc-random``, ``data/shepherd``, ``data/shepherd-colored``, ``data/fetch-grasp``,
-``data/fetch-grasp-later``, ``data/fetch-diverse`` under a temporary working directory), so a preset whose keys, values, datasets or cell counts rot fails here.
+``data/fetch-grasp-later``, ``data/fetch-diverse`` under a temporary working directory), so a
+preset whose keys, values, datasets or cell counts rot fails here.
 """
 
 import tomllib

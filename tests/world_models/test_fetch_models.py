@@ -137,7 +137,8 @@ def test_cli_train_fetch_diverse_uses_d8_sizes(fetch_sets, tmp_path):
     assert main(["train", "--task", "fetch", "--model", "gatelord", "--data",
                  str(fetch_sets / "diverse"), "--epochs", "1", "--out", str(ckpt)]) == 0
     payload = torch.load(ckpt, weights_only=True)
-    assert payload["config"]["num_layers"] == 3 and payload["summary"]["train_config"]["lr"] == 0.001
+    assert payload["config"]["num_layers"] == 3
+    assert payload["summary"]["train_config"]["lr"] == 0.001
     ckpt1 = tmp_path / "gru1.pt"
     assert main(["train", "--task", "fetch", "--model", "gru", "--data",
                  str(fetch_sets / "diverse"), "--layers", "1", "--epochs", "1",
