@@ -10,13 +10,15 @@ from world_models.checkpoint import load_checkpoint
 ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
 FETCH_POLICY = ROOT / "fetch-policy.pt"  # the Fetch data policy, not a world model
 CHECKPOINTS = sorted(p for p in ROOT.glob("*.pt") if p != FETCH_POLICY)
-TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3)}
+TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3), "fetch": (11, 4)}
+MODELS = ("gatelord", "gru", "lstm", "elman")
 
 
 def test_the_bundled_set_is_complete():
     names = {p.stem for p in CHECKPOINTS}
-    expected = {f"{t}-{m}" for t in TASK_DIMS for m in ("gatelord", "gru", "lstm", "elman")}
-    assert expected | {"rrc-gatelord-paper"} == names
+    expected = {f"{t}-{m}" for t in TASK_DIMS for m in MODELS}
+    diverse = {"fetch-diverse-gatelord", "fetch-diverse-gru"}  # D.8 models, for planning Fetch
+    assert expected | {"rrc-gatelord-paper"} | diverse == names
     assert FETCH_POLICY.is_file()
 
 
@@ -34,10 +36,13 @@ def test_bundled_fetch_policy_loads_and_acts():
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=lambda p: p.stem)
 def test_bundled_checkpoint_loads_and_rolls_out(path):
-    task, model_type = path.stem.split("-")[:2]
+    parts = path.stem.split("-")
+    task, model_type = parts[0], next(p for p in parts[1:] if p in MODELS)
     obs_dim, act_dim = TASK_DIMS[task]
     model, info = load_checkpoint(path, task=task, obs_dim=obs_dim, act_dim=act_dim)
     assert info["model_type"] == model.config.model_type == model_type
+    # Fetch: one-layer cells on the grasp set (D.7), 3 layers on the diverse set (D.8)
+    assert model.config.num_layers == (3 if "diverse" in parts else 1)
     k = model.config.init_steps
     state = model.observe(torch.zeros(k, obs_dim), torch.zeros(k - 1, act_dim))
     out = model.rollout(torch.zeros(obs_dim), torch.zeros(3, 5, act_dim), state)

@@ -102,7 +102,7 @@ def fetch_sets(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("model_type", MODELS)
+@pytest.mark.parametrize("model_type", (*MODELS, "crnn"))
 def test_cli_train_and_evaluate_fetch(fetch_sets, tmp_path, model_type, capsys):
     from cli import main
 
