@@ -105,7 +105,7 @@ def plan_task(
     """Plan ``episodes`` episodes of a task and return the results dict.
 
     Args:
-        task_name: ``rrc`` or ``shepherd``.
+        task_name: ``rrc``, ``shepherd`` or ``fetch``.
         model_spec: ``oracle``, ``random`` (random actions) or a checkpoint path.
         planner: optimizer name (``icem``, ``cem``, ``random_shooting``, ``random``).
         episodes: number of episodes (> 0); episode ``i`` uses env seed ``seed * 1000 + i``.

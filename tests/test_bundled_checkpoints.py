@@ -47,3 +47,13 @@ def test_bundled_checkpoint_loads_and_rolls_out(path):
     state = model.observe(torch.zeros(k, obs_dim), torch.zeros(k - 1, act_dim))
     out = model.rollout(torch.zeros(obs_dim), torch.zeros(3, 5, act_dim), state)
     assert out.obs.shape == (3, 5, obs_dim) and torch.isfinite(out.obs).all()
+
+
+@pytest.mark.parametrize("name", ["fetch-gatelord", "fetch-diverse-gatelord", "fetch-diverse-gru"])
+def test_bundled_fetch_checkpoint_plans(name):
+    from jobs.planning import plan_task
+
+    result = plan_task("fetch", str(ROOT / f"{name}.pt"), episodes=1, seed=100, population=8,
+                       iterations=1, elites=2, horizon=5)
+    assert len(result["episodes"]) == 1 and result["episodes"][0]["steps"] >= 1
+    assert 0.0 <= result["success_rate"] <= 1.0
