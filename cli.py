@@ -14,6 +14,7 @@ import os
 import sys
 from pathlib import Path
 
+from jobs.argtypes import count as _count
 from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
@@ -724,14 +725,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_positive_int, default=None, help="use the first N sequences")
     p.add_argument(
         "--window",
-        type=int,
+        type=_count,
         default=None,
         help="inputs after an event onset that still count a gate opening as a hit (default: "
         "the task's, 0 as in the paper for RRC and Shepherd, 2 for the Fetch grasp)",
     )
     p.add_argument(
         "--lead",
-        type=int,
+        type=_count,
         default=None,
         help="inputs before an event onset that count a gate opening as a hit (default: the "
         "task's, 0 for RRC and Shepherd, 2 for the Fetch grasp)",
