@@ -28,5 +28,5 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
 
 def test_docs_pages_mark_the_fetch_sweep_tables():
     text = (ROOT / "docs" / "fetch.md").read_text()
-    for sweep in ("fetch-d7", "fetch-d8"):
+    for sweep in ("fetch-d7", "fetch-d7-paper", "fetch-d8"):
         assert f"<!-- table: runs/sweeps/{sweep}/tables/evaluation.md -->" in text
