@@ -26,7 +26,9 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
     assert again == new and changed == []
 
 
-def test_docs_pages_mark_the_fetch_sweep_tables():
+def test_docs_pages_mark_the_sweep_tables():
+    assert "<!-- table: runs/sweeps/tables23/tables/evaluation.md -->" in (
+        ROOT / "docs" / "results.md").read_text()
     text = (ROOT / "docs" / "fetch.md").read_text()
     for sweep in ("fetch-d7", "fetch-d7-paper", "fetch-d8"):
         assert f"<!-- table: runs/sweeps/{sweep}/tables/evaluation.md -->" in text
