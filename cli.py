@@ -21,7 +21,6 @@ logger = logging.getLogger("gatelord")
 
 TASK_CHOICES = ("rrc", "shepherd", "fetch")
 DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
-DIAGNOSE_TASK_CHOICES = TASK_CHOICES  # every task has a ground-truth simulator
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
 
@@ -783,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
         "own best, which did not look like success), 'both' or 'unclear'. Prints a summary "
         "line and a Markdown table.",
     )
-    p.add_argument("--task", required=True, choices=DIAGNOSE_TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=TASK_CHOICES)
     p.add_argument("--model", required=True, help="'oracle' or a checkpoint .pt")
     _add_episode_options(
         p,

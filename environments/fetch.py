@@ -191,6 +191,13 @@ def finger_contacts(data: mujoco.MjData, ids: FetchIds) -> tuple[bool, bool]:
     return right, left
 
 
+def copy_data(model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjData:
+    """An exact copy of ``data`` (state, warm start and the derived body poses)."""
+    copy = mujoco.MjData(model)
+    mujoco.mj_copyData(copy, model, data)
+    return copy
+
+
 FetchStates = mujoco.MjData | Sequence[mujoco.MjData]
 """A batch of simulator states: one ``MjData`` (N = 1) or a sequence of N."""
 
@@ -226,10 +233,8 @@ class FetchSimulator:
         self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
 
     def snapshot(self, data: mujoco.MjData) -> mujoco.MjData:
-        """An exact copy of ``data`` (state, warm start and the derived body poses)."""
-        copy = mujoco.MjData(self.model)
-        mujoco.mj_copyData(copy, self.model, data)
-        return copy
+        """An exact copy of ``data`` (:func:`copy_data`)."""
+        return copy_data(self.model, data)
 
     def step(self, state: FetchStates, actions: torch.Tensor | np.ndarray) -> list[mujoco.MjData]:
         """One env step of every row of ``actions [N, 4]`` from ``state``: N new states.
@@ -417,9 +422,7 @@ class FetchPickAndPlacePOEnv(gym.Env):
         """
         if not self._ready:
             raise RuntimeError("FetchPickAndPlacePOEnv: call reset() before get_state()")
-        copy = mujoco.MjData(self.mj_model)
-        mujoco.mj_copyData(copy, self.mj_model, self.mj_data)
-        return copy
+        return copy_data(self.mj_model, self.mj_data)
 
     def set_state(self, state: mujoco.MjData) -> None:
         """Overwrite the live MuJoCo data with ``state`` (from :meth:`get_state`), exactly.

@@ -575,10 +575,7 @@ def diagnose_task(
     task = _validate(task_name, model_spec, planner, episodes, horizon, threshold)
     horizon = task.horizon if horizon is None else horizon
     # the task's budget under the command-line options, as gatelord plan
-    overrides = {
-        **task.planner_defaults,
-        **planner_overrides(planner, population, iterations, elites),
-    }
+    overrides = planner_overrides(planner, population, iterations, elites, task.planner_defaults)
     env = _TrueStates(task.make_env(planning=True))
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     oracle_optimizer = build_optimizer(env, planner, horizon, seed, overrides)

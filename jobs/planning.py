@@ -57,14 +57,22 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
 
 
 def planner_overrides(
-    planner: str, population: int | None, iterations: int | None, elites: int | None
+    planner: str,
+    population: int | None,
+    iterations: int | None,
+    elites: int | None,
+    defaults: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Optimizer config fields from the ``plan`` / ``diagnose`` options (None keeps the default).
+
+    Args:
+        defaults: the task's documented budget (``Task.planner_defaults``, e.g. Fetch's 40
+            candidates), which the options override.
 
     Raises:
         ValueError: if the population is smaller than the number of elites (iCEM, CEM).
     """
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = dict(defaults or {})
     if population is not None:
         overrides["num_samples"] = population
     if elites is not None:
@@ -132,9 +140,9 @@ def plan_task(
         raise ValueError(f"horizon must be >= 2, got {horizon}")
     if model_spec == "random":
         planner = "random"
-    overrides = {} if planner == "random" else {
-        **task.planner_defaults, **planner_overrides(planner, population, iterations, elites)
-    }  # fmt: skip
+    overrides = {} if planner == "random" else planner_overrides(
+        planner, population, iterations, elites, task.planner_defaults
+    )
     env = task.make_env(planning=True)
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     model, model_info = load_planning_model(model_spec, task, env)

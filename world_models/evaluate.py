@@ -240,16 +240,17 @@ def error_by_event_offset(sq_err: Tensor, event_onset: Tensor) -> dict[str, Any]
     err, onset = sq_err[has].double(), event_onset[has].int().argmax(dim=1)  # first onset
     steps = err.shape[1]
     offsets = torch.arange(steps).unsqueeze(0) - onset.unsqueeze(1)  # [S', T]
-    lo = int(offsets.min())
+    # every sequence covers the offsets -onset .. T - 1 - onset, all of which hold 0: their union
+    # is the contiguous range lo .. hi
+    lo, hi = int(offsets.min()), int(offsets.max())
     index = (offsets - lo).flatten()
-    width = steps + int(onset.max())
+    width = hi - lo + 1
     total = torch.zeros(width, dtype=torch.float64).index_add_(0, index, err.flatten())
     count = torch.zeros(width, dtype=torch.long).index_add_(0, index, torch.ones_like(index))
-    keep = count > 0
     return {
-        "offsets": (torch.arange(width)[keep] + lo).tolist(),
-        "mse": (total[keep] / count[keep]).tolist(),
-        "count": count[keep].tolist(),
+        "offsets": list(range(lo, hi + 1)),
+        "mse": (total / count).tolist(),
+        "count": count.tolist(),
         "sequences": int(has.sum()),
     }
 
