@@ -66,6 +66,10 @@ def planner_overrides(
     """Optimizer config fields from the ``plan`` / ``diagnose`` options (None keeps the default).
 
     Args:
+        planner: optimizer name; only iCEM and CEM take ``iterations``.
+        population: candidates per iteration (``num_samples``), or None.
+        iterations: optimizer iterations (``num_iterations``), or None.
+        elites: number of elites (``num_elites``), or None.
         defaults: the task's documented budget (``Task.planner_defaults``, e.g. Fetch's 40
             candidates), which the options override.
 
