@@ -19,7 +19,8 @@ from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
 
-TASK_CHOICES = ("rrc", "shepherd", "fetch")
+TASK_CHOICES = ("rrc", "shepherd", "fetch")  # tasks with planning
+MODEL_TASK_CHOICES = (*TASK_CHOICES, "billiard")  # tasks with data and world models
 DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
 MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
 
@@ -125,6 +126,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     ]
     if fetch_only:
         raise UserError(f"{', '.join(fetch_only)}: only for --task fetch")
+    if args.task == "billiard":
+        return _generate_billiard(args)
     if args.dataset is not None and args.dataset not in POLICIES[args.task]:
         raise UserError(
             f"--dataset for {args.task} must be one of {POLICIES[args.task]}, got {args.dataset!r}"
@@ -256,6 +259,35 @@ def _generate_fetch(args: argparse.Namespace) -> int:
     return 0
 
 
+def _generate_billiard(args: argparse.Namespace) -> int:
+    """``generate --task billiard``: shots rolled out with ``mujoco.rollout``."""
+    import time
+
+    from environments import billiard_data as bd
+    from environments.datasets import load_meta
+
+    if args.dataset is not None or args.constant_speed or args.action_beta:
+        raise UserError("--dataset, --constant-speed and --action-beta do not apply to billiard")
+    try:
+        config = bd.BilliardDataConfig(
+            sizes=args.sizes or bd.DEFAULT_SIZES, seed=args.seed,
+            steps=args.steps or bd.bb.STEPS, threads=args.sim_threads,
+        )  # fmt: skip
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    logger.info("generating billiard sizes=%s into %s", config.sizes, args.out)
+    bar = _progress_bar(sum(config.sizes), "generate billiard", "seq")
+    start = time.perf_counter()
+    with bar:
+        out = bd.generate_billiard_dataset(
+            config, args.out, progress=lambda done, _total: bar.update(done - bar.n)
+        )
+    stats = load_meta(out)["statistics"]
+    logger.info("wrote %s in %.1f s", out, time.perf_counter() - start)
+    print(f"dataset {out} (billiard, sizes {config.sizes}): {stats}")
+    return 0
+
+
 # --- train --------------------------------------------------------------------------------
 def _load_sequences(folder: Path, split: str, task: str):
     """One split of a dataset folder as ``SequenceData``, checking the dataset's task."""
@@ -306,7 +338,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         if v is not None
     }
     config = default_train_config(
-        args.task, args.model, args.schedule, dataset, seed=args.seed, **train_overrides
+        args.task, args.model, args.schedule, dataset, args.regime, seed=args.seed,
+        **train_overrides
     )
     import torch
 
@@ -316,7 +349,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "training %s on %s (%s) -> %s; %s",
         args.model,
         args.data,
-        meta["policy"],
+        meta.get("policy", meta.get("dataset")),
         args.out,
         dataclasses.asdict(config),
     )
@@ -543,9 +576,10 @@ def build_parser() -> argparse.ArgumentParser:
         "50-step episodes of the distilled data policy plus colored noise of a per-episode "
         "scale; 'diverse' keeps them whole, 'grasp' / 'grasp-later' cut 25-step windows with "
         "the first grasp at step 5 / 6-10; sharded, resumable (rerun the same command), "
-        "optionally on Ray.",
+        "optionally on Ray. Billiard (B.2): 50-step shots on the MuJoCo table, equal counts per "
+        "initial-speed bin, at least 15% pocketed per bin, 12800,3200,3200.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=MODEL_TASK_CHOICES)
     p.add_argument(
         "--dataset",
         default=None,
@@ -561,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_sizes,
         default=None,
         help="TRAIN,VAL,TEST sequences (default: RRC 6400,6400,6400; Shepherd 12800,6400,12800; "
-        "Fetch per --dataset)",
+        "Fetch per --dataset; Billiard 12800,3200,3200, multiples of 4)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--steps", type=_positive_int, default=None, help="steps per sequence")
@@ -579,6 +613,12 @@ def build_parser() -> argparse.ArgumentParser:
         "so that the data show the smooth moves and long carry phases of planned actions",
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--sim-threads",
+        type=_positive_int,
+        default=None,
+        help="Billiard: mujoco.rollout threads (default: one per CPU)",
+    )
     fetch = p.add_argument_group("Fetch")
     fetch.add_argument(
         "--policy",
@@ -655,9 +695,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train GateL0RD or a baseline RNN with scheduled sampling (p_i = max(decay^i, "
         "p_min)), Adam and gradient clipping as in supplement B.1; the model with the best "
         "autoregressive validation MSE is kept at --out (written atomically). The default "
-        "'short' schedule fits this 2-core machine; 'paper' uses the supplement's epochs.",
+        "'short' schedule fits this 2-core machine; 'paper' uses the supplement's epochs. "
+        "--regime teacher trains with teacher forcing throughout (Sec. 6.1).",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=MODEL_TASK_CHOICES)
     p.add_argument("--model", required=True, choices=MODEL_CHOICES, help="model type")
     p.add_argument("--data", required=True, type=Path, help="dataset folder (train/val)")
     p.add_argument(
@@ -673,10 +714,17 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("short", "paper", "gap", "plan"),
         default="short",
         help="short: fits this machine (RRC 300 epochs, Shepherd 80, Fetch 1000 on the grasp "
-        "sets and 300 on the diverse set; default); paper: the supplement's epochs (RRC 5000, "
-        "Shepherd 10000, Fetch 5000); gap: RRC only, the paper's settings cut "
+        "sets and 300 on the diverse set, Billiard 300; default); paper: the supplement's epochs "
+        "(RRC 5000, Shepherd 10000, Fetch 5000, Billiard 5000); gap: RRC only, the paper's settings cut "
         "at the shortest length measured to show GateL0RD's generalisation gap over GRU; plan: "
         "Shepherd only, 1000 epochs with p at p_min from epoch 400 (models that plan, README)",
+    )
+    p.add_argument(
+        "--regime",
+        choices=("scheduled", "teacher"),
+        default="scheduled",
+        help="scheduled: scheduled sampling (default); teacher: teacher forcing at every epoch "
+        "(p = 1; Billiard with Table 1's teacher-forcing learning rates)",
     )
     p.add_argument(
         "--snapshots",
@@ -727,14 +775,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=_count,
         default=None,
         help="inputs after an event onset that still count a gate opening as a hit (default: "
-        "the task's, 0 as in the paper for RRC and Shepherd, 2 for the Fetch grasp)",
+        "the task's, 0 as in the paper for RRC and Shepherd, 2 for the Fetch grasp, 1 for a "
+        "Billiard collision)",
     )
     p.add_argument(
         "--lead",
         type=_count,
         default=None,
         help="inputs before an event onset that count a gate opening as a hit (default: the "
-        "task's, 0 for RRC and Shepherd, 2 for the Fetch grasp)",
+        "task's, 0 for RRC and Shepherd, 2 for the Fetch grasp, 1 for a Billiard collision)",
     )
     p.add_argument("--json", type=Path, default=None, help="write the scores as JSON")
     p.add_argument("--plots", type=Path, default=None, help="folder for latent/training PNGs")

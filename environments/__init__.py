@@ -1,8 +1,9 @@
 """Partially observable worlds of the GateL0RD paper, their simulators and datasets.
 
 Importing this package registers the Gymnasium ids ``RobotRemoteControl-v0`` (50-step limit)
-``Shepherd-v0`` (100-step limit) and ``FetchPickAndPlacePO-v0`` (50-step limit; MuJoCo and
-gymnasium-robotics are imported when it is made).
+``Shepherd-v0`` (100-step limit), ``FetchPickAndPlacePO-v0`` (50-step limit; MuJoCo and
+gymnasium-robotics are imported when it is made) and ``BilliardBall-v0`` (50-step limit, MuJoCo,
+no actions).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -27,8 +28,16 @@ if "FetchPickAndPlacePO-v0" not in registry:
         max_episode_steps=50,
     )
 
+if "BilliardBall-v0" not in registry:
+    register(
+        id="BilliardBall-v0",
+        entry_point="environments.billiard:BilliardBallEnv",
+        max_episode_steps=50,
+    )
+
 ENV_IDS = {
     "rrc": "RobotRemoteControl-v0",
     "shepherd": "Shepherd-v0",
     "fetch": "FetchPickAndPlacePO-v0",
+    "billiard": "BilliardBall-v0",
 }

@@ -15,13 +15,14 @@ Symbols: S = sequences, T = steps per sequence, C = candidates per chunk.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -43,8 +44,9 @@ DEFAULT_POLICY = {"rrc": "time", "shepherd": "released"}
 DEFAULT_SIZES = {"rrc": (6400, 6400, 6400), "shepherd": (12800, 6400, 12800)}
 DEFAULT_STEPS = {"rrc": 50, "shepherd": 100}
 EVENTS = {"rrc": ("controlled",), "shepherd": ("gate_open", "cage_carried", "caught", "visible")}
-# Tasks whose datasets this module loads but another module generates (fetch: fetch_data.py).
-LOADABLE_TASKS = (*TASKS, "fetch")
+# Tasks whose datasets this module loads but another module generates (fetch: fetch_data.py,
+# billiard: billiard_data.py).
+LOADABLE_TASKS = (*TASKS, "fetch", "billiard")
 OBS_DIMS = {"rrc": (rrc.OBS_DIM, rrc.ACT_DIM), "shepherd": (shp.OBS_DIM, shp.ACT_DIM)}
 # Shepherd policy "released" (the default; the authors' released generator, DESIGN.md 5): four
 # equal parts, every sequence starting with the cage carried.
@@ -439,7 +441,7 @@ def split_statistics(task: str, arrays: dict[str, np.ndarray]) -> dict[str, floa
     }
 
 
-def _check_output(out: Path) -> None:
+def check_output(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise DatasetError(f"output {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "meta.json").exists():
@@ -451,25 +453,48 @@ def _check_output(out: Path) -> None:
         raise DatasetError(f"output folder {out} is not writable (no write access to {parent})")
 
 
+@contextlib.contextmanager
+def staged_folder(out: str | Path) -> Iterator[Path]:
+    """Write a dataset folder atomically: yields a hidden sibling to fill, then moves it to
+    ``out`` (replacing an existing dataset there) only if the block finishes; on any error or
+    interrupt the partial folder is removed and ``out`` is left as it was.
+
+    Raises:
+        DatasetError: ``out`` is a file, a non-empty folder without a dataset, or not writable.
+    """
+    out = Path(out)
+    check_output(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def generate_dataset(
     config: GenerateConfig, out: str | Path, progress: Progress | None = None
 ) -> Path:
     """Generate the three splits and write them as a dataset folder ``out``.
 
     Checks the output location before any work; writes into a hidden ``.partial`` sibling and
-    renames it to ``out`` only when every file is complete. An existing dataset at ``out`` is
-    replaced.
+    renames it to ``out`` only when every file is complete (:func:`staged_folder`). An existing
+    dataset at ``out`` is replaced.
 
     Returns:
         The dataset folder.
     """
-    out = Path(out)
-    _check_output(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
+    with staged_folder(out) as tmp:
         seeds = np.random.SeedSequence(config.seed).generate_state(len(SPLITS)).tolist()
         total, done = sum(config.sizes), 0
         stats = {}
@@ -496,24 +521,14 @@ def generate_dataset(
             "seed": config.seed,
             "config": asdict(config),
             "spec_hash": spec_hash(config),
-            "package_version": _package_version(),
+            "package_version": package_version(),
             "statistics": stats,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    return Path(out)
 
 
-def _package_version() -> str:
+def package_version() -> str:
     try:
         from importlib.metadata import version
 

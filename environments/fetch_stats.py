@@ -197,7 +197,7 @@ def build_meta(
         "shard_settings": settings,
         "spec_hash": spec_hash,
         "versions": settings_spec["versions"],
-        "package_version": dsets._package_version(),
+        "package_version": dsets.package_version(),
         "generation_seconds": seconds,
         "episodes_simulated": simulated,
         "compute_seconds": compute,  # summed over shards (also those of earlier runs)

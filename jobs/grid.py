@@ -44,7 +44,7 @@ __all__ = [
     "settings_hash",
 ]
 
-TASKS = ("rrc", "shepherd", "fetch")
+TASKS = ("rrc", "shepherd", "fetch", "billiard")
 """Tasks with world-model training (``gatelord train --task``)."""
 DEFAULT_VARIANT = "base"
 """Name of the one variant of a grid that defines none."""

@@ -17,9 +17,9 @@ MODEL_TYPES = ("gatelord", "lstm", "gru", "elman", "crnn")
 GATE_TYPES = ("retanh", "sigmoid", "heaviside")
 GATE_PENALTIES = ("l0", "l1", "l2")
 IMPLS = ("reference", "fused")
-TASKS = ("rrc", "shepherd", "fetch")
+TASKS = ("rrc", "shepherd", "fetch", "billiard")
 
-# Per-task sizes (supplement B.3, B.4, B.5). Shepherd: the supplement gives f_init as the
+# Per-task sizes (supplement B.2, B.3, B.4, B.5). Shepherd and Billiard: the supplement gives f_init as the
 # three layers 64 -> 32 -> 16 on the first two inputs, which does not end at the latent size 8;
 # we keep 64, 32 and 16 as hidden widths and add the output layer to the latent size.
 _TASK_SIZES: dict[str, dict[str, Any]] = {
@@ -29,6 +29,10 @@ _TASK_SIZES: dict[str, dict[str, Any]] = {
                      pre_layers=(64, 32, 16)),
     "fetch": dict(obs_dim=11, act_dim=4, latent_dim=16, init_layers=(32,), init_steps=1,
                   pre_layers=(64, 32, 16)),
+    # B.2: no actions; f_init on the first two inputs as Shepherd. B.1: the 3-layer versions
+    # (GateL0RD's g/r networks, 3 stacked baseline cells) predict Billiard best.
+    "billiard": dict(obs_dim=2, act_dim=0, latent_dim=8, init_layers=(64, 32, 16), init_steps=2,
+                     pre_layers=(64, 32, 16), num_layers=3),
 }
 # Sizes that depend on the dataset a task is trained on. Fetch (B.5, B.1): one-layer cells on the
 # filtered reach-grasp-lift sets (D.7), 3-layer g/r networks and 3 stacked baseline cells on the
@@ -67,7 +71,7 @@ class ModelConfig:
     obs_dim: int
     """Size of an observation o_t."""
     act_dim: int
-    """Size of an action a_t."""
+    """Size of an action a_t (0: a world without actions, e.g. Billiard Ball)."""
     latent_dim: int = 8
     """Size L of the latent state h_t (per layer for stacked baselines)."""
     init_layers: tuple[int, ...] = (16,)
@@ -103,9 +107,10 @@ class ModelConfig:
         _choice("gate_penalty", self.gate_penalty, GATE_PENALTIES)
         _choice("impl", self.impl, IMPLS)
         for name in ("obs_dim", "act_dim", "latent_dim", "init_steps"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"ModelConfig: {name} must be a positive int, got {value!r}")
+            value, low = getattr(self, name), 0 if name == "act_dim" else 1
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                what = "an int >= 0" if low == 0 else "a positive int"
+                raise ValueError(f"ModelConfig: {name} must be {what}, got {value!r}")
         if not isinstance(self.num_layers, int) or not 1 <= self.num_layers <= 3:
             raise ValueError(f"ModelConfig: num_layers must be 1, 2 or 3, got {self.num_layers!r}")
         _positive_widths("init_layers", self.init_layers, allow_empty=True)
@@ -152,7 +157,7 @@ def default_model_config(task: str, model_type: str, dataset: str | None = None,
     """Returns the supplement's model sizes for ``task``, with ``overrides`` applied.
 
     Args:
-        task: "rrc" (B.3), "shepherd" (B.4) or "fetch" (B.5).
+        task: "rrc" (B.3), "shepherd" (B.4), "fetch" (B.5) or "billiard" (B.2).
         model_type: one of :data:`MODEL_TYPES`.
         dataset: the dataset name in the training data's ``meta.json`` (e.g. Fetch "grasp" or
             "diverse"); selects the sizes of :data:`DATASET_SIZES` where it differs.

@@ -36,14 +36,19 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open", "fetch": "grasped"}
+DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open", "fetch": "grasped",
+                  "billiard": "collision"}
 """The hidden event gates are scored against per task: control onset, gate (lever) opening,
-the gripper grasping the object (both fingers touch it, MuJoCo contacts)."""
-DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2)}
+the gripper grasping the object (both fingers touch it, MuJoCo contacts), the ball touching a
+cushion (MuJoCo touch sensors)."""
+DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2), "billiard": (1, 1)}
 """(lead, window) of the gate table per task: a gate opening up to ``lead`` inputs before or
 ``window`` inputs after an event onset counts as a hit. 0 as in the paper for RRC and Shepherd;
 Fetch uses +/- 2 inputs: the fingers close over several steps and the contact flag is a
-threshold on them, so which input "is" the grasp is uncertain by about that much."""
+threshold on them, so which input "is" the grasp is uncertain by about that much. Billiard uses
++/- 1 input: a contact lasts ~10 ms of a 40 ms step, so the first observation that shows the
+new direction is the collision step's or the next one, and a model that sees the ball reach the
+cushion may update one input early."""
 _EVAL_BATCH = 1024
 _ACTIVE_GATE_RATE = 0.01  # a latent dim "is used" if its gate opens in more than 1% of inputs
 _LATENT_CHANGE_TOL = 1e-3  # ... or if |h_t - h_0| ever exceeds this in some sequence
@@ -268,6 +273,8 @@ def _gate_stats(
         "openings_per_sequence": per_seq.mean().item(),
         "openings_per_sequence_std": per_seq.std().item() if len(per_seq) > 1 else 0.0,
         "dim_openings_per_sequence": open_dims.sum(dim=(1, 2)).double().mean().item(),
+        # dims whose gate opens at least once in a sequence, mean over sequences (Fig. 17)
+        "dims_opened_per_sequence": open_dims.any(dim=1).sum(dim=1).double().mean().item(),
         "dim_open_rate": dim_rate.tolist(),
         "dims_gate_active": int((dim_rate > _ACTIVE_GATE_RATE).sum()),
         "event": event,
@@ -281,11 +288,15 @@ def _gate_stats(
 
 def _latent_stats(latent: Tensor, latent0: Tensor | None) -> dict[str, Any]:
     reference = latent[:, 0] if latent0 is None else latent0  # [S, L]
-    change = (latent - reference.unsqueeze(1)).abs().amax(dim=(0, 1))  # [L]
+    per_seq = (latent - reference.unsqueeze(1)).abs().amax(dim=1)  # [S, L]
+    change = per_seq.amax(dim=0)  # [L]
     return {
         "reference": "h_1" if latent0 is None else "h_0",
         "max_change_per_dim": change.tolist(),
         "dims_changed": int((change > _LATENT_CHANGE_TOL).sum()),
+        # dims that change in a sequence, mean over sequences (supplement D.1, Fig. 17)
+        "dims_changed_per_sequence": (per_seq > _LATENT_CHANGE_TOL).sum(dim=1).double().mean()
+        .item(),
     }
 
 
@@ -318,7 +329,9 @@ def evaluate_model(
     :func:`gate_event_table`), gate openings per sequence and ``dims_gate_active`` (dims whose
     gate opens in more than 1% of inputs); and for models with a latent state
     ``dims_changed`` (dims whose |h_t - h_0| exceeds 1e-3 at some step of some sequence; h_1
-    stands in for h_0 where the model does not expose it, see ``latent.reference``).
+    stands in for h_0 where the model does not expose it, see ``latent.reference``) and
+    ``dims_changed_per_sequence`` (the number of such dims per sequence, averaged: Fig. 17;
+    GateL0RD also reports ``gates.dims_opened_per_sequence``).
 
     Args:
         model: the world model.

@@ -42,6 +42,7 @@ from world_models.evaluate import autoregressive_scores
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "REGIMES",
     "TrainConfig",
     "TrainResult",
     "clip_and_step",
@@ -64,14 +65,23 @@ _TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     # B.5: lambda 1e-4 (D.7, and the authors' settings/FPP_grasping), p_min 0.05; Table 1: 0.005
     # on the filtered grasp sets, 0.001 on the diverse set (_DATASET_DEFAULTS)
     "fetch": {"lr": 0.005, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
+    # B.2: scheduled sampling annealed to p = 0, Table 1's rate 0.0005 for every model; lambda
+    # 1e-3 as the Billiard GateL0RD of C.1 and C.3 (D.1's latent plots use 1e-2)
+    "billiard": {"lr": 0.0005, "gate_lambda": 1e-3, "p_min": 0.0, "balance_key": None},
 }
 _LR_OVERRIDES = {("rrc", "crnn"): 0.001}
+REGIMES = ("scheduled", "teacher")
+"""Training regimes: scheduled sampling (every task's default) or teacher forcing throughout
+(p = 1, Sec. 6.1: it fails for autoregressive prediction)."""
+# Table 1, Billiard Ball with teacher forcing: 0.001, the Elman RNN 0.00005.
+_TEACHER_LR = {"billiard": 0.001, ("billiard", "elman"): 0.00005}
 _DATASET_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {("fetch", "diverse"): {"lr": 0.001}}
 # Paper: RRC 5k epochs (B.3; Table 2/3 report 5k-10k), Shepherd 10k (B.4).
 _PAPER = {
     "rrc": {"epochs": 5000, "eval_every": 50},
     "shepherd": {"epochs": 10000, "eval_every": 50},
     "fetch": {"epochs": 5000, "eval_every": 50},
+    "billiard": {"epochs": 5000, "eval_every": 50},
 }
 # Short: the slowest baseline (LSTM/GRU, per-step loop) takes about 10 minutes with one torch
 # thread on this 2-core machine: measured ~1.9 s/epoch on RRC (6.4k x 50, 50 batches) and
@@ -79,10 +89,13 @@ _PAPER = {
 # ~4 s/epoch. Every model type gets the same epochs so that runs compare epoch for epoch.
 # Fetch: 1000 epochs on the grasp sets (3.2k x 24, 25 batches: ~0.15 s/epoch, under 3 minutes
 # per model), 300 on the diverse set (12.8k x 49, 100 batches, 3 layers: ~1.5-2 s/epoch).
+# Billiard: 300 epochs (12.8k x 49, 100 batches, 3 layers).
 _SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4},
-          "fetch": {"epochs": 1000, "eval_every": 20}}
+          "fetch": {"epochs": 1000, "eval_every": 20}, "billiard": {"epochs": 300, "eval_every": 10}}
 _SHORT_BY_DATASET = {("fetch", "diverse"): {"epochs": 300, "eval_every": 10}}
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
+# ... or, where p_min = 0 (Billiard), the paper's p at 40% of its 5000 epochs: 0.998 ** 2000
+_SHORT_SS_FLOOR = 0.998**2000
 # Gap: the cheapest RRC schedule measured to show the paper's generalisation gap (README,
 # "Bundled checkpoints and what they reach"): the paper's settings (ss_decay 0.998), cut at
 # GAP_EPOCHS.
@@ -201,7 +214,7 @@ class TrainConfig:
 
 def default_train_config(
     task: str, model_type: str, schedule: str = "short", dataset: str | None = None,
-    **overrides: Any
+    regime: str = "scheduled", **overrides: Any
 ) -> TrainConfig:
     """Returns the training settings of the paper, or a short version, for a task and model.
 
@@ -213,15 +226,19 @@ def default_train_config(
     generalisation gap over GRU (README). As 0.998 ** 300 is still 0.55, a
     short schedule compresses the scheduled-sampling decay: ``ss_decay = p_min ** (1 / (0.4 *
     epochs))``, so p reaches p_min at 40% of the run, as the paper's RRC schedule does
-    (0.998 ** 1956 = 0.02 of 5000 epochs; supplement D.2, Fig. 18a). The decay is derived from
-    the final ``epochs``, so overriding ``epochs`` rescales it unless ``ss_decay`` is given.
+    (0.998 ** 1956 = 0.02 of 5000 epochs; supplement D.2, Fig. 18a); where p_min is 0 (Billiard,
+    5000 paper / 300 short epochs) it reaches the paper's p at 40% of its run, 0.998 ** 2000 =
+    0.018. The decay is derived from the final ``epochs``, so overriding ``epochs`` rescales it
+    unless ``ss_decay`` is given.
 
     Args:
-        task: "rrc", "shepherd" or "fetch".
+        task: "rrc", "shepherd", "fetch" or "billiard".
         model_type: model type name (only the Clockwork RNN changes the RRC learning rate).
         schedule: "short", "paper", "gap" or "plan".
         dataset: the training data's dataset name (``meta.json``); Fetch "diverse" trains with
             Table 1's full-data rate 0.001 instead of 0.005.
+        regime: "scheduled" (scheduled sampling, the default) or "teacher" (teacher forcing at
+            every epoch: p_min = 1; Billiard takes Table 1's teacher-forcing rates).
         **overrides: any :class:`TrainConfig` field.
 
     Returns:
@@ -247,6 +264,8 @@ def default_train_config(
         raise ValueError(
             f"default_train_config: model_type must be one of {MODEL_TYPES}, got {model_type!r}"
         )
+    if regime not in REGIMES:
+        raise ValueError(f"default_train_config: regime must be one of {REGIMES}, got {regime!r}")
     unknown = sorted(set(overrides) - {f.name for f in fields(TrainConfig)})
     if unknown:
         raise ValueError(f"default_train_config: unknown TrainConfig fields {unknown}")
@@ -257,10 +276,14 @@ def default_train_config(
     if schedule == "short":
         values.update(_SHORT_BY_DATASET.get((task, dataset), {}))
     values["schedule"] = schedule
+    if regime == "teacher":
+        values.update(p_min=1.0, ss_decay=1.0)
+        values["lr"] = _TEACHER_LR.get((task, model_type), _TEACHER_LR.get(task, values["lr"]))
     values.update(overrides)
-    if schedule == "short" and "ss_decay" not in overrides and values["p_min"] > 0:
+    if schedule == "short" and "ss_decay" not in overrides and values["p_min"] < 1:
         decay_epochs = max(1.0, _SHORT_SS_FRACTION * values["epochs"])
-        values["ss_decay"] = min(0.998, values["p_min"] ** (1.0 / decay_epochs))
+        target = values["p_min"] if values["p_min"] > 0 else _SHORT_SS_FLOOR
+        values["ss_decay"] = min(0.998, target ** (1.0 / decay_epochs))
     return TrainConfig(**values)
 
 
