@@ -14,7 +14,7 @@ GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
 	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
-	fetch-planning fetch-checkpoints
+	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps
 
 setup: $(STAMP)
 
@@ -51,6 +51,24 @@ fetch-policy: | $(STAMP)
 fetch-planning: | $(STAMP)
 	$(GATELORD) plan --task fetch --model oracle --episodes 20 --seed 100 \
 		--json results/fetch/oracle-s100.json
+
+# Billiard Ball (docs/billiard.md): the B.2 dataset (~70 s), the bundled GateL0RD (the seed-0
+# base cell of sweeps/billiard.toml; the sweep skips finished cells) and the experiments' sweeps.
+billiard-data: data/billiard/meta.json
+
+data/billiard/meta.json: | $(STAMP)
+	$(GATELORD) generate --task billiard --out data/billiard
+
+billiard-checkpoint: checkpoints/billiard-gatelord.pt
+
+checkpoints/billiard-gatelord.pt: | data/billiard/meta.json
+	$(GATELORD) sweep --config sweeps/billiard.toml --models gatelord --variants base --seeds 0
+	cp runs/sweeps/billiard/billiard-gatelord-base-s0/model.pt $@
+
+BILLIARD_SEEDS ?= 0-2
+billiard-sweeps: | data/billiard/meta.json
+	for s in billiard c1-gate-type c2-gate-noise c3-no-init; do \
+		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(BILLIARD_SEEDS) || exit 1; done
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time

@@ -425,20 +425,47 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         write_json(result, args.json)
         logger.info("wrote %s", args.json)
+    data = splits.get("generalization", splits["test"])
+    examples = _example_sequences(task, data, event)
     if args.plots:
-        from world_models.plots import plot_latents, plot_training_curves
+        from world_models.plots import plot_latents, plot_training_curves, plot_trajectory
 
         args.plots.mkdir(parents=True, exist_ok=True)
-        data = splits.get("generalization", splits["test"])
-        onset = data.event(event)[:, -1].nonzero().flatten()[:2].tolist()
-        quiet = (~data.event(event)[:, -1]).nonzero().flatten()[:1].tolist()
-        if model.config.model_type != "oracle":
-            path = plot_latents(model, data, onset + quiet, args.plots / "latents.png", event=event)
+        path = plot_latents(model, data, examples[:3], args.plots / "latents.png", event=event)
+        logger.info("wrote %s", path)
+        if model.config.obs_dim == 2:
+            path = plot_trajectory({model.config.model_type: model}, data, examples[0],
+                                   args.plots / "trajectory.png")
             logger.info("wrote %s", path)
         history = ckpt.get("summary", {}).get("history")
         if history:
             logger.info("wrote %s", plot_training_curves(history, args.plots / "training.png"))
+    if args.rerun:
+        if model.config.obs_dim != 2:
+            raise UserError(f"--rerun draws 2D observations (Billiard Ball); task {task!r} has "
+                            f"{model.config.obs_dim}")
+        from jobs.prediction_view import record_predictions
+
+        path = record_predictions(model, data, examples, args.rerun)
+        logger.info("wrote %s (open it with: rerun %s)", path, path)
     return 0
+
+
+def _example_sequences(task: str, data, event: str) -> list[int]:
+    """Example sequences for the plots and the recording.
+
+    Billiard: up to 4 with two or more collisions that stay on the table, then one without a
+    collision; other tasks: two with the event, one without.
+    """
+    if task == "billiard":
+        onsets = data.event_onsets("collision").sum(dim=1)
+        on_table = ~data.event("pocketed")[:, -1]
+        busy = ((onsets >= 2) & on_table).nonzero().flatten()[:4].tolist()
+        quiet = ((onsets == 0) & on_table).nonzero().flatten()[:1].tolist()
+        return (busy + quiet) or [0]
+    onset = data.event(event)[:, -1].nonzero().flatten()[:2].tolist()
+    quiet = (~data.event(event)[:, -1]).nonzero().flatten()[:1].tolist()
+    return (onset + quiet) or [0]
 
 
 # --- plan -----------------------------------------------------------------------------------
@@ -715,9 +742,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="short",
         help="short: fits this machine (RRC 300 epochs, Shepherd 80, Fetch 1000 on the grasp "
         "sets and 300 on the diverse set, Billiard 300; default); paper: the supplement's epochs "
-        "(RRC 5000, Shepherd 10000, Fetch 5000, Billiard 5000); gap: RRC only, the paper's settings cut "
-        "at the shortest length measured to show GateL0RD's generalisation gap over GRU; plan: "
-        "Shepherd only, 1000 epochs with p at p_min from epoch 400 (models that plan, README)",
+        "(RRC 5000, Shepherd 10000, Fetch 5000, Billiard 5000); gap: RRC only, the paper's "
+        "settings cut at the shortest length measured to show GateL0RD's generalisation gap "
+        "over GRU; plan: Shepherd only, 1000 epochs with p at p_min from epoch 400 (models "
+        "that plan, README)",
     )
     p.add_argument(
         "--regime",
@@ -783,10 +811,23 @@ def build_parser() -> argparse.ArgumentParser:
         type=_count,
         default=None,
         help="inputs before an event onset that count a gate opening as a hit (default: the "
-        "task's, 0 for RRC and Shepherd, 2 for the Fetch grasp, 1 for a Billiard collision)",
+        "task's, 0 for RRC, Shepherd and a Billiard collision, 2 for the Fetch grasp)",
     )
     p.add_argument("--json", type=Path, default=None, help="write the scores as JSON")
-    p.add_argument("--plots", type=Path, default=None, help="folder for latent/training PNGs")
+    p.add_argument(
+        "--plots",
+        type=Path,
+        default=None,
+        help="folder for PNGs: latents (h_t - h_0 of example sequences), training curves, and "
+        "for Billiard the predicted vs real trajectory with the gate openings (Fig. 16a)",
+    )
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        default=None,
+        help="Billiard: write a Rerun recording (.rrd) of example sequences, predicted vs real "
+        "ball with the gate openings, latents and collision flags",
+    )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_evaluate)
 

@@ -442,6 +442,7 @@ def split_statistics(task: str, arrays: dict[str, np.ndarray]) -> dict[str, floa
 
 
 def check_output(out: Path) -> None:
+    """Refuse an output that is a file, a non-empty folder without a dataset, or not writable."""
     if out.exists() and not out.is_dir():
         raise DatasetError(f"output {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "meta.json").exists():
@@ -455,9 +456,11 @@ def check_output(out: Path) -> None:
 
 @contextlib.contextmanager
 def staged_folder(out: str | Path) -> Iterator[Path]:
-    """Write a dataset folder atomically: yields a hidden sibling to fill, then moves it to
-    ``out`` (replacing an existing dataset there) only if the block finishes; on any error or
-    interrupt the partial folder is removed and ``out`` is left as it was.
+    """Write a dataset folder atomically.
+
+    Yields a hidden sibling to fill, then moves it to ``out`` (replacing an existing dataset
+    there) only if the block finishes; on any error or interrupt the partial folder is removed
+    and ``out`` is left as it was.
 
     Raises:
         DatasetError: ``out`` is a file, a non-empty folder without a dataset, or not writable.
@@ -529,6 +532,7 @@ def generate_dataset(
 
 
 def package_version() -> str:
+    """The installed gatelord version ("unknown" in a source tree)."""
     try:
         from importlib.metadata import version
 

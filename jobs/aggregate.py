@@ -56,7 +56,13 @@ __all__ = [
     "table_command",
 ]
 
-_METRICS = ("test_mse", "gen_mse", "gen_ratio", "gate_hits", "gate_false_alarms")
+_METRICS = ("test_mse", "gen_mse", "gen_ratio", "gate_hits", "gate_false_alarms",
+            "dims_changed", "gate_openings")
+# Columns of the Markdown table shown only where some row has them (newer eval.json files):
+# the latent dims that change per sequence (supplement Fig. 17) and the inputs per sequence at
+# which a gate opens (Fig. 12b), both under filtering on the gate table's split.
+_OPTIONAL = {"dims_changed": ("latent dims changed / seq", ".2f"),
+             "gate_openings": ("gate openings / seq", ".2f")}
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,10 @@ class EvalRow:
     cells: tuple[str, ...] = field(default=())
     gen_ratio: Stat | None = None
     """Generalisation MSE / test MSE, per seed, over the seeds."""
+    dims_changed: Stat | None = None
+    """Latent dims whose |h_t - h_0| exceeds 1e-3 in a sequence, mean over sequences."""
+    gate_openings: Stat | None = None
+    """Inputs per sequence with a gate open (GateL0RD)."""
 
 
 def is_sweep_folder(path: str | Path) -> bool:
@@ -181,6 +191,9 @@ def evaluation_rows(
                 if gen.get("mse") is not None and test.get("mse"):
                     values["gen_ratio"].append(gen["mse"] / test["mse"])
             scored = gen or test
+            per_seq = (scored.get("latent") or {}).get("dims_changed_per_sequence")
+            values["dims_changed"].append(per_seq)
+            values["gate_openings"].append((scored.get("gates") or {}).get("openings_per_sequence"))
             table = (scored.get("gates") or {}).get("table") or {}
             if table.get("hits") is not None:
                 values["gate_hits"].append(table["hits"])
@@ -213,16 +226,19 @@ def _cell(stat: Stat | None, fmt: str) -> str:
 
 def evaluation_markdown(rows: list[EvalRow]) -> str:
     """The evaluation table as Markdown: mean ± std [95% t-interval] over seeds."""
+    extra = [m for m in _OPTIONAL if any(getattr(r, m) is not None for r in rows)]
+    head = "".join(f" {_OPTIONAL[m][0]} |" for m in extra)
     lines = [
         "| task | model | variant | seeds | test MSE | generalisation MSE | gen / test "
-        "| gate hits | gate false alarms |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| gate hits | gate false alarms |" + head,
+        "|---|---|---|---|---|---|---|---|---|" + "---|" * len(extra),
     ]
     for r in rows:
+        cells = "".join(f" {_cell(getattr(r, m), _OPTIONAL[m][1])} |" for m in extra)
         lines.append(
             f"| {r.task} | {r.model} | {r.variant} | {len(r.seeds)} | {_cell(r.test_mse, '.2e')} "
             f"| {_cell(r.gen_mse, '.2e')} | {_cell(r.gen_ratio, '.2f')} "
-            f"| {_cell(r.gate_hits, '.3f')} | {_cell(r.gate_false_alarms, '.3f')} |"
+            f"| {_cell(r.gate_hits, '.3f')} | {_cell(r.gate_false_alarms, '.3f')} |" + cells
         )
     return "\n".join(lines) + "\n"
 

@@ -105,6 +105,7 @@ def setting_keys() -> dict[str, str]:
     keys = {k: f"ModelConfig.{k} ({t})" for k, t in model.items()}
     keys |= {k: f"TrainConfig.{k} ({t})" for k, t in train.items()}
     keys["schedule"] = "training schedule: short (default), paper, gap (RRC), plan (Shepherd)"
+    keys["regime"] = "training regime: scheduled (scheduled sampling, default) or teacher"
     keys |= {k: text for k, (_, text) in _CELL_KEYS.items()}
     keys |= {k: f"alias: {k} = true sets {c} = false" for k, (c, inv) in _ALIASES.items() if inv}
     keys["gate_noise"] = "alias of gate_noise_std"
@@ -159,7 +160,7 @@ def normalize_settings(raw: Mapping[str, Any], where: str) -> dict[str, Any]:
         SweepError: naming ``where`` and the key, for an unknown key or a wrongly typed value.
     """
     model, train = _config_fields()
-    types = {**model, **train, "schedule": "str"}
+    types = {**model, **train, "schedule": "str", "regime": "str"}
     out: dict[str, Any] = {}
     bad = []
     for key, value in raw.items():
@@ -448,9 +449,10 @@ class Cell:
         _, train_keys = _config_fields()
         overrides = {k: v for k, v in self.settings.items() if k in train_keys and k != "schedule"}
         schedule = self.settings.get("schedule", "short")
+        regime = self.settings.get("regime", "scheduled")
         return default_train_config(
-            self.task, self.model, schedule, self.dataset, seed=self.seed, num_threads=1,
-            **overrides
+            self.task, self.model, schedule, self.dataset, regime, seed=self.seed,
+            num_threads=1, **overrides
         )
 
     def plan_options(self) -> dict[str, Any] | None:

@@ -19,8 +19,9 @@ GATE_PENALTIES = ("l0", "l1", "l2")
 IMPLS = ("reference", "fused")
 TASKS = ("rrc", "shepherd", "fetch", "billiard")
 
-# Per-task sizes (supplement B.2, B.3, B.4, B.5). Shepherd and Billiard: the supplement gives f_init as the
-# three layers 64 -> 32 -> 16 on the first two inputs, which does not end at the latent size 8;
+# Per-task sizes (supplement B.2, B.3, B.4, B.5). Shepherd and Billiard: the supplement gives
+# f_init as the three layers 64 -> 32 -> 16 on the first two inputs, which does not end at the
+# latent size 8;
 # we keep 64, 32 and 16 as hidden widths and add the output layer to the latent size.
 _TASK_SIZES: dict[str, dict[str, Any]] = {
     "rrc": dict(obs_dim=4, act_dim=2, latent_dim=8, init_layers=(16,), init_steps=1,

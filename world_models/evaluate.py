@@ -41,14 +41,14 @@ DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open", "fetch": "graspe
 """The hidden event gates are scored against per task: control onset, gate (lever) opening,
 the gripper grasping the object (both fingers touch it, MuJoCo contacts), the ball touching a
 cushion (MuJoCo touch sensors)."""
-DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2), "billiard": (1, 1)}
+DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2), "billiard": (0, 1)}
 """(lead, window) of the gate table per task: a gate opening up to ``lead`` inputs before or
 ``window`` inputs after an event onset counts as a hit. 0 as in the paper for RRC and Shepherd;
 Fetch uses +/- 2 inputs: the fingers close over several steps and the contact flag is a
 threshold on them, so which input "is" the grasp is uncertain by about that much. Billiard uses
-+/- 1 input: a contact lasts ~10 ms of a 40 ms step, so the first observation that shows the
-new direction is the collision step's or the next one, and a model that sees the ball reach the
-cushion may update one input early."""
+1 input after: the onset is the input t whose next observation o_{t+1} comes after the contact;
+a model may change its latent there (predicting the bounce) or at input t + 1, the first input
+that shows the new direction."""
 _EVAL_BATCH = 1024
 _ACTIVE_GATE_RATE = 0.01  # a latent dim "is used" if its gate opens in more than 1% of inputs
 _LATENT_CHANGE_TOL = 1e-3  # ... or if |h_t - h_0| ever exceeds this in some sequence

@@ -21,7 +21,12 @@ import torch
 from world_models.data import SequenceData
 from world_models.evaluate import predict
 
-__all__ = ["plot_generalization_vs_time", "plot_latents", "plot_training_curves"]
+__all__ = [
+    "plot_generalization_vs_time",
+    "plot_latents",
+    "plot_trajectory",
+    "plot_training_curves",
+]
 
 _DPI = 100
 _GRID_POINTS = 200
@@ -107,6 +112,62 @@ def plot_latents(
     axes[-1, 0].set_xlabel("time step t (dashed: event onset, dots: gate open)")
     axes[0, 0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return _save(fig, path)
+
+
+def plot_trajectory(
+    models: dict[str, torch.nn.Module], data: SequenceData, index: int, path: Path
+) -> Path:
+    """Predicted against real 2D trajectory of one sequence (supplement Fig. 16a, 16c).
+
+    One panel per model: the real positions (grey), the k real inputs the model is given (blue),
+    its autoregressive predictions (red, darker with time) and, for GateL0RD, a black ring
+    around every input at which at least one gate opened. Observation units, the box [-1, 1]^2
+    drawn as the table edge. For observations of size 2 (Billiard Ball).
+
+    Args:
+        models: label -> world model with ``obs_dim`` 2.
+        data: split holding the sequence.
+        index: which sequence.
+        path: PNG to write.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: for an empty ``models`` or observations not of size 2.
+    """
+    if not models or data.obs.shape[-1] != 2:
+        raise ValueError(f"plot_trajectory: needs models and 2D observations, got "
+                         f"{len(models)} models, obs size {data.obs.shape[-1]}")
+    seq = data.subset([int(index)])
+    real = seq.obs[0].numpy()  # [T + 1, 2]
+    fig, axes = _figure(1, len(models), 4.6, 2.8)
+    for ax, (label, model) in zip(axes[0], models.items(), strict=True):
+        k = model.config.init_steps
+        pred = predict(model, seq, teacher_prob=0.0)
+        guess = pred.pred_obs[0].numpy()  # [T, 2]: o_hat_1 .. o_hat_T
+        inputs = np.concatenate([real[:k], guess[k - 1 : -1]])  # what input t was: [T, 2]
+        ax.add_patch(_rectangle((-1.0, -1.0), 2.0, 2.0))
+        ax.plot(real[:, 0], real[:, 1], "o-", color="0.6", ms=3, lw=0.8, label="real")
+        shade = np.linspace(0.3, 1.0, len(guess))
+        ax.scatter(guess[:, 0], guess[:, 1], s=12, c=shade, cmap="Reds", vmin=0, vmax=1,
+                   label="predicted", zorder=3)
+        ax.plot(real[:k, 0], real[:k, 1], "o", color="tab:blue", ms=5, label="given", zorder=4)
+        if pred.gates is not None:
+            opened = (pred.gates[0] > 0).any(dim=1).numpy()  # [T] per input
+            ax.scatter(inputs[opened, 0], inputs[opened, 1], s=60, facecolors="none",
+                       edgecolors="k", lw=1.0, label="gate open", zorder=5)
+        ax.set_xlim(-1.08, 1.08)
+        ax.set_ylim(-1.08, 1.08)
+        ax.set_title(f"{label}, sequence {index}", fontsize=9)
+    axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, path)
+
+
+def _rectangle(corner: tuple[float, float], width: float, height: float) -> Any:
+    from matplotlib.patches import Rectangle
+
+    return Rectangle(corner, width, height, fill=False, color="0.3", lw=1.5)
 
 
 _X_LABELS = {"train_s": "training time [s]", "wall_s": "wall-clock time [s]", "epoch": "epoch"}

@@ -91,7 +91,8 @@ _PAPER = {
 # per model), 300 on the diverse set (12.8k x 49, 100 batches, 3 layers: ~1.5-2 s/epoch).
 # Billiard: 300 epochs (12.8k x 49, 100 batches, 3 layers).
 _SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4},
-          "fetch": {"epochs": 1000, "eval_every": 20}, "billiard": {"epochs": 300, "eval_every": 10}}
+          "fetch": {"epochs": 1000, "eval_every": 20},
+          "billiard": {"epochs": 300, "eval_every": 10}}
 _SHORT_BY_DATASET = {("fetch", "diverse"): {"epochs": 300, "eval_every": 10}}
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
 # ... or, where p_min = 0 (Billiard), the paper's p at 40% of its 5000 epochs: 0.998 ** 2000

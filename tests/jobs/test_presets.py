@@ -3,7 +3,8 @@
 Every ``sweeps/*.toml`` is read with :func:`load_sweep_file` and expanded with
 :func:`expand_grid` against tiny datasets at the presets' relative paths (``data/rrc-time``,
 ``data/rrc-random``, ``data/shepherd``, ``data/shepherd-colored``, ``data/fetch-grasp``,
-``data/fetch-grasp-later``, ``data/fetch-diverse`` under a temporary working directory), so a
+``data/fetch-grasp-later``, ``data/fetch-diverse``, ``data/billiard`` under a temporary working
+directory), so a
 preset whose keys, values, datasets or cell counts rot fails here.
 """
 
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+import environments.billiard_data as bd
 import environments.fetch_data as fd
 from environments.datasets import GenerateConfig, generate_dataset
 from jobs.grid import expand_grid, load_sweep_file, setting_keys
@@ -32,17 +34,26 @@ EXPECTED = {
     ),
     "d4": (12, {("rrc", m, "base") for m in RRC_MODELS}, SEEDS),
     "d6": (3, {("rrc", "crnn", "base")}, SEEDS),
+    "billiard": (
+        33,
+        {("billiard", m, v) for m in RRC_MODELS for v in ("base", "teacher")}
+        | {("billiard", "gatelord", v) for v in ("lambda0", "lambda1e-2", "lambda1e-1")},
+        SEEDS,
+    ),
     "c1-gate-type": (
         12,
-        {("rrc", "gatelord", v) for v in ("base", "sigmoid", "heaviside", "heaviside-lambda0")},
+        {("billiard", "gatelord", v)
+         for v in ("base", "sigmoid", "heaviside", "heaviside-lambda0")},
         SEEDS,
     ),
     "c2-gate-noise": (
         9,
-        {("rrc", "gatelord", v) for v in ("sigma0", "sigma0.1", "sigma0.2")},
+        {("billiard", "gatelord", v) for v in ("sigma0", "sigma0.1", "sigma0.5")},
         SEEDS,
     ),
-    "c3-no-init": (24, {("rrc", m, v) for m in RRC_MODELS for v in ("base", "no-init")}, SEEDS),
+    "c3-no-init": (
+        24, {("billiard", m, v) for m in RRC_MODELS for v in ("base", "no-init")}, SEEDS
+    ),
     "c4-output-gate": (6, {("rrc", "gatelord", v) for v in ("base", "p-only")}, SEEDS),
     "c5-penalty": (
         9,
@@ -83,6 +94,8 @@ def data_root(tmp_path_factory):
     for name in ("grasp", "grasp-later", "diverse"):
         fd.generate_fetch_dataset(fetch_data_config(name, sizes=(2, 1, 1)),
                                   root / "data" / f"fetch-{name}")
+    bd.generate_billiard_dataset(bd.BilliardDataConfig(sizes=(4, 4, 4), seed=0),
+                                 root / "data" / "billiard")
     return root
 
 
@@ -148,8 +161,7 @@ def test_preset_uses_only_known_keys_and_documents_itself(name):
 
 
 def test_rrc_presets_train_with_the_gap_schedule(expand):
-    for name in ("tables23", "d3", "d4", "d6", "c1-gate-type", "c2-gate-noise", "c3-no-init",
-                 "c4-output-gate", "c5-penalty"):  # fmt: skip
+    for name in ("tables23", "d3", "d4", "d6", "c4-output-gate", "c5-penalty"):
         for cell in expand(name):
             train = cell.train_config()
             assert train.schedule == "gap" and train.epochs == 3000, (name, cell.name)
@@ -158,8 +170,7 @@ def test_rrc_presets_train_with_the_gap_schedule(expand):
 
 
 def test_tables23_d3_d6_data_and_learning_rates(expand):
-    for name in ("tables23", "d3", "d6", "c1-gate-type", "c2-gate-noise", "c3-no-init",
-                 "c5-penalty"):  # fmt: skip
+    for name in ("tables23", "d3", "d6", "c5-penalty"):
         for cell in expand(name):
             assert _policy(cell) == ("rrc", "time", 0.0), (name, cell.name)
             assert _policy(cell, "gen") == ("rrc", "random", 0.0), (name, cell.name)
@@ -197,9 +208,32 @@ def test_c1_has_the_three_gate_types(expand):
 def test_c2_gate_noise_at_lambda_0_01(expand):
     cells = expand("c2-gate-noise")
     noise = {c.variant: c.model_config().gate_noise_std for c in cells}
-    assert noise == {"sigma0": 0.0, "sigma0.1": 0.1, "sigma0.2": 0.2}
+    assert noise == {"sigma0": 0.0, "sigma0.1": 0.1, "sigma0.5": 0.5}
     assert {c.train_config().gate_lambda for c in cells} == {0.01}
     assert {c.model_config().gate for c in cells} == {"retanh"}
+
+
+def test_billiard_presets_train_as_b2_with_the_short_schedule(expand):
+    for name in ("billiard", "c1-gate-type", "c2-gate-noise", "c3-no-init"):
+        for cell in expand(name):
+            train, model = cell.train_config(), cell.model_config()
+            assert cell.data_id["task"] == "billiard" and cell.gen_data is None, (name, cell.name)
+            assert train.schedule == "short" and train.epochs == 300 and cell.plan_episodes == 0
+            sizes = (model.obs_dim, model.act_dim, model.latent_dim, model.num_layers)
+            assert sizes == (2, 0, 8, 3)
+            teacher = cell.variant == "teacher"
+            assert train.p_min == (1.0 if teacher else 0.0), (name, cell.name)
+            if not teacher:  # p reaches 0.998 ** 2000 at 40% of the 300 epochs
+                assert abs(train.teacher_prob(120) - 0.998**2000) < 1e-9
+    lrs = {(c.model, c.variant, c.train_config().lr) for c in expand("billiard")
+           if c.variant in ("base", "teacher")}  # Table 1, Billiard Ball
+    assert lrs == {(m, "base", 0.0005) for m in RRC_MODELS} | {
+        ("gatelord", "teacher", 0.001), ("lstm", "teacher", 0.001), ("gru", "teacher", 0.001),
+        ("elman", "teacher", 0.00005)}
+    lambdas = {c.variant: c.train_config().gate_lambda for c in expand("billiard")
+               if c.model == "gatelord"}
+    assert lambdas == {"base": 0.001, "teacher": 0.001, "lambda0": 0.0, "lambda1e-2": 0.01,
+                       "lambda1e-1": 0.1}
 
 
 def test_c3_drops_f_init_for_every_model(expand):
@@ -250,11 +284,15 @@ def test_shared_cells_have_the_same_hashes(expand):
 
     gatelord = hashes("tables23", "gatelord")
     assert len(gatelord) == 3
-    for name in ("d3", "c1-gate-type", "c3-no-init", "c5-penalty"):
+    for name in ("d3", "c5-penalty"):
         assert hashes(name, "gatelord") == gatelord, name
-    assert hashes("c3-no-init") == hashes("tables23")
     assert hashes("c4-output-gate", "gatelord") == hashes("d4", "gatelord")
     assert len(hashes("d4", "gatelord")) == 3
+    billiard = hashes("billiard")  # Billiard: C.1 and C.3 share the base cells, C.2 sigma 0.1
+    assert len(billiard) == 12
+    assert hashes("c1-gate-type", "gatelord") == hashes("billiard", "gatelord")
+    assert hashes("c3-no-init") == billiard
+    assert hashes("c2-gate-noise", variant="sigma0.1") == hashes("billiard", variant="lambda1e-2")
 
 
 def test_fetch_presets_d7_d8(expand):

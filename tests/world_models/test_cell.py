@@ -276,6 +276,28 @@ def test_fused_equals_reference_float64(variant, teacher_prob, train):
         torch.testing.assert_close(grads_fused[name], grad, msg=name)
 
 
+@pytest.mark.parametrize("teacher_prob", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("gate", ["retanh", "heaviside"])
+def test_fused_equals_reference_without_actions_billiard(teacher_prob, gate):
+    """Billiard sizes (act_dim 0, k = 2, 3-layer g/r networks): both paths agree in float64."""
+    reference_cfg = default_model_config("billiard", "gatelord", impl="reference", gate=gate)
+    assert (reference_cfg.act_dim, reference_cfg.init_steps, reference_cfg.num_layers) == (0, 2, 3)
+    torch.manual_seed(0)
+    reference = build_model(reference_cfg).double().train()
+    fused = build_model(dataclasses.replace(reference_cfg, impl="fused")).double().train()
+    fused.load_state_dict(reference.state_dict())
+    gen = torch.Generator().manual_seed(5)
+    obs = torch.rand(6, 14, 2, generator=gen, dtype=torch.float64) * 2 - 1
+    act = torch.zeros(6, 13, 0, dtype=torch.float64)
+    out_ref, grads_ref = _run(reference, obs, act, teacher_prob, seed=11)
+    out_fused, grads_fused = _run(fused, obs, act, teacher_prob, seed=11)
+    for name in out_ref._fields:
+        torch.testing.assert_close(getattr(out_fused, name), getattr(out_ref, name), msg=name)
+    for name, grad in grads_ref.items():
+        assert grad is not None and grad.abs().sum() > 0, name
+        torch.testing.assert_close(grads_fused[name], grad, msg=name)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_fused_equals_reference_cuda():
     cfg = default_model_config("rrc", "gatelord", impl="reference")

@@ -59,8 +59,8 @@ def test_cell_equations_are_the_torch_cells(kind):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("layers,task", [(1, "rrc"), (1, "shepherd"), (3, "rrc")],
-                         ids=["1-rrc", "1-shepherd", "3-rrc"])
+@pytest.mark.parametrize("layers,task", [(1, "rrc"), (1, "shepherd"), (3, "rrc"), (3, "billiard")],
+                         ids=["1-rrc", "1-shepherd", "3-rrc", "3-billiard-no-actions"])
 @pytest.mark.parametrize("teacher_prob", [0.0, 0.5, 1.0])
 def test_fused_equals_reference_float64(kind, layers, task, teacher_prob):
     reference, fused = _pair(kind, task, num_layers=layers)

@@ -283,6 +283,10 @@ def test_default_configs_follow_the_supplement():
             shepherd.pre_layers, shepherd.num_layers) == (7, 3, (64, 32, 16), 2, (64, 32, 16), 2)
     fetch = default_model_config("fetch", "gru")
     assert (fetch.obs_dim, fetch.act_dim, fetch.latent_dim) == (11, 4, 16)
+    billiard = default_model_config("billiard", "gatelord")  # B.2, B.1 (3 layers)
+    assert (billiard.obs_dim, billiard.act_dim, billiard.latent_dim, billiard.init_layers,
+            billiard.init_steps, billiard.pre_layers, billiard.num_layers) == (
+        2, 0, 8, (64, 32, 16), 2, (64, 32, 16), 3)
 
 
 def test_config_round_trips_through_json():
@@ -298,6 +302,8 @@ def test_config_round_trips_through_json():
     (dict(impl="jit"), "impl must be one of 'reference', 'fused'"),
     (dict(num_layers=4), "num_layers must be 1, 2 or 3"),
     (dict(latent_dim=0), "latent_dim must be a positive int"),
+    (dict(act_dim=-1), "act_dim must be an int >= 0, got -1"),
+    (dict(obs_dim=0), "obs_dim must be a positive int"),
     (dict(pre_layers=()), "pre_layers must hold positive widths"),
     (dict(model_type="crnn", latent_dim=2), "crnn needs latent_dim >= 3"),
 ])
@@ -308,7 +314,7 @@ def test_config_validation(kwargs, match):
 
 
 def test_default_config_rejects_unknowns():
-    with pytest.raises(ValueError, match="'rrc', 'shepherd', 'fetch'"):
+    with pytest.raises(ValueError, match="'rrc', 'shepherd', 'fetch', 'billiard'"):
         default_model_config("billiards", "gru")
     with pytest.raises(ValueError, match=r"unknown ModelConfig fields \['latent'\]"):
         default_model_config("rrc", "gru", latent=3)

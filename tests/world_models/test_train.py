@@ -103,6 +103,27 @@ def test_teacher_prob_schedule():
     assert default_train_config("rrc", "gru", ss_decay=0.99).ss_decay == 0.99
 
 
+def test_billiard_schedules_and_regimes_follow_b2_and_table_1():
+    paper = default_train_config("billiard", "gatelord", schedule="paper")
+    assert (paper.epochs, paper.ss_decay, paper.p_min, paper.lr, paper.batch_size) == (
+        5000, 0.998, 0.0, 0.0005, 128)  # B.2: p annealed to 0; Table 1 scheduled sampling
+    assert paper.gate_lambda == 1e-3 and paper.teacher_prob(4999) < 1e-4
+    short = default_train_config("billiard", "gru")
+    assert (short.epochs, short.eval_every, short.p_min) == (300, 10, 0.0)
+    # p reaches the paper's p at 40% of its run (0.998 ** 2000) at 40% of the short run
+    assert short.teacher_prob(120) == pytest.approx(0.998**2000, rel=1e-9)
+    assert short.teacher_prob(119) > 0.998**2000 > short.teacher_prob(121)
+    for model, lr in (("gatelord", 0.001), ("lstm", 0.001), ("gru", 0.001), ("elman", 0.00005)):
+        teacher = default_train_config("billiard", model, regime="teacher")
+        assert (teacher.lr, teacher.p_min, teacher.ss_decay) == (lr, 1.0, 1.0), model
+        assert teacher.teacher_prob(299) == 1.0
+        assert default_train_config("billiard", model).lr == 0.0005
+    rrc_teacher = default_train_config("rrc", "gru", regime="teacher")  # other tasks: same lr
+    assert (rrc_teacher.lr, rrc_teacher.p_min) == (0.005, 1.0)
+    with pytest.raises(ValueError, match=r"regime must be one of \('scheduled', 'teacher'\)"):
+        default_train_config("billiard", "gru", regime="teachers")
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="p_min"):
         tiny_config(p_min=1.5)
