@@ -13,8 +13,10 @@ ODE and did not release it, so this one is our own MuJoCo scene (:func:`scene_xm
   "low rolling friction": the speed decays as exp(-t * 0.02 / 0.17), i.e. by 21% over a 2 s
   sequence, smoothly and monotonically.
 - Cushions are elastic: ball-cushion contacts are explicit pairs with a direct-form
-  ``solref`` (stiffness 1e5, damping 6), measured restitution ~0.98 (tests pin >= 0.95) and a
-  contact of ~5 timesteps (10 ms, under one observation step).
+  ``solref`` (stiffness 1e5, damping 6) and last ~5 timesteps (10 ms, under one observation
+  step). The restitution depends on where the contact starts within a 2 ms step: measured
+  0.948-1.0005 over 20 contact timings at 0.3-2 m/s (tests pin [0.94, 1.01]; >= 0.95 and angle
+  out = angle in within 1 degree for the fixed 30 and 45 degree shots of the tests).
 - Six pockets: the cloth is five boxes that leave square openings (side :data:`POCKET` = 0.1 m)
   at the four corners and 0.2 m wide openings in the middle of the long cushions. A ball whose
   centre passes over an opening falls (gravity) 0.1 m into a cavity closed by the cloth boxes'
@@ -22,9 +24,10 @@ ODE and did not release it, so this one is our own MuJoCo scene (:func:`scene_xm
   once the ball's centre is below the cloth by more than its radius.
 - One observation step is :data:`SUBSTEPS` = 20 MuJoCo steps of 2 ms (0.04 s), so a 50-step
   sequence lasts 2 s. Shots start at least 0.15 m inside the cushions in a uniform direction
-  with a speed in :data:`SPEED_RANGE` = [0.25, 2.0) m/s: 0.5-4 m of travel, which gives 0-4
-  cushion collisions per sequence (measured: 11% none, 34% one, 33% two, 18% three, 5% four)
-  and a ball pocketed in about 30% of the sequences.
+  with a speed in :data:`SPEED_RANGE` = [0.25, 2.0) m/s: 0.5-4 m of travel. Measured on the
+  12.8k training sequences of ``gatelord generate --task billiard``: 0 / 1 / 2 / 3 / 4 / more
+  cushion collisions in 14 / 29 / 25 / 18 / 9 / 5% of the sequences, the ball pocketed in 27%
+  (16% in the slowest speed bin, 35% in the fastest).
 
 ## Observation, events
 Observation: the ball position scaled into [-1, 1]^2 (x / 1.0, y / 0.5). ``info``: the
@@ -194,7 +197,7 @@ def simulate(position: np.ndarray, velocity: np.ndarray, steps: int = STEPS,
     qpos = np.empty((n, steps + 1, 3))
     qvel = np.empty((n, steps + 1, 3))
     touch = np.zeros((n, steps + 1), dtype=bool)
-    z_sub = np.empty((n, sub + 1))
+    pocketed = np.zeros((n, steps + 1), dtype=bool)
     for start in range(0, n, chunk):
         sl = slice(start, min(start + chunk, n))
         init = _initial_states(model, position[sl], velocity[sl])
@@ -202,11 +205,10 @@ def simulate(position: np.ndarray, velocity: np.ndarray, steps: int = STEPS,
         full = np.concatenate([init[:, None], state], axis=1)  # [n, sub + 1, nstate]
         q = full[:, :, 1:4]  # the state vector: time, qpos (3), qvel (3), ...
         qpos[sl], qvel[sl] = q[:, ::SUBSTEPS], full[:, ::SUBSTEPS, 4:7]
-        z_sub[sl] = q[:, :, 2]
         contact = (sensor > 0).any(axis=-1)  # [n, sub]: after each MuJoCo step
-        pocketed_sub, on_table = _events(z_sub[sl, 1:], contact)
+        pocketed_sub, on_table = _events(q[:, 1:, 2], contact)  # as the env, per MuJoCo step
         touch[sl, 1:] = on_table.reshape(-1, steps, SUBSTEPS).any(axis=-1)
-    pocketed = np.maximum.accumulate(qpos[:, :, 2] < -BALL_RADIUS, axis=1)
+        pocketed[sl, 1:] = pocketed_sub[:, SUBSTEPS - 1 :: SUBSTEPS]
     return {
         "obs": to_obs(qpos[:, :, :2]),
         "position": qpos[:, :, :2].astype(np.float32),
@@ -278,6 +280,7 @@ class BilliardBallEnv(gym.Env):
         state = _initial_states(self.model, position, velocity)[0]
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_setState(self.model, self.data, state, _STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)  # geom poses for render() before a step
         self._pocketed = self._collision = False
         self._started = True
         return self._obs(), self._info()

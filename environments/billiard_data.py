@@ -10,7 +10,9 @@ Balance: the speed range :data:`environments.billiard.SPEED_RANGE` is cut into
 a bin). In every bin at least :data:`POCKET_MIN_FRACTION` = 15% of the sequences end pocketed:
 candidates are simulated in chunks and a non-pocketed one is accepted only while the bin still
 has room for its pocket quota (above the quota the rate is the natural one, ~27% overall).
-Every step is independent of any action, so candidates run through ``mujoco.rollout`` with one
+A bin whose quota needs more than :data:`MAX_CANDIDATES_PER_SEQUENCE` shots per sequence
+fails with a :class:`~environments.datasets.DatasetError` (a scene whose pockets the ball
+cannot drop into never fills it). Every step is independent of any action, so candidates run through ``mujoco.rollout`` with one
 thread per CPU (``benchmarks/bench_billiard_data.py`` measures it against a Python loop and a
 Ray pool). Each split draws from its own child seed of ``seed``; the folder appears only when
 complete (:func:`environments.datasets.staged_folder`).
@@ -39,6 +41,7 @@ SPLITS = dsets.SPLITS
 DEFAULT_SIZES = (12800, 3200, 3200)
 SPEED_BINS = 4
 POCKET_MIN_FRACTION = 0.15
+MAX_CANDIDATES_PER_SEQUENCE = 50  # a bin that needs more shots than this per sequence fails
 EVENTS = ("collision", "pocketed")
 
 Progress = Callable[[int, int], None]
@@ -97,10 +100,17 @@ def generate_split(config: BilliardDataConfig, size: int, seed: int,
     parts, done = [], 0
     for b in range(config.speed_bins):
         kept: list[dict[str, np.ndarray]] = []
-        n_pocketed = n_other = 0
+        n_pocketed = n_other = drawn = 0
         while n_pocketed + n_other < per_bin:
+            if drawn > MAX_CANDIDATES_PER_SEQUENCE * per_bin:
+                raise dsets.DatasetError(
+                    f"speed bin {b} ({edges[b]:.2f}-{edges[b + 1]:.2f} m/s): {n_pocketed} of "
+                    f"{drawn} shots pocketed, the quota needs {quota} of {per_bin}; lower "
+                    f"pocket_min (got {config.pocket_min}) or check the scene's pockets"
+                )
             # about twice what is missing, so small splits do not simulate whole chunks
             c = min(config.chunk, max(64, 2 * (per_bin - n_pocketed - n_other)))
+            drawn += c
             speeds = rng.uniform(edges[b], edges[b + 1], size=c)
             position, velocity = bb.sample_shots(rng, c, speeds)
             chunk = bb.simulate(position, velocity, config.steps, config.threads)

@@ -22,6 +22,7 @@ def test_check_env_without_warnings(env_id):
 
 @pytest.mark.parametrize("env_id", IDS)
 def test_same_seed_and_actions_give_identical_trajectories(env_id):
+    # with BilliardBall-v0's (0,)-shaped action space the uniform actions are empty arrays
     def run():
         env = gym.make(env_id)
         obs, info = env.reset(seed=11)
@@ -51,7 +52,9 @@ def test_bad_actions_raise_value_error_naming_shape_and_bounds(env_id, bad):
     bad = np.asarray(bad, dtype=np.float64)
     if bad.ndim == 1 and bad.shape[0] == 3 and dim == 2:
         bad = bad[:2]
-    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+    # BilliardBall-v0 has no actions (shape (0,)): every non-empty action is the wrong shape
+    match = "no actions" if dim == 0 else r"\[-1, 1\]"
+    with pytest.raises(ValueError, match=match):
         env.step(bad)
 
 

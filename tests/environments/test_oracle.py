@@ -134,4 +134,4 @@ def test_rrc_oracle_state_none_starts_without_control():
 
 
 def test_env_ids_registered():
-    assert set(environments.ENV_IDS) == {"rrc", "shepherd", "fetch"}
+    assert set(environments.ENV_IDS) == {"rrc", "shepherd", "fetch", "billiard"}
