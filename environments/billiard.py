@@ -87,8 +87,10 @@ def scene_xml() -> str:
         y0, y1 = sorted((sign * (h - p), sign * h))
         cloths += [cloth(f"cloth_{side}_west", -w + p, -p, y0, y1),
                    cloth(f"cloth_{side}_east", p, w - p, y0, y1)]
-    cushions = {"cushion_east": (w + c, 0.0, c, h + 2 * c), "cushion_west": (-w - c, 0.0, c, h + 2 * c),
-                "cushion_north": (0.0, h + c, w, c), "cushion_south": (0.0, -h - c, w, c)}
+    cushions = {  # name: centre x, y and half sizes x, y
+        "cushion_east": (w + c, 0.0, c, h + 2 * c), "cushion_west": (-w - c, 0.0, c, h + 2 * c),
+        "cushion_north": (0.0, h + c, w, c), "cushion_south": (0.0, -h - c, w, c),
+    }  # fmt: skip
     bodies = "".join(
         f'<body name="{n}" pos="{x} {y} 0"><geom name="{n}" class="cushion" size="{sx} {sy} '
         f'{depth}"/><site name="{n}" type="box" size="{sx + 0.005} {sy + 0.005} {depth + 0.005}" '
@@ -135,8 +137,10 @@ def load_model() -> mujoco.MjModel:
 
 def sample_shots(rng: np.random.Generator, n: int,
                  speeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Random shots: positions uniform :data:`START_MARGIN` inside the cushions, uniform
-    directions, speeds uniform in :data:`SPEED_RANGE` (or the given ``speeds`` [N]).
+    """Random shots: positions, directions and speeds.
+
+    Positions are uniform :data:`START_MARGIN` inside the cushions, directions uniform, speeds
+    uniform in :data:`SPEED_RANGE` (or the given ``speeds`` [N]).
 
     Returns:
         (position [N, 2], velocity [N, 2]) in m and m/s, float64.
@@ -180,7 +184,8 @@ def simulate(position: np.ndarray, velocity: np.ndarray, steps: int = STEPS,
     """Roll out N shots with ``mujoco.rollout`` (no actions: every shot is independent).
 
     Args:
-        position, velocity: [N, 2] initial ball positions (m) and velocities (m/s).
+        position: [N, 2] initial ball positions (m).
+        velocity: [N, 2] initial velocities (m/s).
         steps: observation steps T (each :data:`SUBSTEPS` MuJoCo steps).
         threads: rollout threads (default: the CPUs of this process).
         chunk: shots per rollout call (bounds the memory of the per-substep states).
