@@ -14,8 +14,8 @@ A bin whose quota needs more than :data:`MAX_CANDIDATES_PER_SEQUENCE` shots per 
 fails with a :class:`~environments.datasets.DatasetError` (a scene whose pockets the ball
 cannot drop into never fills it). Every step is independent of any action, so candidates run
 through ``mujoco.rollout`` with one thread per CPU (``benchmarks/bench_billiard_data.py``
-measures it against a Python loop and a Ray pool). Each split draws from its own child seed of ``seed``; the folder appears only when
-complete (:func:`environments.datasets.staged_folder`).
+measures it against a Python loop and a Ray pool). Each split draws from its own child seed
+of ``seed``; the folder appears only when complete (:func:`environments.datasets.staged_folder`).
 
 CLI: ``gatelord generate --task billiard --out data/billiard``.
 
