@@ -10,15 +10,16 @@ from world_models.checkpoint import load_checkpoint
 ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
 FETCH_POLICY = ROOT / "fetch-policy.pt"  # the Fetch data policy, not a world model
 CHECKPOINTS = sorted(p for p in ROOT.glob("*.pt") if p != FETCH_POLICY)
-TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3), "fetch": (11, 4)}
+TASK_DIMS = {"rrc": (4, 2), "shepherd": (7, 3), "fetch": (11, 4), "billiard": (2, 0)}
 MODELS = ("gatelord", "gru", "lstm", "elman")
 
 
 def test_the_bundled_set_is_complete():
     names = {p.stem for p in CHECKPOINTS}
-    expected = {f"{t}-{m}" for t in TASK_DIMS for m in MODELS}
+    expected = {f"{t}-{m}" for t in ("rrc", "shepherd", "fetch") for m in MODELS}
     diverse = {"fetch-diverse-gatelord", "fetch-diverse-gru"}  # D.8 models, for planning Fetch
-    assert expected | {"rrc-gatelord-paper"} | diverse == names
+    billiard = {"billiard-gatelord"}  # make billiard-checkpoint (issue 13)
+    assert expected | {"rrc-gatelord-paper"} | diverse | billiard == names
     assert FETCH_POLICY.is_file()
 
 
@@ -41,12 +42,29 @@ def test_bundled_checkpoint_loads_and_rolls_out(path):
     obs_dim, act_dim = TASK_DIMS[task]
     model, info = load_checkpoint(path, task=task, obs_dim=obs_dim, act_dim=act_dim)
     assert info["model_type"] == model.config.model_type == model_type
-    # Fetch: one-layer cells on the grasp set (D.7), 3 layers on the diverse set (D.8)
-    assert model.config.num_layers == (3 if "diverse" in parts else 1)
+    # Fetch: one-layer cells on the grasp set (D.7), 3 layers on the diverse set (D.8); Billiard
+    # 3 layers (B.1)
+    assert model.config.num_layers == (3 if "diverse" in parts or task == "billiard" else 1)
     k = model.config.init_steps
     state = model.observe(torch.zeros(k, obs_dim), torch.zeros(k - 1, act_dim))
     out = model.rollout(torch.zeros(obs_dim), torch.zeros(3, 5, act_dim), state)
     assert out.obs.shape == (3, 5, obs_dim) and torch.isfinite(out.obs).all()
+
+
+def test_bundled_billiard_checkpoint_predicts_better_than_holding_still(tmp_path):
+    """The Billiard GateL0RD beats the constant-position guess on fresh shots (MSE 0.35)."""
+    from environments.billiard_data import BilliardDataConfig, generate_billiard_dataset
+    from environments.datasets import load_split
+    from world_models.data import SequenceData
+    from world_models.evaluate import autoregressive_scores
+
+    out = generate_billiard_dataset(BilliardDataConfig(sizes=(4, 4, 64), seed=123, threads=1),
+                                    tmp_path / "billiard")
+    data = SequenceData.from_arrays(load_split(out, "test"))
+    model, _ = load_checkpoint(ROOT / "billiard-gatelord.pt", task="billiard")
+    hold = (data.obs[:, 2:] - data.obs[:, 1:2]).square().mean().item()
+    mse = autoregressive_scores(model.eval(), data)["mse"]
+    assert mse < 0.25 * hold, (mse, hold)
 
 
 @pytest.mark.parametrize("name", ["fetch-gatelord", "fetch-diverse-gatelord", "fetch-diverse-gru"])
