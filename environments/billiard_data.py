@@ -162,18 +162,11 @@ def generate_billiard_dataset(config: BilliardDataConfig, out: str | Path,
     """
     start = time.perf_counter()
     with dsets.staged_folder(out) as tmp:
-        seeds = np.random.SeedSequence(config.seed).generate_state(len(SPLITS)).tolist()
-        total, done, stats = sum(config.sizes), 0, {}
-        for split, size, seed in zip(SPLITS, config.sizes, seeds, strict=True):
-
-            def split_progress(n, _size, _done=done):
-                if progress is not None:
-                    progress(_done + n, total)
-
-            arrays = generate_split(config, size, seed, split_progress)
-            np.savez(tmp / f"{split}.npz", **arrays)
-            stats[split] = split_statistics(arrays, config.speed_bins)
-            done += size
+        stats = dsets.write_splits(
+            tmp, config.sizes, config.seed,
+            lambda size, seed, on: generate_split(config, size, seed, on),
+            lambda arrays: split_statistics(arrays, config.speed_bins), progress,
+        )  # fmt: skip
         meta = {
             "format_version": dsets.FORMAT_VERSION,
             "task": "billiard",

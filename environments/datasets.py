@@ -485,6 +485,44 @@ def staged_folder(out: str | Path) -> Iterator[Path]:
         raise
 
 
+def write_splits(
+    folder: Path,
+    sizes: tuple[int, int, int],
+    seed: int,
+    generate: Callable[[int, int, Progress], dict[str, np.ndarray]],
+    statistics: Callable[[dict[str, np.ndarray]], dict],
+    progress: Progress | None = None,
+) -> dict[str, dict]:
+    """Generate and write ``train/val/test.npz`` into ``folder``.
+
+    Each split draws from its own child seed of ``seed``.
+
+    Args:
+        folder: where the split files go (e.g. the folder of :func:`staged_folder`).
+        sizes: sequences per split.
+        seed: the dataset's seed.
+        generate: ``(size, split_seed, progress) -> arrays`` of one split.
+        statistics: ``arrays -> dict`` stored per split in ``meta.json``.
+        progress: called with (sequences done over all splits, total).
+
+    Returns:
+        {split: statistics}.
+    """
+    seeds = np.random.SeedSequence(seed).generate_state(len(SPLITS)).tolist()
+    total, done, stats = sum(sizes), 0, {}
+    for split, size, split_seed in zip(SPLITS, sizes, seeds, strict=True):
+
+        def split_progress(n, _size, _done=done):
+            if progress is not None:
+                progress(_done + n, total)
+
+        arrays = generate(size, split_seed, split_progress)
+        np.savez(folder / f"{split}.npz", **arrays)
+        stats[split] = statistics(arrays)
+        done += size
+    return stats
+
+
 def generate_dataset(
     config: GenerateConfig, out: str | Path, progress: Progress | None = None
 ) -> Path:
@@ -498,19 +536,11 @@ def generate_dataset(
         The dataset folder.
     """
     with staged_folder(out) as tmp:
-        seeds = np.random.SeedSequence(config.seed).generate_state(len(SPLITS)).tolist()
-        total, done = sum(config.sizes), 0
-        stats = {}
-        for split, size, seed in zip(SPLITS, config.sizes, seeds, strict=True):
-
-            def split_progress(n, _size, _done=done):
-                if progress is not None:
-                    progress(_done + n, total)
-
-            arrays = generate_split(config, size, seed, split_progress)
-            np.savez(tmp / f"{split}.npz", **arrays)
-            stats[split] = split_statistics(config.task, arrays)
-            done += size
+        stats = write_splits(
+            tmp, config.sizes, config.seed,
+            lambda size, seed, on: generate_split(config, size, seed, on),
+            lambda arrays: split_statistics(config.task, arrays), progress,
+        )  # fmt: skip
         obs_dim, act_dim = OBS_DIMS[config.task]
         meta = {
             "format_version": FORMAT_VERSION,

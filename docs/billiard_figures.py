@@ -1,0 +1,123 @@
+"""Billiard Ball figures from the sweep (supplement Fig. 16, 17):
+``python docs/billiard_figures.py [--sweep runs/sweeps/billiard] [--seed 0]``.
+
+Writes, into docs/:
+
+* ``billiard-trajectory.png`` - one test sequence predicted autoregressively by GateL0RD
+  (lambda 1e-3 and 1e-2), GRU and LSTM: real positions, the two given inputs, the predictions
+  and the inputs at which a gate opened (Fig. 16a);
+* ``billiard-latents.png`` - the latent states h_t - h_0 of the same sequence under filtering
+  (real inputs), for GateL0RD at every lambda of the sweep and for GRU and LSTM, with the
+  cushion collisions dashed (Fig. 16b, 16d);
+* ``billiard-dims-vs-lambda.png`` - latent dimensions that change per test sequence against
+  lambda, mean and range over the seeds (Fig. 17, final values).
+
+Only cells that exist are drawn. The sequence is the first test sequence with at least two
+collisions that stays on the table (``gatelord evaluate --plots`` picks the same one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from environments.datasets import load_split  # noqa: E402
+from world_models.checkpoint import load_checkpoint  # noqa: E402
+from world_models.data import SequenceData  # noqa: E402
+from world_models.evaluate import predict  # noqa: E402
+from world_models.plots import plot_trajectory  # noqa: E402
+
+OUT = Path(__file__).parent
+LAMBDAS = {"lambda0": 0.0, "base": 1e-3, "lambda1e-2": 1e-2, "lambda1e-1": 1e-1}
+
+
+def example(data: SequenceData) -> int:
+    onsets = data.event_onsets("collision").sum(dim=1)
+    on_table = ~data.event("pocketed")[:, -1]
+    return int(((onsets >= 2) & on_table).nonzero()[0])
+
+
+def load(sweep: Path, model: str, variant: str, seed: int):
+    path = sweep / f"billiard-{model}-{variant}-s{seed}" / "model.pt"
+    return load_checkpoint(path, task="billiard")[0].eval() if path.is_file() else None
+
+
+def latents_figure(models: dict[str, torch.nn.Module], data: SequenceData, index: int) -> Path:
+    seq = data.subset([index])
+    onsets = np.flatnonzero(seq.event_onsets("collision")[0].numpy()) + 1
+    fig, axes = plt.subplots(len(models), 1, figsize=(7.5, 1.9 * len(models)), sharex=True,
+                             layout="constrained", squeeze=False)
+    for ax, (label, model) in zip(axes[:, 0], models.items(), strict=True):
+        pred = predict(model, seq, teacher_prob=1.0)
+        h = torch.cat([pred.latent0[:, None], pred.latent], dim=1)[0].numpy()  # [T + 1, L]
+        h = h - h[:1]
+        for dim in range(h.shape[1]):
+            (line,) = ax.plot(h[:, dim], lw=1.2)
+            if pred.gates is not None:
+                opened = np.flatnonzero(pred.gates[0, :, dim].numpy() > 0) + 1
+                ax.plot(opened, h[opened, dim], "o", ms=2.5, color=line.get_color())
+        for step in onsets:
+            ax.axvline(step, color="k", ls="--", lw=0.8)
+        ax.set_ylabel("h_t - h_0", fontsize=8)
+        ax.set_title(label, fontsize=9)
+    axes[-1, 0].set_xlabel(f"time step (test sequence {index}; dashed: cushion collision, "
+                           "dots: gate open)")
+    path = OUT / "billiard-latents.png"
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def dims_figure(sweep: Path) -> Path | None:
+    points: dict[float, list[float]] = {}
+    for variant, lam in LAMBDAS.items():
+        for cell in sorted(sweep.glob(f"billiard-gatelord-{variant}-s*")):
+            result = cell / "eval.json"
+            if result.is_file():
+                latent = json.loads(result.read_text())["splits"]["test"]["latent"]
+                points.setdefault(lam, []).append(latent["dims_changed_per_sequence"])
+    if not points:
+        return None
+    fig, ax = plt.subplots(figsize=(4.6, 3.2), layout="constrained")
+    xs = list(range(len(points)))
+    for x, (_, values) in zip(xs, sorted(points.items()), strict=True):
+        ax.bar(x, np.mean(values), color="#4a7ebb")
+        ax.plot([x] * len(values), values, "k.", ms=6)
+    ax.set_xticks(xs, [f"{lam:g}" for lam in sorted(points)])
+    ax.set_xlabel("lambda")
+    ax.set_ylabel("latent dims changed / sequence")
+    ax.set_ylim(0, 8)
+    ax.set_title("GateL0RD, Billiard test set (bar: mean, dots: seeds)", fontsize=9)
+    path = OUT / "billiard-dims-vs-lambda.png"
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sweep", type=Path, default=Path("runs/sweeps/billiard"))
+    parser.add_argument("--data", type=Path, default=Path("data/billiard"))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    data = SequenceData.from_arrays(load_split(args.data, "test"))
+    index = example(data)
+    rows = [("gatelord", v, f"GateL0RD, lambda {lam:g}") for v, lam in LAMBDAS.items()]
+    rows += [("gru", "base", "GRU"), ("lstm", "base", "LSTM")]
+    models = {label: m for model, variant, label in rows
+              if (m := load(args.sweep, model, variant, args.seed)) is not None}
+    print("wrote", latents_figure(models, data, index))
+    chosen = {k: v for k, v in models.items() if k in (
+        "GateL0RD, lambda 0.001", "GateL0RD, lambda 0.01", "GRU", "LSTM")}
+    print("wrote", plot_trajectory(chosen, data, index, OUT / "billiard-trajectory.png"))
+    print("wrote", dims_figure(args.sweep))
+
+
+if __name__ == "__main__":
+    main()
