@@ -26,8 +26,8 @@ ODE and did not release it, so this one is our own MuJoCo scene (:func:`scene_xm
   sequence lasts 2 s. Shots start at least 0.15 m inside the cushions in a uniform direction
   with a speed in :data:`SPEED_RANGE` = [0.25, 2.0) m/s: 0.5-4 m of travel. Measured on the
   12.8k training sequences of ``gatelord generate --task billiard``: 0 / 1 / 2 / 3 / 4 / more
-  cushion collisions in 14 / 29 / 25 / 18 / 9 / 5% of the sequences, the ball pocketed in 27%
-  (16% in the slowest speed bin, 35% in the fastest).
+  cushion collisions in 13.7 / 37.5 / 27.1 / 16.6 / 4.9 / 0.2% of the sequences, the ball
+  pocketed in 27% (16% in the slowest speed bin, 35% in the fastest).
 
 ## Observation, events
 Observation: the ball position scaled into [-1, 1]^2 (x / 1.0, y / 0.5). ``info``: the

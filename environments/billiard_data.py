@@ -142,7 +142,8 @@ def generate_split(config: BilliardDataConfig, size: int, seed: int,
 def split_statistics(arrays: dict[str, np.ndarray], bins: int = SPEED_BINS) -> dict:
     """Balance and event statistics of one split (stored in ``meta.json``)."""
     pocketed = arrays["pocketed"][:, -1]
-    collisions = arrays["collision"].sum(axis=1)
+    flags = arrays["collision"]  # a contact can span two steps: count its onsets
+    collisions = (flags[:, 1:] & ~flags[:, :-1]).sum(axis=1)
     return {
         "pocketed_fraction": float(pocketed.mean()),
         "speed_bin_counts": np.bincount(arrays["speed_bin"], minlength=bins).tolist(),
