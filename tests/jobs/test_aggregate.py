@@ -112,6 +112,33 @@ def test_sweep_tables_from_hand_made_cells(tmp_path):
     assert "## Planning" in tables.markdown and "| rrc | gru | icem |" in tables.markdown
 
 
+def test_latent_and_gate_columns_only_where_some_row_has_them(tmp_path):
+    folder = tmp_path / "sweep"
+    for seed, (dims, openings) in enumerate([(2.0, 10.0), (4.0, 20.0)]):
+        name = _cell(folder, "billiard", "gatelord", "base", seed, test=1.0, hits=0.9, fa=0.1)
+        path = folder / name / "eval.json"
+        result = json.loads(path.read_text())
+        result["splits"]["test"]["latent"] = {"dims_changed_per_sequence": dims}
+        result["splits"]["test"]["gates"]["openings_per_sequence"] = openings
+        path.write_text(json.dumps(result))
+    _cell(folder, "billiard", "gru", "base", 0, test=2.0)
+    tables = sweep_tables(folder)
+    rows = {r.model: r for r in tables.eval_rows}
+    assert rows["gatelord"].dims_changed.mean == pytest.approx(3.0)
+    assert rows["gatelord"].dims_changed.std == pytest.approx(math.sqrt(2.0))
+    assert rows["gatelord"].gate_openings.mean == pytest.approx(15.0)
+    assert rows["gru"].dims_changed is None and rows["gru"].gate_openings is None
+    md = tables.written["eval_md"].read_text()
+    assert md.splitlines()[0].endswith("| latent dims changed / seq | gate openings / seq |")
+    assert "| 0.900 ± 0.000 [0.900, 0.900] | 0.100 ± 0.000 [0.100, 0.100] | 3.00 ± 1.41" in md
+    assert md.splitlines()[-1].endswith("| - | - | - | - |")  # gru: no gates, no latent record
+    # without any such record the table keeps its nine columns
+    plain = tmp_path / "plain"
+    _cell(plain, "rrc", "gru", "base", 0, test=2.0)
+    header = sweep_tables(plain).written["eval_md"].read_text().splitlines()[0]
+    assert header.endswith("| gate hits | gate false alarms |")
+
+
 def test_stale_cells_are_left_out_and_reported(tmp_path, capsys):
     folder = tmp_path / "sweep"
     a = _cell(folder, "rrc", "gru", "base", 0, test=1.0, cell_hash="new")
