@@ -3,7 +3,8 @@
 Usage::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world_models.py [--repeats 8]
-        [--rounds 6] [--tasks rrc shepherd fetch fetch-diverse] [--scaling] [--no-rollout]
+        [--rounds 6] [--tasks rrc shepherd fetch fetch-diverse billiard] [--scaling]
+        [--no-rollout]
         [--compile]
 
 Training step = forward + backward + grad-norm clipping (0.1) + Adam step (eps 1e-4; the same
@@ -44,7 +45,8 @@ from world_models.train import clip_and_step, default_train_config, make_optimiz
 B, N, H = 128, 256, 100
 # benchmark name -> (task, dataset, T): the sizes default_model_config gives for that data
 SIZES = {"rrc": ("rrc", None, 49), "shepherd": ("shepherd", None, 99),
-         "fetch": ("fetch", "grasp", 24), "fetch-diverse": ("fetch", "diverse", 49)}
+         "fetch": ("fetch", "grasp", 24), "fetch-diverse": ("fetch", "diverse", 49),
+         "billiard": ("billiard", None, 49)}
 STEPS = {name: steps for name, (_, _, steps) in SIZES.items()}
 SCALING = ("rrc", "shepherd")  # --scaling compares these two tasks' sizes at T=49 and T=99
 FUSED = ("gatelord", "lstm", "gru", "elman")  # model types with a fast path

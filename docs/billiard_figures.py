@@ -7,7 +7,8 @@ Writes, into docs/:
   (lambda 1e-3 and 1e-2), GRU and LSTM: real positions, the two given inputs, the predictions
   and the inputs at which a gate opened (Fig. 16a);
 * ``billiard-latents.png`` - the latent states h_t - h_0 of the same sequence under filtering
-  (real inputs), for GateL0RD at every lambda of the sweep and for GRU and LSTM, with the
+  (real inputs), for GateL0RD at every lambda of the sweep and for GRU, LSTM and the Elman RNN
+  (the 3-cell stacks' states of all layers: 24 dims; the LSTM's cell states), with the
   cushion collisions dashed (Fig. 16b, 16d);
 * ``billiard-dims-vs-lambda.png`` - latent dimensions that change per test sequence against
   lambda, mean and range over the seeds (Fig. 17, final values).
@@ -109,7 +110,7 @@ def main() -> None:
     data = SequenceData.from_arrays(load_split(args.data, "test"))
     index = example(data)
     rows = [("gatelord", v, f"GateL0RD, lambda {lam:g}") for v, lam in LAMBDAS.items()]
-    rows += [("gru", "base", "GRU"), ("lstm", "base", "LSTM")]
+    rows += [("gru", "base", "GRU"), ("lstm", "base", "LSTM"), ("elman", "base", "Elman RNN")]
     models = {label: m for model, variant, label in rows
               if (m := load(args.sweep, model, variant, args.seed)) is not None}
     print("wrote", latents_figure(models, data, index))
