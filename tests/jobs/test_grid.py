@@ -143,8 +143,8 @@ def test_unknown_task_or_model_lists_the_choices(rrc_data):
     ):
         expand_grid(spec_of([*base, "--tasks", "rrc", "--models", "gru,transformer"]))
     with pytest.raises(SweepError,
-                       match=r"unknown task 'billiard'; choose from rrc, shepherd, fetch"):
-        expand_grid(spec_of([*base, "--tasks", "billiard", "--models", "gru"]))
+                       match=r"unknown task 'pong'; choose from rrc, shepherd, fetch, billiard"):
+        expand_grid(spec_of([*base, "--tasks", "pong", "--models", "gru"]))
     with pytest.raises(SweepError, match=r"dataset .* is for task 'rrc', not 'fetch'"):
         expand_grid(spec_of([*base, "--tasks", "fetch", "--models", "gru"]))
     with pytest.raises(SweepError, match=r"no model type given"):
@@ -168,8 +168,8 @@ def test_bad_values_and_data_fail_before_running(tmp_path, rrc_data):
         expand_grid(spec_of([*base, "--data", str(tmp_path)]))
     with pytest.raises(SweepError, match=r"unknown planner 'mppi'"):
         expand_grid(spec_of([*base, *data, "--plan-episodes", "1", "--set", "planner='mppi'"]))
-    with pytest.raises(SweepError, match=r"--data 'billiard=x': unknown task 'billiard'"):
-        spec_of([*base, "--data", "billiard=x"])
+    with pytest.raises(SweepError, match=r"--data 'pong=x': unknown task 'pong'"):
+        spec_of([*base, "--data", "pong=x"])
 
 
 def test_per_task_data_and_seed_syntax(rrc_data):
