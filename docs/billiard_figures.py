@@ -11,7 +11,9 @@ Writes, into docs/:
   (the 3-cell stacks' states of all layers: 24 dims; the LSTM's cell states), with the
   cushion collisions dashed (Fig. 16b, 16d);
 * ``billiard-dims-vs-lambda.png`` - latent dimensions that change per test sequence against
-  lambda, mean and range over the seeds (Fig. 17, final values).
+  lambda, mean and range over the seeds (Fig. 17, final values);
+* ``billiard-regimes.png`` - autoregressive test MSE of every model type trained with
+  scheduled sampling and with teacher forcing, mean and seeds (Fig. 3a, final values).
 
 Only cells that exist are drawn. The sequence is the first test sequence with at least two
 collisions that stays on the table (``gatelord evaluate --plots`` picks the same one).
@@ -101,6 +103,32 @@ def dims_figure(sweep: Path) -> Path | None:
     return path
 
 
+def _test_mse(sweep: Path, model: str, variant: str) -> list[float]:
+    return [json.loads(p.read_text())["splits"]["test"]["mse"]
+            for p in sorted(sweep.glob(f"billiard-{model}-{variant}-s*/eval.json"))]
+
+
+def regimes_figure(sweep: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(6.0, 3.4), layout="constrained")
+    models = ("gatelord", "gru", "lstm", "elman")
+    for offset, variant, name, color in ((-0.2, "base", "scheduled sampling", "#4a7ebb"),
+                                         (0.2, "teacher", "teacher forcing", "#d9822b")):
+        for x, model in enumerate(models):
+            values = _test_mse(sweep, model, variant)
+            if values:
+                ax.bar(x + offset, np.mean(values), width=0.4, color=color,
+                       label=name if x == 0 else None)
+                ax.plot([x + offset] * len(values), values, "k.", ms=6)
+    ax.set_xticks(range(len(models)), ["GateL0RD", "GRU", "LSTM", "Elman RNN"])
+    ax.set_yscale("log")
+    ax.set_ylabel("autoregressive test MSE")
+    ax.set_title("Billiard Ball, 300 epochs (bar: mean, dots: seeds)", fontsize=9)
+    ax.legend(fontsize=8)
+    path = OUT / "billiard-regimes.png"
+    fig.savefig(path, dpi=100)
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sweep", type=Path, default=Path("runs/sweeps/billiard"))
@@ -118,6 +146,7 @@ def main() -> None:
         "GateL0RD, lambda 0.001", "GateL0RD, lambda 0.01", "GRU", "LSTM")}
     print("wrote", plot_trajectory(chosen, data, index, OUT / "billiard-trajectory.png"))
     print("wrote", dims_figure(args.sweep))
+    print("wrote", regimes_figure(args.sweep))
 
 
 if __name__ == "__main__":
