@@ -67,9 +67,6 @@ SPEED_RANGE = (0.25, 2.0)  # m/s, initial speed
 START_MARGIN = 0.15  # m: shots start this far inside the cushions
 STEPS = 50  # observation steps per sequence (supplement B.2)
 OBS_DIM, ACT_DIM = 2, 0
-CUSHIONS = ("cushion_east", "cushion_west", "cushion_north", "cushion_south")
-POCKETS = ((-1.0, -0.5), (-1.0, 0.5), (1.0, -0.5), (1.0, 0.5), (0.0, -0.5), (0.0, 0.5))
-"""Pocket mouths on the cushion line (m): the four corners and the two side pockets."""
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
@@ -173,9 +170,14 @@ def _initial_states(model: mujoco.MjModel, position: np.ndarray,
     return states
 
 
+def _dropped(qpos_z: np.ndarray | float) -> np.ndarray | bool:
+    """The ball's centre is below the cloth by more than its radius: it fell into a pocket."""
+    return qpos_z < -BALL_RADIUS
+
+
 def _events(qpos_z: np.ndarray, touch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per MuJoCo step: pocketed (sticky) and cushion contact on the table, both [..., n]."""
-    pocketed = np.maximum.accumulate(qpos_z < -BALL_RADIUS, axis=-1)
+    pocketed = np.maximum.accumulate(_dropped(qpos_z), axis=-1)
     return pocketed, touch & ~pocketed
 
 
@@ -206,12 +208,13 @@ def simulate(position: np.ndarray, velocity: np.ndarray, steps: int = STEPS,
     for start in range(0, n, chunk):
         sl = slice(start, min(start + chunk, n))
         init = _initial_states(model, position[sl], velocity[sl])
+        # state [n, sub, nstate] after each MuJoCo step: time, qpos (3), qvel (3), ...
         state, sensor = mj_rollout.rollout(model, datas, init, nstep=sub)
-        full = np.concatenate([init[:, None], state], axis=1)  # [n, sub + 1, nstate]
-        q = full[:, :, 1:4]  # the state vector: time, qpos (3), qvel (3), ...
-        qpos[sl], qvel[sl] = q[:, ::SUBSTEPS], full[:, ::SUBSTEPS, 4:7]
+        ends = state[:, SUBSTEPS - 1 :: SUBSTEPS]  # after each observation step
+        qpos[sl, 0], qvel[sl, 0] = init[:, 1:4], init[:, 4:7]
+        qpos[sl, 1:], qvel[sl, 1:] = ends[:, :, 1:4], ends[:, :, 4:7]
         contact = (sensor > 0).any(axis=-1)  # [n, sub]: after each MuJoCo step
-        pocketed_sub, on_table = _events(q[:, 1:, 2], contact)  # as the env, per MuJoCo step
+        pocketed_sub, on_table = _events(state[:, :, 3], contact)  # as the env, per MuJoCo step
         touch[sl, 1:] = on_table.reshape(-1, steps, SUBSTEPS).any(axis=-1)
         pocketed[sl, 1:] = pocketed_sub[:, SUBSTEPS - 1 :: SUBSTEPS]
     return {
@@ -308,7 +311,7 @@ class BilliardBallEnv(gym.Env):
         collision = False
         for _ in range(SUBSTEPS):
             mujoco.mj_step(self.model, self.data)
-            self._pocketed |= bool(self.data.qpos[2] < -BALL_RADIUS)
+            self._pocketed |= bool(_dropped(self.data.qpos[2]))
             collision |= bool((self.data.sensordata > 0).any()) and not self._pocketed
         self._collision = collision
         return self._obs(), 0.0, False, False, self._info()
