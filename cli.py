@@ -425,8 +425,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         write_json(result, args.json)
         logger.info("wrote %s", args.json)
+    from world_models.plots import example_sequences
+
     data = splits.get("generalization", splits["test"])
-    examples = _example_sequences(task, data, event)
+    examples = example_sequences(task, data, event)
     if args.plots:
         from world_models.plots import plot_latents, plot_training_curves, plot_trajectory
 
@@ -449,23 +451,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         path = record_predictions(model, data, examples, args.rerun)
         logger.info("wrote %s (open it with: rerun %s)", path, path)
     return 0
-
-
-def _example_sequences(task: str, data, event: str) -> list[int]:
-    """Example sequences for the plots and the recording.
-
-    Billiard: up to 4 with two or more collisions that stay on the table, then one without a
-    collision; other tasks: two with the event, one without.
-    """
-    if task == "billiard":
-        onsets = data.event_onsets("collision").sum(dim=1)
-        on_table = ~data.event("pocketed")[:, -1]
-        busy = ((onsets >= 2) & on_table).nonzero().flatten()[:4].tolist()
-        quiet = ((onsets == 0) & on_table).nonzero().flatten()[:1].tolist()
-        return (busy + quiet) or [0]
-    onset = data.event(event)[:, -1].nonzero().flatten()[:2].tolist()
-    quiet = (~data.event(event)[:, -1]).nonzero().flatten()[:1].tolist()
-    return (onset + quiet) or [0]
 
 
 # --- plan -----------------------------------------------------------------------------------

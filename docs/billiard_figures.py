@@ -16,7 +16,8 @@ Writes, into docs/:
   scheduled sampling and with teacher forcing, mean and seeds (Fig. 3a, final values).
 
 Only cells that exist are drawn. The sequence is the first test sequence with at least two
-collisions that stays on the table (``gatelord evaluate --plots`` picks the same one).
+collisions that stays on the table (``world_models.plots.example_sequences``, as ``gatelord
+evaluate --plots``).
 """
 
 from __future__ import annotations
@@ -30,52 +31,23 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 from environments.datasets import load_split  # noqa: E402
 from world_models.checkpoint import load_checkpoint  # noqa: E402
 from world_models.data import SequenceData  # noqa: E402
-from world_models.evaluate import predict  # noqa: E402
-from world_models.plots import plot_trajectory  # noqa: E402
+from world_models.plots import (  # noqa: E402
+    example_sequences,
+    plot_latents_by_model,
+    plot_trajectory,
+)
 
 OUT = Path(__file__).parent
 LAMBDAS = {"lambda0": 0.0, "base": 1e-3, "lambda1e-2": 1e-2, "lambda1e-1": 1e-1}
 
 
-def example(data: SequenceData) -> int:
-    onsets = data.event_onsets("collision").sum(dim=1)
-    on_table = ~data.event("pocketed")[:, -1]
-    return int(((onsets >= 2) & on_table).nonzero()[0])
-
-
 def load(sweep: Path, model: str, variant: str, seed: int):
     path = sweep / f"billiard-{model}-{variant}-s{seed}" / "model.pt"
     return load_checkpoint(path, task="billiard")[0].eval() if path.is_file() else None
-
-
-def latents_figure(models: dict[str, torch.nn.Module], data: SequenceData, index: int) -> Path:
-    seq = data.subset([index])
-    onsets = np.flatnonzero(seq.event_onsets("collision")[0].numpy()) + 1
-    fig, axes = plt.subplots(len(models), 1, figsize=(7.5, 1.9 * len(models)), sharex=True,
-                             layout="constrained", squeeze=False)
-    for ax, (label, model) in zip(axes[:, 0], models.items(), strict=True):
-        pred = predict(model, seq, teacher_prob=1.0)
-        h = torch.cat([pred.latent0[:, None], pred.latent], dim=1)[0].numpy()  # [T + 1, L]
-        h = h - h[:1]
-        for dim in range(h.shape[1]):
-            (line,) = ax.plot(h[:, dim], lw=1.2)
-            if pred.gates is not None:
-                opened = np.flatnonzero(pred.gates[0, :, dim].numpy() > 0) + 1
-                ax.plot(opened, h[opened, dim], "o", ms=2.5, color=line.get_color())
-        for step in onsets:
-            ax.axvline(step, color="k", ls="--", lw=0.8)
-        ax.set_ylabel("h_t - h_0", fontsize=8)
-        ax.set_title(label, fontsize=9)
-    axes[-1, 0].set_xlabel(f"time step (test sequence {index}; dashed: cushion collision, "
-                           "dots: gate open)")
-    path = OUT / "billiard-latents.png"
-    fig.savefig(path, dpi=100)
-    return path
 
 
 def dims_figure(sweep: Path) -> Path | None:
@@ -136,12 +108,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     data = SequenceData.from_arrays(load_split(args.data, "test"))
-    index = example(data)
+    index = example_sequences("billiard", data, "collision")[0]
     rows = [("gatelord", v, f"GateL0RD, lambda {lam:g}") for v, lam in LAMBDAS.items()]
     rows += [("gru", "base", "GRU"), ("lstm", "base", "LSTM"), ("elman", "base", "Elman RNN")]
     models = {label: m for model, variant, label in rows
               if (m := load(args.sweep, model, variant, args.seed)) is not None}
-    print("wrote", latents_figure(models, data, index))
+    print("wrote", plot_latents_by_model(models, data, index, OUT / "billiard-latents.png",
+                                         event="collision"))
     chosen = {k: v for k, v in models.items() if k in (
         "GateL0RD, lambda 0.001", "GateL0RD, lambda 0.01", "GRU", "LSTM")}
     print("wrote", plot_trajectory(chosen, data, index, OUT / "billiard-trajectory.png"))

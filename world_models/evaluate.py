@@ -28,11 +28,13 @@ __all__ = [
     "DEFAULT_WINDOWS",
     "SCHEMA_VERSION",
     "Prediction",
+    "autoregressive_inputs",
     "autoregressive_scores",
     "error_by_event_offset",
     "evaluate_model",
     "gate_event_table",
     "predict",
+    "relative_latents",
 ]
 
 SCHEMA_VERSION = 1
@@ -65,6 +67,38 @@ class Prediction(NamedTuple):
     """[S, T, L] gate activations Lambda_t (GateL0RD only, else None)."""
     latent0: Tensor | None
     """[S, L] initial latent h_0 (None where the model does not expose it)."""
+
+
+def autoregressive_inputs(obs: Tensor, pred_obs: Tensor, k: int) -> Tensor:
+    """What input t was in an autoregressive run: the real o_t for t < k, else o_hat_t.
+
+    Args:
+        obs: [S, T + 1, D] real observations.
+        pred_obs: [S, T, D] predictions o_hat_1 .. o_hat_T (``Prediction.pred_obs``).
+        k: the model's ``init_steps`` (the first k inputs are always real).
+
+    Returns:
+        [S, T, D].
+    """
+    return torch.cat([obs[:, :k], pred_obs[:, k - 1 : -1]], dim=1)
+
+
+def relative_latents(pred: Prediction) -> tuple[Tensor, str, int]:
+    """Latent states relative to the first one, for plots (supplement Fig. 16, 21).
+
+    Returns:
+        (latent [S, T', L], reference, first): h_0 .. h_T - h_0 at steps 0 .. T where the model
+        exposes h_0 (``reference`` "h_0", ``first`` 0), else h_1 .. h_T - h_1 at steps 1 .. T.
+
+    Raises:
+        ValueError: if the prediction has no latent states.
+    """
+    if pred.latent is None:
+        raise ValueError("relative_latents: the model has no latent state")
+    if pred.latent0 is not None:
+        latent = torch.cat([pred.latent0.unsqueeze(1), pred.latent], dim=1)  # [S, T + 1, L]
+        return latent - latent[:, :1], "h_0", 0
+    return pred.latent - pred.latent[:, :1], "h_1", 1
 
 
 def _initial_latent(model: torch.nn.Module, obs: Tensor, actions: Tensor) -> Tensor | None:

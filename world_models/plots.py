@@ -19,11 +19,13 @@ import numpy as np
 import torch
 
 from world_models.data import SequenceData
-from world_models.evaluate import predict
+from world_models.evaluate import autoregressive_inputs, predict, relative_latents
 
 __all__ = [
+    "example_sequences",
     "plot_generalization_vs_time",
     "plot_latents",
+    "plot_latents_by_model",
     "plot_trajectory",
     "plot_training_curves",
 ]
@@ -47,6 +49,45 @@ def _save(fig: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     return path
+
+
+def example_sequences(task: str, data: SequenceData, event: str) -> list[int]:
+    """Example sequences for latent plots and recordings (``gatelord evaluate --plots``).
+
+    Billiard: up to 4 with two or more collisions that stay on the table, then one without a
+    collision; other tasks: two with ``event`` on at the end, one without.
+    """
+    if task == "billiard":
+        onsets = data.event_onsets("collision").sum(dim=1)
+        on_table = ~data.event("pocketed")[:, -1]
+        busy = ((onsets >= 2) & on_table).nonzero().flatten()[:4].tolist()
+        quiet = ((onsets == 0) & on_table).nonzero().flatten()[:1].tolist()
+        return (busy + quiet) or [0]
+    onset = data.event(event)[:, -1].nonzero().flatten()[:2].tolist()
+    quiet = (~data.event(event)[:, -1]).nonzero().flatten()[:1].tolist()
+    return (onset + quiet) or [0]
+
+
+def _latent_panel(ax: Any, pred: Any, row: int, onsets: torch.Tensor | None,
+                  title: str) -> None:
+    """h_t - h_0 per dim of sequence ``row`` of ``pred``: gate openings as dots, onsets dashed."""
+    latent, reference, first = relative_latents(pred)
+    values = latent[row].numpy()  # [T', L]
+    steps = np.arange(first, first + values.shape[0])
+    for dim in range(values.shape[1]):
+        (line,) = ax.plot(steps, values[:, dim], lw=1.2, label=f"h{dim}")
+        if pred.gates is not None:
+            opened = np.flatnonzero(pred.gates[row, :, dim].numpy() > 0) + 1  # steps
+            ax.plot(opened, values[opened - first, dim], "o", ms=3, color=line.get_color())
+    if onsets is not None:
+        for step in np.flatnonzero(onsets[row].numpy()) + 1:
+            ax.axvline(step, color="k", ls="--", lw=1.0)
+    ax.set_ylabel(f"h_t - {reference}")
+    ax.set_title(title, fontsize=9)
+
+
+def _onsets(data: SequenceData, event: str | None) -> torch.Tensor | None:
+    return data.event_onsets(event) if event is not None and event in data.events else None
 
 
 def plot_latents(
@@ -87,30 +128,39 @@ def plot_latents(
         raise ValueError(
             f"plot_latents: model type {model.config.model_type!r} has no latent state"
         )
-    if pred.latent0 is not None:  # h_0 .. h_T at steps 0 .. T
-        latent = torch.cat([pred.latent0.unsqueeze(1), pred.latent], dim=1)  # [S, T + 1, L]
-        reference, first = "h_0", 0
-    else:  # the model does not expose h_0: h_1 .. h_T at steps 1 .. T, relative to h_1
-        latent, reference, first = pred.latent, "h_1", 1
-    latent = latent - latent[:, :1]
-    steps = np.arange(first, first + latent.shape[1])
-    onsets = subset.event_onsets(event) if event is not None and event in subset.events else None
+    onsets = _onsets(subset, event)
     fig, axes = _figure(len(indices), 1, 7.0, 2.2)
     for row, seq in enumerate(indices):
-        ax = axes[row, 0]
-        values = latent[row].numpy()  # [T + 1, L]
-        for dim in range(values.shape[1]):
-            (line,) = ax.plot(steps, values[:, dim], lw=1.2, label=f"h{dim}")
-            if pred.gates is not None:
-                opened = np.flatnonzero(pred.gates[row, :, dim].numpy() > 0) + 1  # steps
-                ax.plot(opened, values[opened - first, dim], "o", ms=3, color=line.get_color())
-        if onsets is not None:
-            for step in np.flatnonzero(onsets[row].numpy()) + 1:
-                ax.axvline(step, color="k", ls="--", lw=1.0)
-        ax.set_ylabel(f"h_t - {reference}")
-        ax.set_title(f"{model.config.model_type}, sequence {seq}", fontsize=9)
+        _latent_panel(axes[row, 0], pred, row, onsets,
+                      f"{model.config.model_type}, sequence {seq}")
     axes[-1, 0].set_xlabel("time step t (dashed: event onset, dots: gate open)")
     axes[0, 0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, path)
+
+
+def plot_latents_by_model(
+    models: dict[str, torch.nn.Module], data: SequenceData, index: int, path: Path, *,
+    event: str | None = None,
+) -> Path:
+    """Plots h_t - h_0 of one sequence under filtering, one panel per model (Fig. 16b, 16d).
+
+    Args:
+        models: label -> world model with a latent state.
+        data: split holding the sequence.
+        index: which sequence.
+        path: PNG to write.
+        event: event name to mark (e.g. "collision"), or None.
+
+    Returns:
+        ``path``.
+    """
+    seq = data.subset([int(index)])
+    onsets = _onsets(seq, event)
+    fig, axes = _figure(len(models), 1, 7.5, 1.9)
+    for ax, (label, model) in zip(axes[:, 0], models.items(), strict=True):
+        _latent_panel(ax, predict(model, seq, teacher_prob=1.0), 0, onsets, label)
+    axes[-1, 0].set_xlabel(f"time step (sequence {index}; dashed: {event} onset, dots: gate "
+                           "open)")
     return _save(fig, path)
 
 
@@ -146,7 +196,7 @@ def plot_trajectory(
         k = model.config.init_steps
         pred = predict(model, seq, teacher_prob=0.0)
         guess = pred.pred_obs[0].numpy()  # [T, 2]: o_hat_1 .. o_hat_T
-        inputs = np.concatenate([real[:k], guess[k - 1 : -1]])  # what input t was: [T, 2]
+        inputs = autoregressive_inputs(seq.obs, pred.pred_obs, k)[0].numpy()  # [T, 2]
         ax.add_patch(_rectangle((-1.0, -1.0), 2.0, 2.0))
         ax.plot(real[:, 0], real[:, 1], "o-", color="0.6", ms=3, lw=0.8, label="real")
         shade = np.linspace(0.3, 1.0, len(guess))

@@ -93,3 +93,23 @@ def test_per_sequence_dims_hand_computed():
     g = _gate_stats(gates, data, None, 0, 0)
     assert g["dims_opened_per_sequence"] == pytest.approx(1.0)  # (2 + 0) / 2
     assert g["openings_per_sequence"] == pytest.approx(1.5)  # inputs with any gate: 3 and 0
+
+
+def test_autoregressive_inputs_and_relative_latents_by_hand():
+    from world_models.evaluate import Prediction, autoregressive_inputs, relative_latents
+
+    obs = torch.arange(10.0).reshape(1, 5, 2)  # o_0 .. o_4
+    pred = -torch.arange(8.0).reshape(1, 4, 2)  # o_hat_1 .. o_hat_4
+    for k, expected in ((1, [obs[0, 0], pred[0, 0], pred[0, 1], pred[0, 2]]),
+                        (2, [obs[0, 0], obs[0, 1], pred[0, 1], pred[0, 2]])):
+        torch.testing.assert_close(autoregressive_inputs(obs, pred, k)[0], torch.stack(expected))
+    latent = torch.tensor([[[1.0, 2.0], [3.0, 2.0]]])  # h_1, h_2
+    with_h0 = Prediction(pred, latent, None, torch.tensor([[0.5, 2.0]]))
+    rel, reference, first = relative_latents(with_h0)
+    assert (reference, first) == ("h_0", 0)
+    torch.testing.assert_close(rel[0], torch.tensor([[0.0, 0.0], [0.5, 0.0], [2.5, 0.0]]))
+    rel, reference, first = relative_latents(with_h0._replace(latent0=None))
+    assert (reference, first) == ("h_1", 1)
+    torch.testing.assert_close(rel[0], torch.tensor([[0.0, 0.0], [2.0, 0.0]]))
+    with pytest.raises(ValueError, match="no latent state"):
+        relative_latents(with_h0._replace(latent=None))
