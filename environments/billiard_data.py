@@ -113,9 +113,9 @@ def generate_split(config: BilliardDataConfig, size: int, seed: int,
             drawn += c
             speeds = rng.uniform(edges[b], edges[b + 1], size=c)
             position, velocity = bb.sample_shots(rng, c, speeds)
-            chunk = bb.simulate(position, velocity, config.steps, config.threads)
-            chunk["initial_speed"] = speeds.astype(np.float32)
-            pocketed = chunk["pocketed"][:, -1]
+            shots = bb.simulate(position, velocity, config.steps, config.threads)
+            shots["initial_speed"] = speeds.astype(np.float32)
+            pocketed = shots["pocketed"][:, -1]
             take = np.zeros(c, dtype=bool)
             for i in range(c):  # in draw order, so acceptance follows the draws
                 if n_pocketed + n_other == per_bin:
@@ -124,10 +124,10 @@ def generate_split(config: BilliardDataConfig, size: int, seed: int,
                     take[i], n_pocketed = True, n_pocketed + 1
                 elif n_other < per_bin - quota:
                     take[i], n_other = True, n_other + 1
-            kept.append({k: v[take] for k, v in chunk.items()})
+            kept.append({k: v[take] for k, v in shots.items()})
             if progress is not None:
                 progress(done + n_pocketed + n_other, size)
-        part = {k: np.concatenate([c[k] for c in kept]) for k in kept[0]}
+        part = {k: np.concatenate([piece[k] for piece in kept]) for k in kept[0]}
         part["speed_bin"] = np.full(per_bin, b, dtype=np.int64)
         parts.append(part)
         done += per_bin
