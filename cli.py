@@ -1,4 +1,4 @@
-"""The ``gatelord`` command: generate | train | evaluate | plan | diagnose | table.
+"""The ``gatelord`` command: generate | train | evaluate | plan | diagnose | refine | table.
 
 Each subcommand parses flags, builds a config, seeds, and calls one library function; all of
 them can be called in-process as ``main([...])``. Exit codes: 0 success, 1 runtime failure,
@@ -535,6 +535,42 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- refine ---------------------------------------------------------------------------------
+def cmd_refine(args: argparse.Namespace) -> int:
+    """Collect planning episodes, replay the plans on the ground truth, fine-tune; repeat."""
+    from jobs.refine import RefineConfig, refine
+
+    _set_threads(args.threads)
+    config = RefineConfig(rounds=args.rounds, episodes=args.episodes, epochs=args.epochs,
+                          elites=args.elites, seed=args.seed)  # fmt: skip
+    bar = _progress_bar(config.rounds * (config.episodes + config.epochs),
+                        f"refine {args.task} {args.model.stem}", "it")  # fmt: skip
+    wins: dict[int, list[int]] = {}
+
+    def on_episode(r: int, _i: int, success: bool) -> None:
+        won = wins.setdefault(r, [0, 0])
+        won[0] += int(success)
+        won[1] += 1
+        bar.update(1)
+        bar.set_postfix(round=r, collected=f"{won[0]}/{won[1]}")
+
+    def on_epoch(r: int, p: dict) -> None:
+        bar.update(1)
+        val = "-" if p["val_mse"] is None else f"{p['val_mse']:.2e}"
+        bar.set_postfix(round=r, loss=f"{p['loss']:.2e}", val=val)
+
+    with bar:
+        summary = refine(args.task, args.model, args.data, args.out, config, work=args.work,
+                         population=args.population, iterations=args.iterations,
+                         on_episode=on_episode, on_epoch=on_epoch)  # fmt: skip
+    for r in summary["rounds"]:
+        print(f"round {r['round']}: collection {r['successes']}/{r['episodes']} succeeded, "
+              f"{r['sequences']} sequences; fine-tuned val MSE {r['val_mse']:.3e} "
+              f"(epoch {r['best_epoch']}), {r['seconds']:.0f} s")  # fmt: skip
+    print(f"refined checkpoint {summary['out']}")
+    return 0
+
+
 # --- table ----------------------------------------------------------------------------------
 def cmd_fetch_policy(args: argparse.Namespace) -> int:
     """Build the Fetch data policy and print its report."""
@@ -881,6 +917,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_diagnose)
+
+    p = sub.add_parser(
+        "refine",
+        help="fine-tune a world model on the situations its planner visits",
+        description="Beyond the paper (issue 9; jobs/refine.py): per round, plan --episodes "
+        "episodes with the current model, replay at every step the executed actions followed "
+        "by the best plan and --elites elites on the ground truth from the episode's start "
+        "(the data's thresholds), and fine-tune the model for --epochs epochs on the base "
+        "training split plus all replayed sequences so far (p at p_min). The rounds' data and "
+        "models go to --work; a rerun skips finished rounds. RRC and Shepherd.",
+    )
+    p.add_argument("--task", required=True, choices=("rrc", "shepherd"))
+    p.add_argument("--model", required=True, type=Path, help="checkpoint .pt to start from")
+    p.add_argument("--data", required=True, type=Path,
+                   help="dataset folder the model was trained on (train and val splits)")
+    p.add_argument("--out", required=True, type=Path, help="refined checkpoint .pt to write")
+    p.add_argument("--work", type=Path, default=None,
+                   help="folder of the rounds (default: OUT without suffix + '-refine')")
+    p.add_argument("--rounds", type=_positive_int, default=3, help="rounds (default 3)")
+    p.add_argument("--episodes", type=_positive_int, default=60,
+                   help="planning episodes collected per round (default 60)")
+    p.add_argument("--epochs", type=_positive_int, default=60,
+                   help="fine-tuning epochs per round (default 60)")
+    p.add_argument("--elites", type=_count, default=2,
+                   help="elites replayed per step besides the best plan (default 2)")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="collection plan seed base: round r plans env seeds (SEED + r) * 1000 + i "
+                   "(default 1000, away from the seeds evaluations use)")
+    p.add_argument("--population", type=_positive_int, default=None,
+                   help="collection planner candidates per iteration (default: the task's)")
+    p.add_argument("--iterations", type=_positive_int, default=None,
+                   help="collection planner iterations (default: the task's)")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser(
         "table",

@@ -25,6 +25,7 @@ import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import colorednoise
 import numpy as np
@@ -184,11 +185,15 @@ def shepherd_actions(c: int, steps: int, g: torch.Generator) -> torch.Tensor:
 
 # --- simulation ---------------------------------------------------------------------------
 def _simulate_rrc(config: GenerateConfig, c: int, g: torch.Generator) -> dict[str, torch.Tensor]:
-    sim = rrc.RRCSimulator()
     actions = rrc_actions(config.policy, c, config.steps, g)
-    state = sim.sample_initial(c, g)
+    return _run_rrc(rrc.RRCSimulator().sample_initial(c, g), actions)
+
+
+def _run_rrc(state: rrc.RRCState, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Step ``[C]`` RRC worlds through ``actions [C, T, 2]`` (the data's thresholds)."""
+    sim = rrc.RRCSimulator()
     obs, controlled = [sim.observe(state)], [state.controlled]
-    for t in range(config.steps):
+    for t in range(actions.shape[1]):
         state = sim.step(state, actions[:, t])
         obs.append(sim.observe(state))
         controlled.append(state.controlled)
@@ -227,21 +232,30 @@ def _simulate_shepherd(
     policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ):
     """Simulate C sequences; without ``state`` / ``policy`` the first version's i.i.d. data."""
-    sim = shp.ShepherdSimulator()
     if policy is None:
         actions = shepherd_actions(c, config.steps, g)
         state = sample_shepherd_initial(c, g, config.constant_speed)
+        policy = _fixed_policy(actions)
+    return _run_shepherd(state, policy, config.steps)
 
-        fixed = iter(actions.unbind(1))
 
-        def policy(_gate_open: torch.Tensor) -> torch.Tensor:
-            return next(fixed)
+def _fixed_policy(actions: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A policy that plays ``actions [C, T, A]`` step by step, whatever the state."""
+    fixed = iter(actions.unbind(1))
+    return lambda _gate_open: next(fixed)
+
+
+def _run_shepherd(
+    state: shp.ShepherdState, policy: Callable[[torch.Tensor], torch.Tensor], steps: int
+) -> dict[str, torch.Tensor]:
+    """Step ``[C]`` Shepherd worlds ``steps`` times under ``policy(gate_open) -> [C, 3]``."""
+    sim = shp.ShepherdSimulator()  # the data's thresholds, also for planning-start states
 
     def record(s):
         return s.gate_open, s.carried, s.caught, sim.visible(s)
 
     obs, events, taken = [sim.observe(state)], [record(state)], []
-    for _ in range(config.steps):
+    for _ in range(steps):
         taken.append(policy(state.gate_open))
         state = sim.step(state, taken[-1])
         obs.append(sim.observe(state))
@@ -250,6 +264,33 @@ def _simulate_shepherd(
     for i, name in enumerate(EVENTS["shepherd"]):
         out[name] = torch.stack([e[i] for e in events], 1)
     return out
+
+
+def replay(task: str, start: Any, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Ground-truth sequences of action sequences ``[C, T, A]`` from one start state.
+
+    ``start`` is a batch-1 simulator state (``env.unwrapped.get_state()``, e.g. a planning
+    start: Shepherd's agent at the right holding the cage). The worlds step with the data's
+    thresholds - not the planning env's enlarged radii - so the sequences come from the world
+    the datasets describe and can be trained on beside them (``jobs.refine``).
+
+    Returns:
+        ``obs [C, T+1, obs_dim]``, ``actions [C, T, A]`` and the task's event flags
+        ``[C, T+1]`` (:data:`EVENTS`), as :func:`generate_split` makes them (as tensors).
+
+    Raises:
+        ValueError: for a task without a torch simulator here or actions of the wrong shape.
+    """
+    if task not in TASKS:
+        raise ValueError(f"replay: task must be one of {TASKS}, got {task!r}")
+    act_dim = OBS_DIMS[task][1]
+    if actions.ndim != 3 or actions.shape[-1] != act_dim:
+        raise ValueError(f"replay: actions must be [C, T, {act_dim}], got {tuple(actions.shape)}")
+    c = actions.shape[0]
+    state = type(start)(*(x.expand(c, *x.shape[1:]).clone() for x in start))
+    if task == "rrc":
+        return _run_rrc(state, actions)
+    return _run_shepherd(state, _fixed_policy(actions), actions.shape[1])
 
 
 def sample_shepherd_released_initial(

@@ -1,0 +1,325 @@
+"""Refine a world model on the situations its planner visits (``gatelord refine``).
+
+Beyond the paper (issue 9). Supplement B.4 trains the Shepherd models once, on random-action
+data, and plans with them. A planner, though, searches for the action sequences that its model
+scores best, and so finds the model's errors away from the data: a cage that follows the
+agent after it was dropped, a reappearing sheep that drifts towards the cage. The remedy of
+model-based reinforcement learning is to aggregate data where the planner goes (DAgger, Ross
+et al. 2011; the data-collection loop of PETS and iCEM's own experiments). Per round
+``r = 1 .. rounds``:
+
+1. **plan** ``episodes`` episodes with the current model (the planning env and the task's
+   planner budget, as ``gatelord plan``; plan seed ``seed + r``, i.e. env seeds
+   ``(seed + r) * 1000 + i`` - pick a ``seed`` far from the seeds you evaluate on, the default
+   ``COLLECT_SEED`` is);
+2. **replay** on the ground truth, from each episode's start state, what the planner had in
+   mind at every step: the actions executed so far followed by the best plan and the next
+   ``elites`` elites, cut to the data's length T (:func:`environments.datasets.replay`, the
+   data's thresholds, not the planning env's enlarged radii);
+3. **fine-tune** the model, from its current weights, for ``epochs`` epochs on the base training
+   split plus every round's sequences so far (a tenth of each round's episodes held out and
+   added to ``base_val`` base validation sequences for the checkpoint choice), with the
+   scheduled-sampling probability at the model's ``p_min`` from the second epoch on.
+
+Files, all under ``work`` (default: ``OUT`` without its suffix + ``-refine``): per round
+``round{r}/planner.npz`` (the replayed sequences, the dataset's split format),
+``round{r}/model.pt`` (+ resume file and ``metrics.jsonl``) and ``refine.json`` (per round:
+successes of the collection episodes, sequences, validation MSE, seconds). The last round's
+model is copied to ``OUT``. A rerun skips finished rounds and resumes an interrupted
+fine-tuning, so Ctrl-C loses at most the episodes of the round being collected.
+
+Symbols: C = replayed sequences, T = actions per sequence, A = act_dim.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from environments.datasets import TASKS, load_dataset, replay
+from jobs.planning import build_optimizer, planner_overrides
+from planner import run_episode
+from tasks.base import get_task
+from world_models.checkpoint import load_checkpoint
+from world_models.data import SequenceData
+from world_models.train import TrainConfig, default_train_config, resume_path, train
+
+logger = logging.getLogger(__name__)
+
+COLLECT_SEED = 1000  # plan seeds 1001, 1002, ...: env seeds 1_001_000 + i, far from evaluations
+ROUND_FILES = ("planner.npz", "model.pt")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RefineConfig:
+    """Settings of :func:`refine` (defaults: the Shepherd recipe measured in docs/results.md)."""
+
+    rounds: int = 3
+    """Collect-and-fine-tune rounds."""
+    episodes: int = 60
+    """Planning episodes collected per round."""
+    epochs: int = 60
+    """Fine-tuning epochs per round."""
+    elites: int = 2
+    """Elites replayed per MPC step besides the best plan."""
+    seed: int = COLLECT_SEED
+    """Base plan seed of the collection episodes (round r plans with seed + r)."""
+    base_val: int = 2000
+    """Base validation sequences in the validation set of the fine-tuning."""
+    val_fraction: float = 0.1
+    """Fraction of each round's episodes held out for validation."""
+    eval_every: int = 10
+    """Validate (and maybe keep the checkpoint) every this many fine-tuning epochs."""
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("rounds", 1), ("episodes", 2), ("epochs", 1), ("elites", 0),
+                              ("base_val", 0), ("eval_every", 1)):  # fmt: skip
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"RefineConfig: {name} must be an int >= {minimum}, got {value!r}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(
+                f"RefineConfig: val_fraction must be in (0, 1), got {self.val_fraction!r}"
+            )
+
+
+def collect_round(
+    task_name: str,
+    model: Any,
+    *,
+    episodes: int,
+    seed: int,
+    steps: int,
+    elites: int = 2,
+    overrides: dict[str, Any] | None = None,
+    on_episode: Callable[[int, bool], None] | None = None,
+) -> tuple[dict[str, np.ndarray], list[bool]]:
+    """Plan ``episodes`` episodes with ``model`` and replay its plans on the ground truth.
+
+    Args:
+        task_name: a task with a torch simulator (``rrc``, ``shepherd``).
+        model: implements the rollout protocol (a learned model; the oracle works too).
+        episodes: episodes to plan; episode ``i`` uses env seed ``seed * 1000 + i``.
+        seed: plan seed.
+        steps: T, actions per replayed sequence (the dataset's length).
+        elites: elites replayed per step besides the best plan.
+        overrides: optimizer settings (``planner_overrides``); default: the task's budget.
+        on_episode: called with ``(episode index, success)`` after each episode.
+
+    Returns:
+        ``(arrays, successes)``: the split arrays (``obs [C, T+1, D]``, ``actions [C, T, A]``,
+        event flags, and ``episode [C]``, the index of the episode each sequence came from),
+        and whether each planning episode succeeded.
+    """
+    task = get_task(task_name)
+    env = task.make_env(planning=True)
+    if overrides is None:
+        overrides = planner_overrides("icem", None, None, None, task.planner_defaults)
+    optimizer = build_optimizer(env, "icem", task.horizon, seed, overrides)
+    act_dim = task.act_dim
+    parts: list[dict[str, torch.Tensor]] = []
+    successes: list[bool] = []
+    for i in range(episodes):
+        env_seed = seed * 1000 + i
+        env.reset(seed=env_seed)
+        start = env.unwrapped.get_state()
+        intended: list[torch.Tensor] = []  # [T, A] each
+        executed: list[torch.Tensor] = []
+
+        def on_step(step, intended=intended, executed=executed) -> None:
+            prefix = torch.stack(executed) if executed else torch.zeros(0, act_dim)
+            for seq in [step.plan.best_seq, *step.plan.elites[1 : 1 + elites]]:
+                intended.append(_fit(torch.cat([prefix, seq.float().cpu()]), steps))
+            executed.append(torch.as_tensor(step.action, dtype=torch.float32))
+
+        record = run_episode(env, model, task, optimizer, seed=env_seed, on_step=on_step)
+        successes.append(bool(record.success))
+        chunk = replay(task_name, start, torch.stack(intended))
+        chunk["episode"] = torch.full((len(intended),), i, dtype=torch.int64)
+        parts.append(chunk)
+        if on_episode is not None:
+            on_episode(i, record.success)
+    arrays = {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
+    return arrays, successes
+
+
+def _fit(actions: torch.Tensor, steps: int) -> torch.Tensor:
+    """Cut ``[L, A]`` actions to ``steps``, padding with zero actions when shorter."""
+    if len(actions) >= steps:
+        return actions[:steps]
+    return torch.cat([actions, actions.new_zeros(steps - len(actions), actions.shape[1])])
+
+
+def refine(
+    task_name: str,
+    checkpoint: str | Path,
+    data: str | Path,
+    out: str | Path,
+    config: RefineConfig | None = None,
+    *,
+    work: str | Path | None = None,
+    population: int | None = None,
+    iterations: int | None = None,
+    on_episode: Callable[[int, int, bool], None] | None = None,
+    on_epoch: Callable[[int, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Run the rounds of the module docstring and copy the last model to ``out``.
+
+    Args:
+        task_name: ``rrc`` or ``shepherd``.
+        checkpoint: the model to start from (trained on ``data``).
+        data: the dataset folder the model was trained on (its train and val splits).
+        out: where the refined checkpoint goes.
+        config: the rounds' settings.
+        work: folder of the rounds (default: ``out`` without suffix + ``-refine``).
+        population: collection planner candidates per iteration (default: the task's).
+        iterations: collection planner iterations (default: the task's).
+        on_episode: called with ``(round, episode index, success)`` while collecting.
+        on_epoch: called with ``(round, train progress dict)`` after each fine-tuning epoch.
+
+    Returns:
+        The summary also written to ``work/refine.json``.
+
+    Raises:
+        ValueError: for a task without a torch simulator, or a checkpoint of another task.
+    """
+    config = config or RefineConfig()
+    if task_name not in TASKS:
+        raise ValueError(f"refine: task must be one of {TASKS} (a torch simulator), "
+                         f"got {task_name!r}")  # fmt: skip
+    checkpoint, out = Path(checkpoint), Path(out)
+    work = Path(work) if work is not None else out.with_suffix("").with_name(f"{out.stem}-refine")
+    work.mkdir(parents=True, exist_ok=True)
+    task = get_task(task_name)
+    model, meta = load_checkpoint(checkpoint, task=task_name, obs_dim=task.obs_dim,
+                                  act_dim=task.act_dim)  # fmt: skip
+    meta_data, splits = load_dataset(data, ("train", "val"))
+    if meta_data["task"] != task_name:
+        raise ValueError(f"refine: {data} holds {meta_data['task']!r} data, not {task_name!r}")
+    steps = splits["train"]["actions"].shape[1]
+    train_config = _finetune_config(task_name, model, meta, config)
+    overrides = planner_overrides("icem", population, iterations, None, task.planner_defaults)
+    summary: dict[str, Any] = {
+        "task": task_name, "checkpoint": str(checkpoint), "data": str(data),
+        "config": dataclasses.asdict(config), "planner": overrides, "rounds": [],
+    }  # fmt: skip
+    collected: list[dict[str, np.ndarray]] = []
+    current = checkpoint
+    for r in range(1, config.rounds + 1):
+        folder = work / f"round{r}"
+        folder.mkdir(exist_ok=True)
+        start = time.perf_counter()
+        npz = folder / "planner.npz"
+        if npz.exists():
+            with np.load(npz) as f:
+                arrays = {k: f[k] for k in f.files}
+            successes = [bool(s) for s in arrays.pop("episode_success")]
+        else:
+            model, _ = load_checkpoint(current, task=task_name)
+            arrays, successes = collect_round(
+                task_name, model, episodes=config.episodes, seed=config.seed + r, steps=steps,
+                elites=config.elites, overrides=overrides,
+                on_episode=None if on_episode is None else (lambda i, s, r=r: on_episode(r, i, s)),
+            )  # fmt: skip
+            _save_npz(npz, {**arrays, "episode_success": np.array(successes)})
+        collected.append(arrays)
+        logger.info("round %d: %d/%d collection episodes succeeded, %d sequences", r,
+                    sum(successes), len(successes), len(arrays["obs"]))  # fmt: skip
+        train_arr, val_arr = _round_splits(splits, collected, config)
+        round_out = folder / "model.pt"
+        if not _complete(round_out):
+            model, _ = load_checkpoint(current, task=task_name)
+            model.train()
+            train(
+                model, SequenceData.from_arrays(train_arr), SequenceData.from_arrays(val_arr),
+                train_config, out=round_out, task=task_name,
+                resume=round_out.exists() and resume_path(round_out).exists(),
+                progress=None if on_epoch is None else (lambda p, r=r: on_epoch(r, p)),
+            )  # fmt: skip
+        trained = load_checkpoint(round_out)[1]["summary"]
+        summary["rounds"].append({
+            "round": r, "plan_seed": config.seed + r, "episodes": len(successes),
+            "successes": sum(successes), "success_rate": sum(successes) / len(successes),
+            "sequences": len(arrays["obs"]), "train_sequences": len(train_arr["obs"]),
+            "val_sequences": len(val_arr["obs"]), "best_epoch": trained["best_epoch"],
+            "val_mse": trained["val_mse"], "seconds": time.perf_counter() - start,
+        })  # fmt: skip
+        current = round_out
+        _write_json(work / "refine.json", summary)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    shutil.copyfile(current, tmp)
+    os.replace(tmp, out)
+    summary["out"] = str(out)
+    _write_json(work / "refine.json", summary)
+    return summary
+
+
+def _finetune_config(task: str, model, meta: dict, config: RefineConfig) -> TrainConfig:
+    """The checkpoint's own training settings with the rounds' length and p fixed at p_min."""
+    stored = meta.get("summary", {}).get("train_config")
+    base = (TrainConfig.from_dict(stored) if stored
+            else default_train_config(task, model.config.model_type))  # fmt: skip
+    # ss_decay must be > 0: 1e-9 ** 1 is below every p_min, so only epoch 0 is teacher-forced.
+    return dataclasses.replace(
+        base, epochs=config.epochs, ss_decay=1e-9, snapshots=(), schedule="custom",
+        eval_every=min(config.eval_every, config.epochs),
+    )  # fmt: skip
+
+
+def _round_splits(
+    splits: dict[str, dict[str, np.ndarray]],
+    collected: list[dict[str, np.ndarray]],
+    config: RefineConfig,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Base train + all collected (minus held-out episodes); base val head + held-out ones."""
+    keys = list(splits["train"].keys())
+    held = [a["episode"] >= _first_held_out(int(a["episode"].max()) + 1, config.val_fraction)
+            for a in collected]  # fmt: skip
+    train_arr = {k: np.concatenate([splits["train"][k]] + [a[k][~h] for a, h in
+                                                           zip(collected, held, strict=True)])
+                 for k in keys}  # fmt: skip
+    val_arr = {k: np.concatenate([splits["val"][k][: config.base_val]] +
+                                 [a[k][h] for a, h in zip(collected, held, strict=True)])
+               for k in keys}  # fmt: skip
+    return train_arr, val_arr
+
+
+def _first_held_out(episodes: int, fraction: float) -> int:
+    """Index of the first held-out episode: the last ``fraction`` of them, at least one."""
+    return episodes - max(1, round(fraction * episodes))
+
+
+def _complete(path: Path) -> bool:
+    if not path.exists():
+        return False
+    _, meta = load_checkpoint(path)
+    return bool(meta["summary"].get("complete"))
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, value: dict[str, Any]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(value, f, indent=2)
+    os.replace(tmp, path)
+
+
+__all__ = ["COLLECT_SEED", "RefineConfig", "collect_round", "refine"]

@@ -1,0 +1,151 @@
+"""gatelord refine: planner-visited sequences on the ground truth, fine-tuning rounds, resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cli import main
+from jobs.refine import RefineConfig, _finetune_config, _first_held_out, collect_round, refine
+from planner import run_episode
+from world_models.checkpoint import load_checkpoint, save_checkpoint
+from world_models.config import default_model_config
+from world_models.model import build_model
+
+BUDGET = {"population": 16, "iterations": 1}
+
+
+def tiny_rrc_model(seed=0):
+    torch.manual_seed(seed)
+    config = default_model_config("rrc", "gatelord", latent_dim=4, init_layers=(8,),
+                                  pre_layers=(8,))  # fmt: skip
+    return build_model(config)
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    path = tmp_path / "start.pt"
+    save_checkpoint(path, tiny_rrc_model(), task="rrc", summary={})
+    return path
+
+
+def test_collected_sequences_are_the_executed_prefix_then_the_plan(monkeypatch):
+    import jobs.refine
+
+    seen = []  # per episode: (executed actions, plans [best, elite 1, elite 2] per step)
+
+    def spy(env, model, task, optimizer, *, seed, on_step):
+        executed, plans = [], []
+        seen.append((executed, plans))
+
+        def record(step):
+            plans.append([step.plan.best_seq, *step.plan.elites[1:3]])
+            executed.append(torch.as_tensor(step.action))
+            on_step(step)
+
+        return run_episode(env, model, task, optimizer, seed=seed, on_step=record)
+
+    monkeypatch.setattr(jobs.refine, "run_episode", spy)
+    arrays, successes = collect_round(
+        "rrc", tiny_rrc_model().eval(), episodes=2, seed=5, steps=50, elites=2,
+        overrides={"num_samples": 16, "num_iterations": 1},
+    )  # fmt: skip
+    assert len(successes) == 2 and set(arrays) == {"obs", "actions", "controlled", "episode"}
+    assert arrays["obs"].shape[1:] == (51, 4) and arrays["controlled"].dtype == np.bool_
+    for i, (executed, plans) in enumerate(seen):
+        acts = torch.from_numpy(arrays["actions"][arrays["episode"] == i])
+        expected = [torch.cat([torch.stack(executed[:t]) if t else torch.zeros(0, 2), seq])[:50]
+                    for t, step in enumerate(plans) for seq in step]  # fmt: skip
+        assert torch.equal(acts, torch.stack(expected))
+        obs = arrays["obs"][arrays["episode"] == i]
+        np.testing.assert_array_equal(obs[:, 0], np.broadcast_to(obs[0, 0], obs[:, 0].shape))
+
+
+def test_finetune_config_keeps_the_checkpoints_settings_with_p_at_p_min():
+    model = tiny_rrc_model()
+    stored = {"epochs": 300, "lr": 0.002, "gate_lambda": 0.01, "p_min": 0.1, "ss_decay": 0.99,
+              "seed": 4, "snapshots": [100], "schedule": "short"}  # fmt: skip
+    cfg = _finetune_config("rrc", model, {"summary": {"train_config": stored}},
+                           RefineConfig(epochs=7))  # fmt: skip
+    assert (cfg.epochs, cfg.lr, cfg.gate_lambda, cfg.seed, cfg.snapshots) == (7, 0.002, 0.01, 4, ())
+    assert cfg.teacher_prob(0) == 1.0 and cfg.teacher_prob(1) == 0.1 == cfg.teacher_prob(6)
+    assert cfg.eval_every == 7  # never more than the epochs
+    fallback = _finetune_config("rrc", model, {"summary": {}}, RefineConfig(epochs=20))
+    assert fallback.lr == 0.005 and fallback.eval_every == 10 and fallback.p_min == 0.02  # RRC
+
+
+@pytest.mark.parametrize(("episodes", "fraction", "first"), [(60, 0.1, 54), (2, 0.1, 1),
+                                                             (10, 0.3, 7)])  # fmt: skip
+def test_held_out_episodes_are_the_last_fraction_and_at_least_one(episodes, fraction, first):
+    assert _first_held_out(episodes, fraction) == first
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "msg"),
+    [({"rounds": 0}, "rounds must be an int >= 1, got 0"), ({"episodes": 1}, "episodes.*got 1"),
+     ({"val_fraction": 1.0}, "val_fraction.*got 1.0"), ({"epochs": 2.5}, "epochs.*2.5")],
+)
+def test_refine_config_rejects_bad_values_naming_them(kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        RefineConfig(**kwargs)
+
+
+def test_refine_rounds_resume_and_redo_only_what_is_missing(tmp_path, checkpoint, rrc_data):
+    out, work = tmp_path / "refined.pt", tmp_path / "work"
+    config = RefineConfig(rounds=2, episodes=2, epochs=2, elites=1, base_val=8)
+    summary = refine("rrc", checkpoint, rrc_data["time"], out, config, work=work, **BUDGET)
+    model, meta = load_checkpoint(out, task="rrc")
+    assert meta["summary"]["complete"] and meta["summary"]["epochs"] == 2
+    rounds = summary["rounds"]
+    assert [(r["round"], r["plan_seed"]) for r in rounds] == [(1, 1001), (2, 1002)]
+    collected = [np.load(work / f"round{r}" / "planner.npz") for r in (1, 2)]
+    for r, arrays in zip(rounds, collected, strict=True):
+        assert r["sequences"] == len(arrays["obs"])
+        assert (np.bincount(arrays["episode"]) % 2 == 0).all()  # best + 1 elite per step
+        assert r["episodes"] == len(arrays["episode_success"]) == 2
+    # round 2 trains on the base split plus the non-held-out episodes (episode 0) of both rounds
+    kept = sum(int((a["episode"] == 0).sum()) for a in collected)
+    assert rounds[1]["train_sequences"] == 64 + kept
+    assert rounds[1]["val_sequences"] == 8 + sum(int((a["episode"] == 1).sum()) for a in collected)
+    assert json.loads((work / "refine.json").read_text())["rounds"] == rounds
+    # round 2 started from round 1's model: their weights differ from the start's
+    start = load_checkpoint(checkpoint)[0].state_dict()
+    assert any(not torch.equal(start[k], v) for k, v in model.state_dict().items())
+
+    stamps = {p: p.stat().st_mtime_ns for p in work.rglob("*") if p.is_file()}
+    again = refine("rrc", checkpoint, rrc_data["time"], out, config, work=work, **BUDGET)
+    assert [r["val_mse"] for r in again["rounds"]] == [r["val_mse"] for r in rounds]
+    unchanged = [p for p in stamps if p.name != "refine.json"]
+    assert all(p.stat().st_mtime_ns == stamps[p] for p in unchanged)
+
+    (work / "round2" / "model.pt").unlink()
+    refine("rrc", checkpoint, rrc_data["time"], out, config, work=work, **BUDGET)
+    assert (work / "round2" / "model.pt").exists()
+    for name in ("round1/model.pt", "round1/planner.npz", "round2/planner.npz"):
+        assert (work / name).stat().st_mtime_ns == stamps[work / name], name
+
+
+def test_refine_rejects_other_tasks_and_mismatched_data(tmp_path, checkpoint, rrc_data):
+    with pytest.raises(ValueError, match="'fetch'"):
+        refine("fetch", checkpoint, rrc_data["time"], tmp_path / "o.pt")
+    with pytest.raises(ValueError, match="task 'rrc'.*'shepherd'"):
+        refine("shepherd", checkpoint, rrc_data["time"], tmp_path / "o.pt")
+
+
+def test_cli_refine_prints_the_rounds(tmp_path, checkpoint, rrc_data, capsys):
+    out = tmp_path / "r.pt"
+    argv = ["-q", "refine", "--task", "rrc", "--model", str(checkpoint), "--data",
+            str(rrc_data["time"]), "--out", str(out), "--rounds", "1", "--episodes", "2",
+            "--epochs", "1", "--population", "16", "--iterations", "1"]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "round 1: collection " in printed and f"refined checkpoint {out}" in printed
+    assert (tmp_path / "r-refine" / "refine.json").exists()
+    with pytest.raises(SystemExit):  # argparse names the choices
+        main(["refine", "--task", "fetch", "--model", "x", "--data", "y", "--out", "z"])
+    assert "invalid choice: 'fetch'" in capsys.readouterr().err
+    missing = ["refine", "--task", "rrc", "--model", str(tmp_path / "none.pt"), "--data",
+               str(rrc_data["time"]), "--out", str(out)]  # fmt: skip
+    assert main(missing) == 2
+    assert "none.pt" in capsys.readouterr().err
