@@ -9,6 +9,8 @@ Modules:
                            + an optimizer -> the planning results JSON.
     :mod:`jobs.recording`  Rerun recordings of planning episodes (``--rerun OUT.rrd``).
     :mod:`jobs.diagnose`   ``gatelord diagnose``: model error or planner error, per episode.
+    :mod:`jobs.refine`     ``gatelord refine``: fine-tune a model on the planner's own episodes,
+                           replayed on the ground truth (beyond the paper).
     :mod:`jobs.tables`     ``gatelord table RESULTS.json...``: planning success tables.
     :mod:`jobs.grid`       the grid (tasks x models x seeds x named variants) from the command
                            line or a TOML file (presets: ``sweeps/*.toml``), its cells and their

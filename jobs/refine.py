@@ -22,11 +22,14 @@ et al. 2011; the data-collection loop of PETS and iCEM's own experiments). Per r
    scheduled-sampling probability at the model's ``p_min`` from the second epoch on.
 
 Files, all under ``work`` (default: ``OUT`` without its suffix + ``-refine``): per round
-``round{r}/planner.npz`` (the replayed sequences, the dataset's split format),
+``round{r}/settings.json``, ``round{r}/planner.npz`` (the replayed sequences, the dataset's
+split format),
 ``round{r}/model.pt`` (+ resume file and ``metrics.jsonl``) and ``refine.json`` (per round:
 successes of the collection episodes, sequences, validation MSE, seconds). The last round's
 model is copied to ``OUT``. A rerun skips finished rounds and resumes an interrupted
-fine-tuning, so Ctrl-C loses at most the episodes of the round being collected.
+fine-tuning, so Ctrl-C loses at most the episodes of the round being collected; more
+``rounds`` continue from the last one; a round made with other settings (start checkpoint,
+data, episodes, seeds, epochs, planner) is an error that names them.
 
 Symbols: C = replayed sequences, T = actions per sequence, A = act_dim.
 """
@@ -53,6 +56,7 @@ from planner import run_episode
 from tasks.base import get_task
 from world_models.checkpoint import load_checkpoint
 from world_models.data import SequenceData
+from world_models.evaluate import file_sha256
 from world_models.train import TrainConfig, default_train_config, resume_path, train
 
 logger = logging.getLogger(__name__)
@@ -219,6 +223,12 @@ def refine(
     for r in range(1, config.rounds + 1):
         folder = work / f"round{r}"
         folder.mkdir(exist_ok=True)
+        _check_settings(folder / "settings.json", {
+            "round": r, "start": file_sha256(checkpoint), "data": str(data),
+            "episodes": config.episodes, "elites": config.elites, "plan_seed": config.seed + r,
+            "epochs": config.epochs, "base_val": config.base_val,
+            "val_fraction": config.val_fraction, "planner": overrides,
+        })  # fmt: skip
         start = time.perf_counter()
         npz = folder / "planner.npz"
         if npz.exists():
@@ -294,6 +304,20 @@ def _round_splits(
                                  [a[k][h] for a, h in zip(collected, held, strict=True)])
                for k in keys}  # fmt: skip
     return train_arr, val_arr
+
+
+def _check_settings(path: Path, settings: dict[str, Any]) -> None:
+    """Record a round's settings, or raise if the round was made with other ones."""
+    settings = json.loads(json.dumps(settings))  # as stored (tuples become lists)
+    if path.exists():
+        stored = json.loads(path.read_text())
+        if stored != settings:
+            diffs = ", ".join(f"{k}: {stored.get(k)!r} -> {v!r}" for k, v in settings.items()
+                              if stored.get(k) != v)  # fmt: skip
+            raise ValueError(f"refine: {path.parent} was made with other settings ({diffs}); "
+                             "remove it or pass another --work")  # fmt: skip
+        return
+    _write_json(path, settings)
 
 
 def _first_held_out(episodes: int, fraction: float) -> int:

@@ -1,5 +1,6 @@
 """gatelord refine: planner-visited sequences on the ground truth, fine-tuning rounds, resume."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -124,6 +125,14 @@ def test_refine_rounds_resume_and_redo_only_what_is_missing(tmp_path, checkpoint
     assert (work / "round2" / "model.pt").exists()
     for name in ("round1/model.pt", "round1/planner.npz", "round2/planner.npz"):
         assert (work / name).stat().st_mtime_ns == stamps[work / name], name
+
+    more = dataclasses.replace(config, rounds=3)  # more rounds continue from the last one
+    assert len(refine("rrc", checkpoint, rrc_data["time"], out, more, work=work,
+                      **BUDGET)["rounds"]) == 3  # fmt: skip
+    assert (work / "round1/model.pt").stat().st_mtime_ns == stamps[work / "round1/model.pt"]
+    other = dataclasses.replace(config, episodes=3)
+    with pytest.raises(ValueError, match="round1 was made with other settings.*episodes: 2 -> 3"):
+        refine("rrc", checkpoint, rrc_data["time"], out, other, work=work, **BUDGET)
 
 
 def test_refine_rejects_other_tasks_and_mismatched_data(tmp_path, checkpoint, rrc_data):
