@@ -18,8 +18,9 @@ et al. 2011; the data-collection loop of PETS and iCEM's own experiments). Per r
    data's thresholds, not the planning env's enlarged radii);
 3. **fine-tune** the model, from its current weights, for ``epochs`` epochs on the base training
    split plus every round's sequences so far (a tenth of each round's episodes held out and
-   added to ``base_val`` base validation sequences for the checkpoint choice), with the
-   scheduled-sampling probability at the model's ``p_min`` from the second epoch on.
+   added to ``base_val`` base validation sequences for the checkpoint choice), scheduled
+   sampling continuing the model's own decay (``TrainConfig.ss_offset``: at p_min for the
+   trained checkpoints here).
 
 Files, all under ``work`` (default: ``OUT`` without its suffix + ``-refine``): per round
 ``round{r}/settings.json``, ``round{r}/planner.npz`` (the replayed sequences, the dataset's
@@ -277,14 +278,18 @@ def refine(
 
 
 def _finetune_config(task: str, model, meta: dict, config: RefineConfig) -> TrainConfig:
-    """The checkpoint's own training settings with the rounds' length and p fixed at p_min."""
-    stored = meta.get("summary", {}).get("train_config")
+    """The checkpoint's own training settings, ``config.epochs`` long, continuing its decay.
+
+    ``ss_offset`` is the checkpoint's epochs, so scheduled sampling goes on where the run
+    stopped (at p_min for the schedules here) instead of starting over at p = 1.
+    """
+    summary = meta.get("summary", {})
+    stored = summary.get("train_config")
     base = (TrainConfig.from_dict(stored) if stored
             else default_train_config(task, model.config.model_type))  # fmt: skip
-    # ss_decay must be > 0: 1e-9 ** 1 is below every p_min, so only epoch 0 is teacher-forced.
     return dataclasses.replace(
-        base, epochs=config.epochs, ss_decay=1e-9, snapshots=(), schedule="custom",
-        eval_every=min(config.eval_every, config.epochs),
+        base, epochs=config.epochs, ss_offset=base.ss_offset + int(summary.get("epochs", 0)),
+        snapshots=(), schedule="custom", eval_every=min(config.eval_every, config.epochs),
     )  # fmt: skip
 
 

@@ -134,7 +134,11 @@ class TrainConfig:
     grad_clip: float = 0.1
     """Threshold on the global L2 norm of all gradients."""
     ss_decay: float = 0.998
-    """k in p_i = max(k ** i, p_min), i = epoch index from 0 (the paper uses 0.998)."""
+    """k in p_i = max(k ** (i + ss_offset), p_min), i = epoch index from 0 (the paper: 0.998)."""
+    ss_offset: int = 0
+    """Epochs of decay already behind when this run starts (a model trained further, e.g. by
+    ``gatelord refine``: its first epoch continues the decay instead of starting at p = 1).
+    Left out of :meth:`to_dict` while 0, so configs written before it existed stay equal."""
     seed: int = 0
     """Seed of the batch shuffles, gate noise and scheduled sampling (not of the weights)."""
     balance_key: str | None = None
@@ -150,7 +154,7 @@ class TrainConfig:
     (what a run cut at N epochs keeps); must be multiples of ``eval_every``."""
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "eval_every", "seed"):
+        for name in ("epochs", "batch_size", "eval_every", "seed", "ss_offset"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"TrainConfig: {name} must be an int, got {value!r}")
@@ -164,6 +168,7 @@ class TrainConfig:
             ("eps", self.eps > 0, "> 0"),
             ("grad_clip", self.grad_clip > 0, "> 0"),
             ("ss_decay", 0 < self.ss_decay <= 1, "in (0, 1]"),
+            ("ss_offset", self.ss_offset >= 0, "an int >= 0"),
             ("eval_every", self.eval_every >= 1, "an int >= 1"),
             ("num_threads", self.num_threads is None or self.num_threads >= 1, "None or >= 1"),
         ]
@@ -187,14 +192,16 @@ class TrainConfig:
         object.__setattr__(self, "snapshots", tuple(sorted(set(snaps))))
 
     def teacher_prob(self, epoch: int) -> float:
-        """Scheduled-sampling probability p_i = max(ss_decay ** i, p_min) of epoch index i."""
-        return max(self.ss_decay**epoch, self.p_min)
+        """Scheduled-sampling probability p_i = max(ss_decay ** (i + ss_offset), p_min)."""
+        return max(self.ss_decay ** (epoch + self.ss_offset), self.p_min)
 
     def to_dict(self) -> dict[str, Any]:
         """Returns the config as a JSON-able dict."""
         values = asdict(self)
         values["betas"] = list(self.betas)
         values["snapshots"] = list(self.snapshots)
+        if not self.ss_offset:
+            del values["ss_offset"]
         return values
 
     @classmethod
@@ -399,12 +406,13 @@ def _load_state(
     if state["model_config"] != model_config:
         diffs = sorted(k for k in model_config if state["model_config"].get(k) != model_config[k])
         raise ValueError(f"train: {path} was written for another model (differs in {diffs})")
-    saved, current = state["train_config"], config.to_dict()
+    saved, current = TrainConfig.from_dict(state["train_config"]).to_dict(), config.to_dict()
     changed = sorted(
-        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
-    )
+        k for k in {*saved, *current}
+        if k not in _RESUMABLE_CHANGES and saved.get(k) != current.get(k)
+    )  # fmt: skip
     if changed:
-        diffs = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed)
+        diffs = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
         raise ValueError(f"train: cannot resume {path} with changed settings ({diffs})")
     return state
 

@@ -63,17 +63,20 @@ def test_collected_sequences_are_the_executed_prefix_then_the_plan(monkeypatch):
         np.testing.assert_array_equal(obs[:, 0], np.broadcast_to(obs[0, 0], obs[:, 0].shape))
 
 
-def test_finetune_config_keeps_the_checkpoints_settings_with_p_at_p_min():
+def test_finetune_config_keeps_the_checkpoints_settings_and_continues_its_decay():
     model = tiny_rrc_model()
     stored = {"epochs": 300, "lr": 0.002, "gate_lambda": 0.01, "p_min": 0.1, "ss_decay": 0.99,
               "seed": 4, "snapshots": [100], "schedule": "short"}  # fmt: skip
-    cfg = _finetune_config("rrc", model, {"summary": {"train_config": stored}},
-                           RefineConfig(epochs=7))  # fmt: skip
+    meta = {"summary": {"train_config": stored, "epochs": 200}}
+    cfg = _finetune_config("rrc", model, meta, RefineConfig(epochs=7))
     assert (cfg.epochs, cfg.lr, cfg.gate_lambda, cfg.seed, cfg.snapshots) == (7, 0.002, 0.01, 4, ())
-    assert cfg.teacher_prob(0) == 1.0 and cfg.teacher_prob(1) == 0.1 == cfg.teacher_prob(6)
+    assert (cfg.ss_decay, cfg.ss_offset) == (0.99, 200)
+    assert cfg.teacher_prob(0) == pytest.approx(0.99**200)  # 0.134: where the run stopped
+    assert cfg.teacher_prob(30) == 0.1  # then p_min
     assert cfg.eval_every == 7  # never more than the epochs
     fallback = _finetune_config("rrc", model, {"summary": {}}, RefineConfig(epochs=20))
     assert fallback.lr == 0.005 and fallback.eval_every == 10 and fallback.p_min == 0.02  # RRC
+    assert fallback.ss_offset == 0 and fallback.teacher_prob(0) == 1.0
 
 
 @pytest.mark.parametrize(("episodes", "fraction", "first"), [(60, 0.1, 54), (2, 0.1, 1),

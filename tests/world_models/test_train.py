@@ -124,6 +124,25 @@ def test_billiard_schedules_and_regimes_follow_b2_and_table_1():
         default_train_config("billiard", "gru", regime="teachers")
 
 
+def test_ss_offset_continues_the_decay_and_is_left_out_of_old_configs():
+    cfg = tiny_config(ss_decay=0.9, p_min=0.3, ss_offset=5)
+    assert [cfg.teacher_prob(i) for i in range(8)] == [max(0.9 ** (i + 5), 0.3) for i in range(8)]
+    assert cfg.teacher_prob(0) == pytest.approx(0.9**5) and cfg.to_dict()["ss_offset"] == 5
+    plain = tiny_config()
+    assert "ss_offset" not in plain.to_dict()  # hashes of earlier configs stay the same
+    assert TrainConfig.from_dict(plain.to_dict()) == plain
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="ss_offset must be an int >= 0, got -1"):
+        tiny_config(ss_offset=-1)
+
+
+def test_resume_refuses_a_changed_ss_offset(tmp_path, splits):
+    _run(tmp_path, splits, "a", epochs=2)
+    with pytest.raises(ValueError, match="ss_offset: None -> 3"):
+        _run(tmp_path, splits, "a", epochs=4, ss_offset=3, resume=True)
+    _run(tmp_path, splits, "a", epochs=4, resume=True)  # only the length changed: resumes
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="p_min"):
         tiny_config(p_min=1.5)
