@@ -98,19 +98,15 @@ checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --schedule paper --out runs/rrc-$*-paper-s0/model.pt
 	cp runs/rrc-$*-paper-s0/model.pt $@
 
-# Shepherd: the `plan` schedule (1000 epochs, p at p_min from epoch 400; docs/results.md
-# "Planning results") on data/shepherd-colored, snapshots at 80/300/600 epochs for the planning
-# curve; then `gatelord refine` (3 rounds of 60 planning episodes replayed on the ground truth,
-# 60 fine-tuning epochs each).
-.PRECIOUS: runs/shepherd-%-colored-plan-s0/model.pt  # not an intermediate file to delete
-runs/shepherd-%-colored-plan-s0/model.pt: | data/shepherd-colored/meta.json
+# Shepherd: the `plan` schedule (p at p_min from epoch 400; docs/results.md "Shepherd with
+# learned models") on data/shepherd-colored, 2000 epochs, snapshots at 80/300/600/1000/1500 for
+# the planning curve (the first bundled plan-schedule models were the 1000-epoch run, which a
+# run resumed with --epochs 2000 continues exactly).
+checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
-		--schedule plan --snapshots 80,300,600 --out $@
-
-checkpoints/shepherd-%.pt: runs/shepherd-%-colored-plan-s0/model.pt
-	$(GATELORD) refine --task shepherd --model $< --data data/shepherd-colored \
-		--out runs/shepherd-refine/$*.pt
-	cp runs/shepherd-refine/$*.pt $@
+		--schedule plan --epochs 2000 --snapshots 80,300,600,1000,1500 \
+		--out runs/shepherd-$*-colored-plan-s0/model.pt
+	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
 
 # Fetch world models (README "Fetch world models"): the seed-0 cells of the D.7 sweep (grasp set,
 # short schedule: 1000 epochs, 3-6 min each) and of the D.8 sweep (diverse set, 3 layers, 300

@@ -6,7 +6,10 @@ Fully autoregressive predictions (as in planning) on the test split; scored at t
 steps where the real sheep has left the stable (visible, y < 0) and is not yet caught, in arena
 units: the mean Euclidean error of the sheep position, the mean |x error| (the real x never
 changes), and the same for the first 5 steps after the reappearance. The planning cost is the
-cage-sheep distance, so this is the error the planner inherits.
+cage-sheep distance, so this is the error the planner inherits. At the first step after the
+reappearance - what the model remembered of the x it saw before the wall hid the sheep - also
+the share of sequences with |x error| below 0.1 (the data's catch radius) and the slope of the
+least-squares line of predicted on real x (1: remembered; 0: the same x for every sheep).
 """
 
 import argparse
@@ -28,13 +31,23 @@ def sheep_errors(checkpoint: Path, data: SequenceData) -> dict[str, float]:
     err = (pred[..., 2:4] - true[..., 2:4]) * scale
     released = data.events["visible"][:, 1:] & (true[..., 3] < 0.0) & ~data.events["caught"][:, 1:]
     first = released & (released.long().cumsum(1) <= 5)
+    reappeared = released & (released.long().cumsum(1) == 1)
     dist = err.norm(dim=-1)
+    x_true = true[..., 2][reappeared].double()
+    x_pred = pred[..., 2][reappeared].double()
+    slope = float(((x_true - x_true.mean()) * (x_pred - x_pred.mean())).sum()
+                  / ((x_true - x_true.mean()) ** 2).sum())  # fmt: skip
+    x_first = err[..., 0].abs()[reappeared]
     return {
         "steps": int(released.sum()),
         "sheep_error": float(dist[released].mean()),
         "sheep_x_error": float(err[..., 0].abs()[released].mean()),
         "first5_error": float(dist[first].mean()),
         "first5_x_error": float(err[..., 0].abs()[first].mean()),
+        "reappeared": int(reappeared.sum()),
+        "reappear_x_error": float(x_first.mean()),
+        "reappear_within_0.1": float((x_first < 0.1).double().mean()),
+        "reappear_slope": slope,
     }
 
 
@@ -47,13 +60,15 @@ def main() -> None:
     torch.set_num_threads(1)
     data = SequenceData.from_arrays(load_split(args.data, "test"))
     data = data.subset(slice(0, args.size))
-    print("| checkpoint | released steps | sheep error | x error | first 5 steps | x, first 5 |")
-    print("|---|---|---|---|---|---|")
+    print("| checkpoint | released steps | sheep error | x error | first 5 steps | x, first 5 | "
+          "x at reappearance | share within 0.1 | slope |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for ckpt in args.checkpoints:
         e = sheep_errors(ckpt, data)
         print(
             f"| {ckpt} | {e['steps']} | {e['sheep_error']:.3f} | {e['sheep_x_error']:.3f} | "
-            f"{e['first5_error']:.3f} | {e['first5_x_error']:.3f} |"
+            f"{e['first5_error']:.3f} | {e['first5_x_error']:.3f} | {e['reappear_x_error']:.3f} | "
+            f"{e['reappear_within_0.1']:.2f} | {e['reappear_slope']:.2f} |"
         )
 
 
