@@ -9,7 +9,9 @@ changes), and the same for the first 5 steps after the reappearance. The plannin
 cage-sheep distance, so this is the error the planner inherits. At the first step after the
 reappearance - what the model remembered of the x it saw before the wall hid the sheep - also
 the share of sequences with |x error| below 0.1 (the data's catch radius) and the slope of the
-least-squares line of predicted on real x (1: remembered; 0: the same x for every sheep).
+least-squares line of predicted on real x (1: remembered; 0: the same x for every sheep), the
+mean signed x error and the mean predicted y there (a blend of the mask at y = 1.5 and the
+truth at -0.05 shows as y above -0.05), and the signed x error three steps later.
 """
 
 import argparse
@@ -48,6 +50,9 @@ def sheep_errors(checkpoint: Path, data: SequenceData) -> dict[str, float]:
         "reappear_x_error": float(x_first.mean()),
         "reappear_within_0.1": float((x_first < 0.1).double().mean()),
         "reappear_slope": slope,
+        "reappear_x_bias": float(err[..., 0][reappeared].mean()),
+        "reappear_y": float(pred[..., 3][reappeared].mean()),  # the truth is RELEASE_Y, -0.05
+        "third_x_bias": float(err[..., 0][released & (released.long().cumsum(1) == 3)].mean()),
     }
 
 
@@ -61,14 +66,16 @@ def main() -> None:
     data = SequenceData.from_arrays(load_split(args.data, "test"))
     data = data.subset(slice(0, args.size))
     print("| checkpoint | released steps | sheep error | x error | first 5 steps | x, first 5 | "
-          "x at reappearance | share within 0.1 | slope |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "x at reappearance | share within 0.1 | slope | x bias | predicted y (true -0.05) | "
+          "x bias, 3rd step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for ckpt in args.checkpoints:
         e = sheep_errors(ckpt, data)
         print(
             f"| {ckpt} | {e['steps']} | {e['sheep_error']:.3f} | {e['sheep_x_error']:.3f} | "
             f"{e['first5_error']:.3f} | {e['first5_x_error']:.3f} | {e['reappear_x_error']:.3f} | "
-            f"{e['reappear_within_0.1']:.2f} | {e['reappear_slope']:.2f} |"
+            f"{e['reappear_within_0.1']:.2f} | {e['reappear_slope']:.2f} | "
+            f"{e['reappear_x_bias']:+.3f} | {e['reappear_y']:+.3f} | {e['third_x_bias']:+.3f} |"
         )
 
 
