@@ -98,13 +98,14 @@ checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --schedule paper --out runs/rrc-$*-paper-s0/model.pt
 	cp runs/rrc-$*-paper-s0/model.pt $@
 
-# Shepherd: the `plan` schedule (p at p_min from epoch 400; docs/results.md "Shepherd with
-# learned models") on data/shepherd-colored, 2000 epochs, snapshots at 80/300/600/1000/1500 for
-# the planning curve (the first bundled plan-schedule models were the 1000-epoch run, which a
-# run resumed with --epochs 2000 continues exactly).
+# Shepherd: the `plan` schedule (2500 epochs, p at p_min from epoch 400; docs/results.md
+# "Shepherd with learned models") on data/shepherd-colored, snapshots for the planning curve
+# (the run behind the bundled GateL0RD was made in legs - 1000 epochs, then `--resume --epochs`
+# 2000 and 3000, which continue it exactly; its 2500-epoch snapshot has the weights this rule
+# makes).
 checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
-		--schedule plan --epochs 2000 --snapshots 80,300,600,1000,1500 \
+		--schedule plan --snapshots 80,300,600,1000,1500,2000 \
 		--out runs/shepherd-$*-colored-plan-s0/model.pt
 	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
 

@@ -765,8 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
         "sets and 300 on the diverse set, Billiard 300; default); paper: the supplement's epochs "
         "(RRC 5000, Shepherd 10000, Fetch 5000, Billiard 5000); gap: RRC only, the paper's "
         "settings cut at the shortest length measured to show GateL0RD's generalisation gap "
-        "over GRU; plan: Shepherd only, 1000 epochs with p at p_min from epoch 400 (models "
-        "that plan, README)",
+        "over GRU; plan: Shepherd only, 2500 epochs with p at p_min from epoch 400 (models "
+        "that plan: docs/results.md; about 80 min here)",
     )
     p.add_argument(
         "--regime",

@@ -259,7 +259,7 @@ def test_planning_uses_the_bundled_schedules_and_plans(expand):
     assert schedules == {("rrc", "short"): "short", ("rrc", "paper"): "paper",
                          ("shepherd", "plan"): "plan"}  # fmt: skip
     epochs = {c.variant: c.train_config().epochs for c in cells}
-    assert epochs == {"short": 300, "paper": 5000, "plan": 1000}
+    assert epochs == {"short": 300, "paper": 5000, "plan": 2500}
     for cell in cells:
         options = cell.plan_options()
         assert options["episodes"] == 50 and options["planner"] == "icem"

@@ -90,8 +90,8 @@ def test_teacher_prob_schedule():
     with pytest.raises(ValueError, match=r"schedule 'gap' is defined for \['rrc'\] only"):
         default_train_config("shepherd", "gru", schedule="gap")
     plan = default_train_config("shepherd", "gatelord", schedule="plan")
-    assert (plan.epochs, plan.eval_every, plan.p_min, plan.lr) == (1000, 10, 0.05, 0.001)
-    assert (PLAN_EPOCHS, PLAN_SS_EPOCHS) == (1000, 400)
+    assert (plan.epochs, plan.eval_every, plan.p_min, plan.lr) == (2500, 10, 0.05, 0.001)
+    assert (PLAN_EPOCHS, PLAN_SS_EPOCHS) == (2500, 400)
     assert plan.teacher_prob(399) > 0.05 and plan.teacher_prob(400) == pytest.approx(0.05)
     # the decay does not follow the epochs: a cut plan run is the same run
     assert default_train_config("shepherd", "gru", schedule="plan", epochs=80).ss_decay == (
