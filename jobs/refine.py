@@ -40,9 +40,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -52,13 +50,14 @@ import numpy as np
 import torch
 
 from environments.datasets import TASKS, load_dataset, replay
-from jobs.planning import build_optimizer, planner_overrides
+from environments.shards import atomic_write, write_npz
+from jobs.planning import build_optimizer, planner_overrides, write_json
 from planner import run_episode
 from tasks.base import get_task
 from world_models.checkpoint import load_checkpoint
 from world_models.data import SequenceData
 from world_models.evaluate import file_sha256
-from world_models.train import TrainConfig, default_train_config, resume_path, train
+from world_models.train import TrainConfig, default_train_config, is_complete, resume_path, train
 
 logger = logging.getLogger(__name__)
 
@@ -220,12 +219,12 @@ def refine(
         "config": dataclasses.asdict(config), "planner": overrides, "rounds": [],
     }  # fmt: skip
     collected: list[dict[str, np.ndarray]] = []
-    current = checkpoint
+    current, start_sha = checkpoint, file_sha256(checkpoint)
     for r in range(1, config.rounds + 1):
         folder = work / f"round{r}"
         folder.mkdir(exist_ok=True)
         _check_settings(folder / "settings.json", {
-            "round": r, "start": file_sha256(checkpoint), "data": str(data),
+            "round": r, "start": start_sha, "data": str(data),
             "episodes": config.episodes, "elites": config.elites, "plan_seed": config.seed + r,
             "epochs": config.epochs, "base_val": config.base_val,
             "val_fraction": config.val_fraction, "planner": overrides,
@@ -243,13 +242,13 @@ def refine(
                 elites=config.elites, overrides=overrides,
                 on_episode=None if on_episode is None else (lambda i, s, r=r: on_episode(r, i, s)),
             )  # fmt: skip
-            _save_npz(npz, {**arrays, "episode_success": np.array(successes)})
+            write_npz(npz, {**arrays, "episode_success": np.array(successes)})
         collected.append(arrays)
         logger.info("round %d: %d/%d collection episodes succeeded, %d sequences", r,
                     sum(successes), len(successes), len(arrays["obs"]))  # fmt: skip
         train_arr, val_arr = _round_splits(splits, collected, config)
         round_out = folder / "model.pt"
-        if not _complete(round_out):
+        if not is_complete(round_out):
             model, _ = load_checkpoint(current, task=task_name)
             model.train()
             train(
@@ -267,13 +266,11 @@ def refine(
             "val_mse": trained["val_mse"], "seconds": time.perf_counter() - start,
         })  # fmt: skip
         current = round_out
-        _write_json(work / "refine.json", summary)
+        write_json(summary, work / "refine.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    shutil.copyfile(current, tmp)
-    os.replace(tmp, out)
+    atomic_write(out, lambda tmp: shutil.copyfile(current, tmp))
     summary["out"] = str(out)
-    _write_json(work / "refine.json", summary)
+    write_json(summary, work / "refine.json")
     return summary
 
 
@@ -322,33 +319,12 @@ def _check_settings(path: Path, settings: dict[str, Any]) -> None:
             raise ValueError(f"refine: {path.parent} was made with other settings ({diffs}); "
                              "remove it or pass another --work")  # fmt: skip
         return
-    _write_json(path, settings)
+    write_json(settings, path)
 
 
 def _first_held_out(episodes: int, fraction: float) -> int:
     """Index of the first held-out episode: the last ``fraction`` of them, at least one."""
     return episodes - max(1, round(fraction * episodes))
-
-
-def _complete(path: Path) -> bool:
-    if not path.exists():
-        return False
-    _, meta = load_checkpoint(path)
-    return bool(meta["summary"].get("complete"))
-
-
-def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _write_json(path: Path, value: dict[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(value, f, indent=2)
-    os.replace(tmp, path)
 
 
 __all__ = ["COLLECT_SEED", "RefineConfig", "collect_round", "refine"]

@@ -47,6 +47,7 @@ __all__ = [
     "TrainResult",
     "clip_and_step",
     "default_train_config",
+    "is_complete",
     "make_optimizer",
     "resume_path",
     "train",
@@ -578,7 +579,7 @@ def train(
     finally:
         torch.set_num_threads(previous_threads)
     done = max(start, config.epochs)
-    if done > start or not _is_final(out):  # rewrite the best weights with the full summary
+    if done > start or not is_complete(out):  # rewrite the best weights with the full summary
         best_model, _ = load_checkpoint(out, task=task)
         save_checkpoint(out, best_model, task=task, summary=summary(done))
     per_epoch = train_s / max(done, 1)
@@ -591,7 +592,7 @@ def train(
     )  # fmt: skip
 
 
-def _is_final(out: Path) -> bool:
+def is_complete(out: Path) -> bool:
     """Whether the checkpoint at ``out`` already carries a complete run's summary."""
     if not out.exists():
         return False
