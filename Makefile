@@ -180,7 +180,7 @@ reproduce-planning: $(STAMP)
 
 # Shepherd planning over 100 unseen episodes per bundled checkpoint (plan seed 100: env seeds
 # 100000-100099) and the table with two-sided Fisher p-values against GateL0RD.
-SHEPHERD_PLAN_MODELS ?= gatelord gru
+SHEPHERD_PLAN_MODELS ?= gatelord gru lstm elman
 shepherd-planning: $(STAMP)
 	mkdir -p results/shepherd-planning
 	for m in $(SHEPHERD_PLAN_MODELS); do \
