@@ -130,9 +130,13 @@ def test_bundled_checkpoints_roll_out_as_with_the_reference_path(task, kind):
     obs, act = _data(cfg, 1, 6, dtype=torch.float32)
     seqs = torch.rand(64, 50, cfg.act_dim, generator=torch.Generator().manual_seed(2)) * 2 - 1
     rolls = [m.rollout(obs[0, -1], seqs, m.observe(obs[0], act[0])) for m in (reference, fused)]
-    torch.testing.assert_close(rolls[1].obs, rolls[0].obs, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(rolls[1].latent, rolls[0].latent, rtol=1e-5, atol=1e-5)
-    # and in float64 the two paths agree to rounding
+    # float32: the two paths sum in different orders, and a trained model amplifies that rounding
+    # along its own predictions (the 2500-epoch Shepherd LSTM: 1e-6 after 10 steps, 3e-4 after
+    # 50), so float32 is compared over the first 10 steps ...
+    for part in ("obs", "latent"):
+        got, want = getattr(rolls[1], part), getattr(rolls[0], part)
+        torch.testing.assert_close(got[:, :10], want[:, :10], rtol=1e-5, atol=1e-5)
+    # ... and in float64 the whole rollout agrees to rounding
     reference.double(), fused.double()
     obs, seqs = obs.double(), seqs.double()
     rolls = [m.rollout(obs[0, -1], seqs, m.observe(obs[0], act[0].double()))
