@@ -105,7 +105,8 @@ GAP_EPOCHS = 3000
 _GAP = {"rrc": {"epochs": GAP_EPOCHS, "eval_every": 50}}
 # Plan (Shepherd only): a schedule for models that plan (issue 9; docs/results.md, "Shepherd
 # with learned models": the best-validation checkpoint after 1000 / 1500 / 2000 / 2500 / 3000
-# epochs planned 0.05 / 0.10 / 0.29 / 0.75 / 0.31 over 100 episodes; 2500 chosen on them).
+# epochs of training seed 0 planned 0.05 / 0.10 / 0.29 / 0.75 / 0.31 over 100 episodes, 2500
+# chosen on them; the untuned seed 1 planned 0.65 / 0.69 / 0.66 after 1000 / 2000 / 2500).
 # The decay does not depend on the length (p reaches p_min = 0.05 at epoch PLAN_SS_EPOCHS), so
 # a run cut at N epochs, or a snapshot of a longer run at N, is the same model.
 PLAN_EPOCHS, PLAN_SS_EPOCHS = 2500, 400
