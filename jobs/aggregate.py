@@ -11,6 +11,11 @@
   split, as the supplement's Table 2 does).
 * ``error_by_event.png``: the MSE per step against the time since the first event onset (e.g.
   the Fetch grasp, supplement Fig. 22), per task and split, where the evaluations have it.
+* ``cost.md``: what the cells cost, from the seconds their stages recorded (train, evaluate,
+  plan): minutes per cell (mean, min-max over seeds), of it training, and the core-hours of each
+  row and of the whole folder (each cell runs on one core with one torch thread; the seconds
+  are wall time, so they grow when more jobs than cores share the machine), plus the failed
+  attempts of the last run (``OUT/failures.json``).
 * ``planning.{md,csv,png}``: the ``gatelord table`` planning table (:mod:`jobs.tables`) of
   the cells' ``plan.json`` files, one row per task x model x variant (row ``MODEL`` for the
   variant ``base``, else ``MODEL-VARIANT``); only when some cell planned.
@@ -45,9 +50,11 @@ from typing import Any
 from jobs.grid import SweepError
 
 __all__ = [
+    "CostRow",
     "EvalRow",
     "Stat",
     "SweepTables",
+    "cost_rows",
     "evaluation_rows",
     "finished_cells",
     "is_sweep_folder",
@@ -115,6 +122,21 @@ class EvalRow:
     """Inputs per sequence with a gate open (GateL0RD)."""
 
 
+@dataclass(frozen=True)
+class CostRow:
+    """What the finished cells of one task x model x variant cost (stage seconds, 1 core each)."""
+
+    task: str
+    model: str
+    variant: str
+    cells: int
+    minutes: tuple[float, ...]
+    """Per timed cell (seed order): train + evaluate + plan seconds / 60."""
+    train_minutes: tuple[float, ...]
+    core_hours: float
+    """Sum over the timed cells."""
+
+
 def is_sweep_folder(path: str | Path) -> bool:
     """Whether ``path`` is a folder made by ``gatelord sweep`` (``sweep.json`` or cells)."""
     path = Path(path)
@@ -160,10 +182,14 @@ def _variant_order(folder: Path, records: list[dict[str, Any]]) -> list[str]:
     return list(dict.fromkeys([*order, *(r["variant"] for r in records)]))
 
 
-def evaluation_rows(
-    records: list[dict[str, Any]], variants: list[str] | None = None
-) -> list[EvalRow]:
-    """Aggregates the cells' ``eval.json`` over seeds: one row per task x model x variant."""
+def _rows_of(
+    records: list[dict[str, Any]], variants: list[str] | None
+) -> list[tuple[tuple[str, str, str], list[dict[str, Any]]]]:
+    """The records grouped by (task, model, variant), in table order, each group by seed.
+
+    Order: task, then the models as :data:`jobs.tables.MODEL_ORDER`, then ``variants`` (the
+    sweep's order; variants it does not list follow in the order met).
+    """
     from jobs.tables import MODEL_ORDER
 
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
@@ -176,9 +202,15 @@ def evaluation_rows(
         rank = MODEL_ORDER.index(model) if model in MODEL_ORDER else len(MODEL_ORDER)
         return task, rank, model, variants.index(variant)
 
+    return [(k, sorted(groups[k], key=lambda r: r["seed"])) for k in sorted(groups, key=order)]
+
+
+def evaluation_rows(
+    records: list[dict[str, Any]], variants: list[str] | None = None
+) -> list[EvalRow]:
+    """Aggregates the cells' ``eval.json`` over seeds: one row per task x model x variant."""
     rows = []
-    for key in sorted(groups, key=order):
-        cells = sorted(groups[key], key=lambda r: r["seed"])
+    for key, cells in _rows_of(records, variants):
         values: dict[str, list[float]] = {m: [] for m in _METRICS}
         gate_split = None
         for record in cells:
@@ -214,6 +246,63 @@ def evaluation_rows(
             )
         )
     return rows
+
+
+def cost_rows(records: list[dict[str, Any]], variants: list[str] | None = None) -> list[CostRow]:
+    """The :class:`CostRow` of each task x model x variant.
+
+    A stage's seconds are those of the attempt that finished it; for training that was resumed
+    after a killed attempt, the epochs of every attempt count (``seconds_per_epoch * epochs``
+    of its summary, where that is more). Cells without timings (records written before the
+    stages kept their seconds) are counted but not timed.
+    """
+    rows = []
+    for key, cells in _rows_of(records, variants):
+        minutes, train = [], []
+        for record in cells:
+            stages = record.get("stages") or {}
+            seconds = [(stages.get(s) or {}).get("seconds") for s in ("train", "evaluate", "plan")]
+            if seconds[0] is None:
+                continue
+            fit = stages["train"]
+            if fit.get("seconds_per_epoch") and fit.get("epochs"):
+                seconds[0] = max(seconds[0], fit["seconds_per_epoch"] * fit["epochs"])
+            minutes.append(sum(s for s in seconds if s is not None) / 60)
+            train.append(seconds[0] / 60)
+        rows.append(CostRow(*key, len(cells), tuple(minutes), tuple(train), sum(minutes) / 60))
+    return rows
+
+
+def _cells_text(row_cells: int, timed: int) -> str:
+    return str(row_cells) if timed == row_cells else f"{row_cells} ({timed} timed)"
+
+
+def cost_markdown(rows: list[CostRow], failed: list[dict[str, Any]] | None = None) -> str:
+    """The cost table as Markdown, with a total row and a line on the failed attempts."""
+    lines = [
+        "| task | model | variant | cells | minutes per cell | of it training | core-hours |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        spent, train = "-", "-"
+        if r.minutes:
+            spent = f"{sum(r.minutes) / len(r.minutes):.1f}"
+            if len(r.minutes) > 1:
+                spent += f" ({min(r.minutes):.1f}-{max(r.minutes):.1f})"
+            train = f"{sum(r.train_minutes) / len(r.train_minutes):.1f}"
+        cells = _cells_text(r.cells, len(r.minutes))
+        lines.append(
+            f"| {r.task} | {r.model} | {r.variant} | {cells} | {spent} | {train} "
+            f"| {r.core_hours:.2f} |"
+        )
+    cells = _cells_text(sum(r.cells for r in rows), sum(len(r.minutes) for r in rows))
+    lines.append(f"| all | | | {cells} | | | {sum(r.core_hours for r in rows):.2f} |")
+    if failed:
+        hours = sum(f.get("seconds") or 0.0 for f in failed) / 3600
+        names = ", ".join(f["name"] for f in failed)
+        lines += ["", f"failed attempts (failures.json): {len(failed)}, {hours:.2f} core-hours: "
+                  f"{names}"]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def _cell(stat: Stat | None, fmt: str) -> str:
@@ -361,15 +450,16 @@ class SweepTables:
     """What :func:`sweep_tables` made."""
 
     markdown: str
-    """Both tables as one Markdown text (what ``gatelord table`` prints)."""
+    """All tables as one Markdown text (what ``gatelord table`` prints)."""
     written: dict[str, Path]
     """``eval_md``, ``eval_csv``, ``eval_png``, ``event_png`` (where evaluations have an error
-    per time since the event), ``plan_md``, ``plan_csv``, ``plan_png``."""
+    per time since the event), ``plan_md``, ``plan_csv``, ``plan_png``, ``cost_md``."""
     eval_rows: list[EvalRow]
     plan_rows: list[Any]
     """:class:`jobs.tables.Row` per task x model x variant that planned."""
     excluded: dict[str, list[str]]
     """Cell names left out: ``stale`` (other settings than the latest run) and ``unfinished``."""
+    cost_rows: list[CostRow] = field(default_factory=list)
 
 
 def sweep_tables(
@@ -411,6 +501,12 @@ def sweep_tables(
         by_event = error_by_event_plot(records, out / "error_by_event.png")
         if by_event is not None:
             written["event_png"] = by_event
+    costs = cost_rows(records, _variant_order(folder, records))
+    failures = folder / "failures.json"
+    failed = _load_json(failures).get("failed") if failures.is_file() else None
+    cost_md = cost_markdown(costs, failed)
+    written["cost_md"] = out / "cost.md"
+    written["cost_md"].write_text(cost_md)
     text = [
         f"## Evaluation ({len(records)} cells; mean ± std [95% t-interval] over seeds)\n",
         eval_md,
@@ -432,9 +528,10 @@ def sweep_tables(
         notes.append(f"left out (settings changed, not redone yet): {', '.join(excluded['stale'])}")
     if excluded["unfinished"]:
         notes.append(f"not finished: {', '.join(excluded['unfinished'])}")
+    text += ["\n## Cost (stage seconds of the cells, one core each)\n", cost_md]
     if notes:
         text.append("\n" + "\n".join(f"- {n}" for n in notes) + "\n")
-    return SweepTables("".join(text), written, rows, plan_rows, excluded)
+    return SweepTables("".join(text), written, rows, plan_rows, excluded, costs)
 
 
 def table_command(

@@ -15,12 +15,13 @@ T_975_1 = 12.706204736174707  # ... 1 degree of freedom
 
 
 def _cell(folder, task, model, variant, seed, *, test, gen=None, hits=None, fa=None, plan=None,
-          cell_hash="h"):  # fmt: skip
+          cell_hash="h", seconds=None):  # fmt: skip
     name = f"{task}-{model}-{variant}-s{seed}"
     path = folder / name
     path.mkdir(parents=True)
     label = model if variant == "base" else f"{model}-{variant}"
-    stages = {"train": {}, "evaluate": {}}
+    train_s, eval_s, plan_s = seconds or (None, None, None)
+    stages = {"train": {"seconds": train_s}, "evaluate": {"seconds": eval_s}}
     splits = {"test": {"mse": test, "gates": None}}
     if gen is not None:
         splits["generalization"] = {"mse": gen, "gates": None}
@@ -29,7 +30,7 @@ def _cell(folder, task, model, variant, seed, *, test, gen=None, hits=None, fa=N
         splits[scored]["gates"] = {"table": {"hits": hits, "false_alarms": fa}}
     (path / "eval.json").write_text(json.dumps({"task": task, "splits": splits}))
     if plan is not None:
-        stages["plan"] = {}
+        stages["plan"] = {"seconds": plan_s}
         wins, n = plan
         (path / "plan.json").write_text(json.dumps({
             "kind": "plan", "task": task, "model": model, "label": label, "planner": "icem",
@@ -152,6 +153,39 @@ def test_stale_cells_are_left_out_and_reported(tmp_path, capsys):
     assert f"left out (settings changed, not redone yet): {b}" in printed
     assert "not finished: rrc-gru-base-s2" in printed
     assert (out / "evaluation.md").is_file() and not (out / "planning.md").exists()
+
+
+def test_cost_table_from_the_stage_seconds(tmp_path):
+    folder = tmp_path / "sweep"
+    # gatelord: 600 + 60 + 240 s = 15 min and 1200 + 60 + 540 s = 30 min per cell
+    _cell(folder, "rrc", "gatelord", "base", 0, test=1.0, plan=(1, 2), seconds=(600, 60, 240))
+    _cell(folder, "rrc", "gatelord", "base", 1, test=1.0, plan=(1, 2), seconds=(1200, 60, 540))
+    _cell(folder, "rrc", "gru", "base", 0, test=1.0, seconds=(300, 60, None))  # 6 min, no plan
+    _cell(folder, "rrc", "gru", "base", 1, test=1.0)  # an old record without timings
+    # a training resumed after a killed attempt: 10 epochs at 30 s count, not the last 60 s
+    resumed = _cell(folder, "rrc", "elman", "base", 1, test=1.0, seconds=(60, 0, None))
+    record = json.loads((folder / resumed / "cell.json").read_text())
+    record["stages"]["train"].update(resumed=True, seconds_per_epoch=30.0, epochs=10)
+    (folder / resumed / "cell.json").write_text(json.dumps(record))
+    failed = {"name": "rrc-elman-base-s0", "status": "failed", "log": "x", "error": "e",
+              "attempt": 1, "seconds": 1800.0}  # fmt: skip
+    (folder / "failures.json").write_text(json.dumps({"failed": [failed]}))
+
+    tables = sweep_tables(folder, with_plot=False)
+    rows = {r.model: r for r in tables.cost_rows}
+    g = rows["gatelord"]
+    assert g.cells == 2 and g.minutes == pytest.approx((15.0, 30.0))
+    assert g.train_minutes == pytest.approx((10.0, 20.0))
+    assert g.core_hours == pytest.approx(0.75)
+    assert (rows["gru"].cells, rows["gru"].minutes) == (2, pytest.approx((6.0,)))
+    assert rows["gru"].core_hours == pytest.approx(0.1)
+    md = tables.written["cost_md"].read_text()
+    assert "| rrc | gatelord | base | 2 | 22.5 (15.0-30.0) | 15.0 | 0.75 |" in md
+    assert "| rrc | gru | base | 2 (1 timed) | 6.0 | 5.0 | 0.10 |" in md
+    assert "| rrc | elman | base | 1 | 5.0 | 5.0 | 0.08 |" in md
+    assert "| all | | | 5 (4 timed) | | | 0.93 |" in md
+    assert "failed attempts (failures.json): 1, 0.50 core-hours: rrc-elman-base-s0" in md
+    assert "## Cost" in tables.markdown
 
 
 def test_empty_or_missing_folder_is_an_error(tmp_path):
