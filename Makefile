@@ -66,9 +66,16 @@ checkpoints/billiard-gatelord.pt: | data/billiard/meta.json
 	cp runs/sweeps/billiard/billiard-gatelord-base-s0/model.pt $@
 
 BILLIARD_SEEDS ?= 0-2
+# The ablations reuse the `base` cells of sweeps/billiard.toml (same settings hash: skipped), and
+# run on when one fails (C.1's Heaviside runs can diverge); the rule fails at the end if any did.
 billiard-sweeps: | data/billiard/meta.json
-	for s in billiard c1-gate-type c2-gate-noise c3-no-init; do \
-		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(BILLIARD_SEEDS) || exit 1; done
+	$(GATELORD) sweep --config sweeps/billiard.toml --seeds $(BILLIARD_SEEDS)
+	mkdir -p runs/sweeps/c1-gate-type runs/sweeps/c3-no-init
+	cp -rn runs/sweeps/billiard/billiard-gatelord-base-s* runs/sweeps/c1-gate-type/
+	cp -rn runs/sweeps/billiard/billiard-*-base-s* runs/sweeps/c3-no-init/
+	status=0; for s in c1-gate-type c2-gate-noise c3-no-init; do \
+		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(BILLIARD_SEEDS) || status=1; done; \
+		exit $$status
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time
