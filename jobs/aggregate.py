@@ -133,8 +133,11 @@ class CostRow:
     minutes: tuple[float, ...]
     """Per timed cell (seed order): train + evaluate + plan seconds / 60."""
     train_minutes: tuple[float, ...]
-    core_hours: float
-    """Sum over the timed cells."""
+
+    @property
+    def core_hours(self) -> float:
+        """Sum over the timed cells."""
+        return sum(self.minutes) / 60
 
 
 def is_sweep_folder(path: str | Path) -> bool:
@@ -269,7 +272,7 @@ def cost_rows(records: list[dict[str, Any]], variants: list[str] | None = None) 
                 seconds[0] = max(seconds[0], fit["seconds_per_epoch"] * fit["epochs"])
             minutes.append(sum(s for s in seconds if s is not None) / 60)
             train.append(seconds[0] / 60)
-        rows.append(CostRow(*key, len(cells), tuple(minutes), tuple(train), sum(minutes) / 60))
+        rows.append(CostRow(*key, len(cells), tuple(minutes), tuple(train)))
     return rows
 
 
@@ -491,7 +494,8 @@ def sweep_tables(
         )
     out = folder / "tables" if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = evaluation_rows(records, _variant_order(folder, records))
+    variants = _variant_order(folder, records)
+    rows = evaluation_rows(records, variants)
     written = {"eval_md": out / "evaluation.md", "eval_csv": out / "evaluation.csv"}
     eval_md = evaluation_markdown(rows)
     written["eval_md"].write_text(eval_md)
@@ -501,8 +505,10 @@ def sweep_tables(
         by_event = error_by_event_plot(records, out / "error_by_event.png")
         if by_event is not None:
             written["event_png"] = by_event
-    costs = cost_rows(records, _variant_order(folder, records))
-    failures = folder / "failures.json"
+    from jobs.sweep import _FAILURES_FILE
+
+    costs = cost_rows(records, variants)
+    failures = folder / _FAILURES_FILE
     failed = _load_json(failures).get("failed") if failures.is_file() else None
     cost_md = cost_markdown(costs, failed)
     written["cost_md"] = out / "cost.md"
