@@ -985,7 +985,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="model (as in the table's model column, e.g. gatelord or gru; MODEL/PLANNER where "
         "one model has rows for several planners) that every other row of each task is tested "
         "against (default: per task, the row with the highest pooled success rate); an unknown "
-        "name is an error that lists the available ones",
+        "name is an error that lists the available ones. For a sweep folder: a row label (MODEL "
+        "or MODEL-VARIANT, e.g. gru or gatelord-sigmoid), the reference of both the planning "
+        "table and FOLDER/tables/comparison.md (each row's mean test and generalisation MSE "
+        "against it, Welch's t-test on the log MSE over seeds, seeds on which it is higher; "
+        "default there: the task's GateL0RD row)",
     )
     p.set_defaults(func=cmd_table)
 

@@ -11,6 +11,12 @@
   split, as the supplement's Table 2 does).
 * ``error_by_event.png``: the MSE per step against the time since the first event onset (e.g.
   the Fetch grasp, supplement Fig. 22), per task and split, where the evaluations have it.
+* ``comparison.md``: each row against a reference row of its task (``--reference``, a row
+  label: ``MODEL`` or ``MODEL-VARIANT``; default the task's GateL0RD row, the one every claim
+  of the supplement compares with): the ratio of the mean test / generalisation MSE, the
+  two-sided p-value of Welch's t-test on the log MSE of the seeds (scipy; none below two seeds
+  a side), and on how many of the seeds both rows share the row's MSE is the higher; only when
+  some task has two rows.
 * ``cost.md``: what the cells cost, from the seconds their stages recorded (train, evaluate,
   plan): minutes per cell (mean, min-max over seeds), of it training, and the core-hours of each
   row and of the whole folder (each cell runs on one core with one torch thread; the seconds
@@ -50,10 +56,12 @@ from typing import Any
 from jobs.grid import SweepError
 
 __all__ = [
+    "Comparison",
     "CostRow",
     "EvalRow",
     "Stat",
     "SweepTables",
+    "comparison_rows",
     "cost_rows",
     "evaluation_rows",
     "finished_cells",
@@ -120,6 +128,27 @@ class EvalRow:
     """Latent dims whose |h_t - h_0| exceeds 1e-3 in a sequence, mean over sequences."""
     gate_openings: Stat | None = None
     """Inputs per sequence with a gate open (GateL0RD)."""
+    by_seed: dict[str, dict[int, float]] = field(default_factory=dict)
+    """``test_mse`` / ``gen_mse`` of each seed (what :func:`comparison_rows` tests)."""
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One metric of one evaluation row against the reference row of its task."""
+
+    task: str
+    label: str
+    reference: str
+    metric: str
+    """``test_mse`` or ``gen_mse``."""
+    ratio: float
+    """Mean over the row's seeds / mean over the reference's seeds."""
+    p_value: float | None
+    """Two-sided Welch's t-test on the log MSE; None below two seeds a side."""
+    higher: int
+    """Shared seeds on which the row's MSE is above the reference's ..."""
+    shared: int
+    """... of this many seeds that both rows have."""
 
 
 @dataclass(frozen=True)
@@ -215,12 +244,16 @@ def evaluation_rows(
     rows = []
     for key, cells in _rows_of(records, variants):
         values: dict[str, list[float]] = {m: [] for m in _METRICS}
+        by_seed: dict[str, dict[int, float]] = {}
         gate_split = None
         for record in cells:
             result = _load_json(Path(record["folder"]) / "eval.json")
             splits = result.get("splits") or {}
             test, gen = splits.get("test") or {}, splits.get("generalization")
             values["test_mse"].append(test.get("mse"))
+            for metric, scores in (("test_mse", test), ("gen_mse", gen or {})):
+                if scores.get("mse") is not None:
+                    by_seed.setdefault(metric, {})[record["seed"]] = float(scores["mse"])
             if gen:
                 values["gen_mse"].append(gen.get("mse"))
                 if gen.get("mse") is not None and test.get("mse"):
@@ -245,10 +278,90 @@ def evaluation_rows(
                 seeds=tuple(r["seed"] for r in cells),
                 gate_split=gate_split,
                 cells=tuple(r["name"] for r in cells),
+                by_seed=by_seed,
                 **{m: mean_std_ci(v) for m, v in values.items()},
             )
         )
     return rows
+
+
+def _reference_row(task_rows: list[EvalRow], reference: str | None) -> EvalRow:
+    """``reference`` (a row label) among one task's rows; default its GateL0RD row."""
+    if reference is None:
+        gatelord = [r for r in task_rows if r.model == "gatelord"]
+        base = [r for r in gatelord if r.label == "gatelord"]
+        return (base or gatelord or task_rows)[0]
+    for row in task_rows:
+        if row.label == reference:
+            return row
+    labels = ", ".join(r.label for r in task_rows)
+    raise SweepError(
+        f"--reference {reference!r} is not a row of task {task_rows[0].task!r}; available: {labels}"
+    )
+
+
+def comparison_rows(rows: list[EvalRow], reference: str | None = None) -> list[Comparison]:
+    """Each row's test and generalisation MSE against the reference row of its task.
+
+    Args:
+        rows: :func:`evaluation_rows`.
+        reference: row label (``MODEL``, ``MODEL-VARIANT``) of the reference in every task with
+            two rows or more; None: the task's ``gatelord`` row (else its first GateL0RD row,
+            else its first row).
+
+    Raises:
+        SweepError: ``reference`` is not a row of some task that has several.
+    """
+    from scipy.stats import ttest_ind
+
+    out = []
+    for task in dict.fromkeys(r.task for r in rows):
+        task_rows = [r for r in rows if r.task == task]
+        if len(task_rows) < 2:
+            continue
+        ref = _reference_row(task_rows, reference)
+        for row in task_rows:
+            if row is ref:
+                continue
+            for metric in ("test_mse", "gen_mse"):
+                mine, theirs = row.by_seed.get(metric), ref.by_seed.get(metric)
+                if not mine or not theirs:
+                    continue
+                p = None
+                if len(mine) > 1 and len(theirs) > 1:
+                    logs = [[math.log(v) for v in d.values()] for d in (mine, theirs)]
+                    p = float(ttest_ind(*logs, equal_var=False).pvalue)
+                shared = sorted(set(mine) & set(theirs))
+                higher = sum(mine[s] > theirs[s] for s in shared)
+                ratio = (sum(mine.values()) / len(mine)) / (sum(theirs.values()) / len(theirs))
+                out.append(Comparison(task, row.label, ref.label, metric, ratio, p, higher,
+                                      len(shared)))  # fmt: skip
+    return out
+
+
+def comparison_markdown(comparisons: list[Comparison]) -> str:
+    """The comparisons as Markdown, one line per task x row (test and generalisation)."""
+    from jobs.tables import format_p
+
+    lines = [
+        "| task | row | vs | test MSE / ref | p (Welch, log test MSE) | test MSE higher on seeds "
+        "| gen MSE / ref | p (Welch, log gen MSE) | gen MSE higher on seeds |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    rows: dict[tuple[str, str, str], dict[str, Comparison]] = {}
+    for c in comparisons:
+        rows.setdefault((c.task, c.label, c.reference), {})[c.metric] = c
+    for (task, label, ref), by_metric in rows.items():
+        cells = []
+        for metric in ("test_mse", "gen_mse"):
+            c = by_metric.get(metric)
+            if c is None:
+                cells.append("- | - | -")
+                continue
+            p = "-" if c.p_value is None else format_p(c.p_value)
+            cells.append(f"{c.ratio:.2f} | {p} | {c.higher}/{c.shared}")
+        lines.append(f"| {task} | {label} | {ref} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def cost_rows(records: list[dict[str, Any]], variants: list[str] | None = None) -> list[CostRow]:
@@ -456,13 +569,15 @@ class SweepTables:
     """All tables as one Markdown text (what ``gatelord table`` prints)."""
     written: dict[str, Path]
     """``eval_md``, ``eval_csv``, ``eval_png``, ``event_png`` (where evaluations have an error
-    per time since the event), ``plan_md``, ``plan_csv``, ``plan_png``, ``cost_md``."""
+    per time since the event), ``compare_md`` (where a task has two rows), ``plan_md``,
+    ``plan_csv``, ``plan_png``, ``cost_md``."""
     eval_rows: list[EvalRow]
     plan_rows: list[Any]
     """:class:`jobs.tables.Row` per task x model x variant that planned."""
     excluded: dict[str, list[str]]
     """Cell names left out: ``stale`` (other settings than the latest run) and ``unfinished``."""
     cost_rows: list[CostRow] = field(default_factory=list)
+    comparisons: list[Comparison] = field(default_factory=list)
 
 
 def sweep_tables(
@@ -478,8 +593,10 @@ def sweep_tables(
         folder: the sweep folder (``gatelord sweep --out``).
         out_dir: where to write (default ``FOLDER/tables``).
         with_plot: also write the PNGs.
-        reference: planning row every other row of its task is tested against (Fisher exact
-            test; see :func:`jobs.tables.add_significance`; default: the task's best row).
+        reference: row label (``MODEL``, ``MODEL-VARIANT``) every other row of its task is
+            compared with: in ``comparison.md`` (default: the task's GateL0RD row; see
+            :func:`comparison_rows`) and in the planning table (Fisher exact test, see
+            :func:`jobs.tables.add_significance`; default: the task's best row).
 
     Raises:
         SweepError: if the folder holds no finished cell.
@@ -505,6 +622,10 @@ def sweep_tables(
         by_event = error_by_event_plot(records, out / "error_by_event.png")
         if by_event is not None:
             written["event_png"] = by_event
+    comparisons = comparison_rows(rows, reference)
+    if comparisons:
+        written["compare_md"] = out / "comparison.md"
+        written["compare_md"].write_text(comparison_markdown(comparisons))
     from jobs.sweep import _FAILURES_FILE
 
     costs = cost_rows(records, variants)
@@ -517,6 +638,11 @@ def sweep_tables(
         f"## Evaluation ({len(records)} cells; mean ± std [95% t-interval] over seeds)\n",
         eval_md,
     ]
+    if comparisons:
+        text += [
+            "\n## Against the reference row (Welch's t-test on the log MSE over seeds)\n",
+            written["compare_md"].read_text(),
+        ]
     plan_paths = [Path(r["folder"]) / "plan.json" for r in records if "plan" in r.get("stages", {})]
     plan_rows: list[Any] = []
     if plan_paths:
@@ -537,7 +663,7 @@ def sweep_tables(
     text += ["\n## Cost (stage seconds of the cells, one core each)\n", cost_md]
     if notes:
         text.append("\n" + "\n".join(f"- {n}" for n in notes) + "\n")
-    return SweepTables("".join(text), written, rows, plan_rows, excluded, costs)
+    return SweepTables("".join(text), written, rows, plan_rows, excluded, costs, comparisons)
 
 
 def table_command(

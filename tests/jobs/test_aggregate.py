@@ -210,3 +210,60 @@ def test_error_by_event_plot(tmp_path):
         path.write_text(json.dumps(result))
     tables = sweep_tables(folder)
     assert tables.written["event_png"].stat().st_size > 0
+
+
+def _welch_p(a, b):
+    """Two-sided Welch's t-test by its formula (Welch-Satterthwaite degrees of freedom)."""
+    from scipy.stats import t
+
+    def mean_var(x):
+        m = sum(x) / len(x)
+        return m, sum((v - m) ** 2 for v in x) / (len(x) - 1)
+
+    (ma, va), (mb, vb) = mean_var(a), mean_var(b)
+    sa, sb = va / len(a), vb / len(b)
+    df = (sa + sb) ** 2 / (sa**2 / (len(a) - 1) + sb**2 / (len(b) - 1))
+    return 2 * t.sf(abs(ma - mb) / math.sqrt(sa + sb), df)
+
+
+def test_comparison_against_the_gatelord_row_by_hand(tmp_path):
+    folder = tmp_path / "sweep"
+    for seed, (test, gen) in enumerate([(1.0, 10.0), (2.0, 20.0), (4.0, 40.0)]):
+        _cell(folder, "rrc", "gatelord", "base", seed, test=test, gen=gen)
+    for seed, (test, gen) in enumerate([(3.0, 6.0), (5.0, 30.0)]):
+        _cell(folder, "rrc", "gru", "base", seed, test=test, gen=gen)
+    _cell(folder, "rrc", "gatelord", "sigmoid", 0, test=0.5)  # one seed, no generalisation set
+    _cell(folder, "billiard", "gru", "base", 0, test=1.0)  # a task with one row: no comparison
+
+    tables = sweep_tables(folder, with_plot=False)
+    by = {(c.label, c.metric): c for c in tables.comparisons}
+    assert set(by) == {("gru", "test_mse"), ("gru", "gen_mse"), ("gatelord-sigmoid", "test_mse")}
+    assert {c.reference for c in tables.comparisons} == {"gatelord"}
+    test = by["gru", "test_mse"]
+    assert test.ratio == pytest.approx(4.0 / (7 / 3))
+    log = [math.log(v) for v in (3.0, 5.0)], [math.log(v) for v in (1.0, 2.0, 4.0)]
+    assert test.p_value == pytest.approx(_welch_p(*log))
+    assert (test.higher, test.shared) == (2, 2)  # 3 > 1 and 5 > 2
+    gen = by["gru", "gen_mse"]
+    assert gen.ratio == pytest.approx(18.0 / (70 / 3))
+    assert (gen.higher, gen.shared) == (1, 2)  # 6 < 10, 30 > 20
+    sig = by["gatelord-sigmoid", "test_mse"]
+    assert (sig.ratio, sig.p_value, sig.higher, sig.shared) == (pytest.approx(0.5 / (7 / 3)),
+                                                                None, 0, 1)  # fmt: skip
+    md = tables.written["compare_md"].read_text()
+    p = _welch_p(*log)
+    assert f"| rrc | gru | gatelord | 1.71 | {p:#.3g} | 2/2 | 0.77 |" in md
+    assert "| rrc | gatelord-sigmoid | gatelord | 0.21 | - | 0/1 | - | - | - |" in md
+    assert "billiard" not in md
+    assert "## Against the reference row" in tables.markdown
+
+    # another reference: every row of the task against it; an unknown one lists the rows
+    other = sweep_tables(folder, tmp_path / "t2", with_plot=False, reference="gru")
+    assert {(c.label, c.reference) for c in other.comparisons} == {
+        ("gatelord", "gru"), ("gatelord-sigmoid", "gru")}  # fmt: skip
+    flipped = {c.metric: c for c in other.comparisons if c.label == "gatelord"}
+    assert flipped["test_mse"].ratio == pytest.approx((7 / 3) / 4.0)
+    assert flipped["test_mse"].p_value == pytest.approx(p)
+    with pytest.raises(SweepError, match="'lstm' is not a row of task 'rrc'; available: "
+                                         "gatelord, gatelord-sigmoid, gru"):  # fmt: skip
+        sweep_tables(folder, tmp_path / "t3", with_plot=False, reference="lstm")

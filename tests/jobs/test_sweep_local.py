@@ -39,8 +39,9 @@ def test_local_backend_end_to_end_then_rerun_skips(tmp_path, rrc_data, capsys):
     tables = out / "tables"
     assert {p.name for p in tables.iterdir()} == {
         f"{kind}.{ext}" for kind in ("evaluation", "planning") for ext in ("md", "csv", "png")
-    } | {"error_by_event.png", "cost.md"}  # error against the time since the control onset
+    } | {"error_by_event.png", "cost.md", "comparison.md"}  # error_by_event: since the onset
     assert "| all | | | 2 |" in (tables / "cost.md").read_text()  # both cells timed
+    assert "| rrc | gru | gatelord | " in (tables / "comparison.md").read_text()  # one seed: no p
     sweep = json.loads((out / "sweep.json").read_text())
     assert set(sweep["cells"]) == {"rrc-gatelord-base-s0", "rrc-gru-base-s0"}
     assert is_sweep_folder(out) and not (out / ".partial").exists()
