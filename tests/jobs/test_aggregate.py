@@ -267,3 +267,33 @@ def test_comparison_against_the_gatelord_row_by_hand(tmp_path):
     with pytest.raises(SweepError, match="'lstm' is not a row of task 'rrc'; available: "
                                          "gatelord, gatelord-sigmoid, gru"):  # fmt: skip
         sweep_tables(folder, tmp_path / "t3", with_plot=False, reference="lstm")
+
+
+def test_docs_compare_sweeps_pairs_each_row_with_its_models_base_row(tmp_path, monkeypatch, capsys):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "docs" / "compare_sweeps.py"
+    spec = importlib.util.spec_from_file_location("compare_sweeps", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    base, other = tmp_path / "tables23", tmp_path / "d3"
+    for folder in (base, other):  # the GateL0RD cells copied: not compared with themselves
+        for seed, test in enumerate([1.0, 2.0]):
+            _cell(folder, "rrc", "gatelord", "base", seed, test=test, gen=10 * test)
+    for seed, (test, gen) in enumerate([(3.0, 6.0), (5.0, 30.0)]):
+        _cell(base, "rrc", "gru", "base", seed, test=test, gen=gen)
+        _cell(other, "rrc", "gru", "lr1e-3", seed, test=test / 2, gen=gen / 2)
+    _cell(other, "rrc", "lstm", "lr1e-3", 0, test=1.0)  # no lstm row in the base sweep: skipped
+    out = tmp_path / "vs.md"
+    monkeypatch.setattr(sys, "argv", ["compare_sweeps", str(base), str(other), "--out", str(out)])
+    module.main()
+    lines = out.read_text().splitlines()
+    assert capsys.readouterr().out.splitlines() == lines
+    def p(values):  # halved on every seed: Welch's test of log(v / 2) against log(v)
+        logs = [math.log(v) for v in values]
+        return _welch_p([v - math.log(2) for v in logs], logs)
+
+    assert lines[2:] == [f"| rrc | d3:gru-lr1e-3 | tables23:gru | 0.50 | {p([3.0, 5.0]):#.3g} "
+                         f"| 0/2 | 0.50 | {p([6.0, 30.0]):#.3g} | 0/2 |"]  # fmt: skip
