@@ -27,8 +27,11 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
 
 
 def test_docs_pages_mark_the_sweep_tables():
-    assert "<!-- table: runs/sweeps/tables23/tables/evaluation.md -->" in (
-        ROOT / "docs" / "results.md").read_text()
+    results = (ROOT / "docs" / "results.md").read_text()
+    for sweep in ("tables23", "c5-penalty", "c4-output-gate", "d3"):
+        for table in ("evaluation", "comparison", "cost"):
+            assert f"<!-- table: runs/sweeps/{sweep}/tables/{table}.md -->" in results
+    assert "<!-- table: runs/sweeps/d3/tables/vs-tables23.md -->" in results
     text = (ROOT / "docs" / "fetch.md").read_text()
     for sweep in ("fetch-d7", "fetch-d7-paper", "fetch-d8"):
         assert f"<!-- table: runs/sweeps/{sweep}/tables/evaluation.md -->" in text
