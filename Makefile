@@ -14,7 +14,7 @@ GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
 	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
-	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps
+	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps rrc-sweeps
 
 setup: $(STAMP)
 
@@ -76,6 +76,27 @@ billiard-sweeps: | data/billiard/meta.json
 	status=0; for s in c1-gate-type c2-gate-noise c3-no-init; do \
 		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(BILLIARD_SEEDS) || status=1; done; \
 		exit $$status
+
+RRC_SEEDS ?= 0-2
+# The RRC presets (docs/results.md): Tables 2-3, C.4, C.5, D.3, D.4, D.6 and planning. C.5 and
+# D.3 reuse the GateL0RD cells of Tables 2-3, D.4 the `base` cells of C.4 (same settings hash:
+# skipped); every preset runs when another fails and the rule fails at the end if any did. Then
+# D.3 against Tables 2-3 (docs/compare_sweeps.py) and the docs tables (docs/sync_tables.py).
+# About 30 core-hours for 3 seeds on this machine, half of it the Shepherd planning cells.
+rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
+		data/shepherd-colored/meta.json
+	status=0; \
+	$(GATELORD) sweep --config sweeps/tables23.toml --seeds $(RRC_SEEDS) || status=1; \
+	$(GATELORD) sweep --config sweeps/c4-output-gate.toml --seeds $(RRC_SEEDS) || status=1; \
+	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4; \
+	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/c5-penalty/; \
+	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/d3/; \
+	cp -rn runs/sweeps/c4-output-gate/rrc-gatelord-base-s* runs/sweeps/d4/; \
+	for s in c5-penalty d3 d4 d6 planning; do \
+		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \
+	$(PY) docs/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
+		--out runs/sweeps/d3/tables/vs-tables23.md || status=1; \
+	$(PY) docs/sync_tables.py; exit $$status
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time
