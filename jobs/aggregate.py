@@ -61,6 +61,7 @@ __all__ = [
     "EvalRow",
     "Stat",
     "SweepTables",
+    "comparison_markdown",
     "comparison_rows",
     "cost_rows",
     "evaluation_rows",
@@ -250,12 +251,10 @@ def evaluation_rows(
             result = _load_json(Path(record["folder"]) / "eval.json")
             splits = result.get("splits") or {}
             test, gen = splits.get("test") or {}, splits.get("generalization")
-            values["test_mse"].append(test.get("mse"))
             for metric, scores in (("test_mse", test), ("gen_mse", gen or {})):
                 if scores.get("mse") is not None:
                     by_seed.setdefault(metric, {})[record["seed"]] = float(scores["mse"])
             if gen:
-                values["gen_mse"].append(gen.get("mse"))
                 if gen.get("mse") is not None and test.get("mse"):
                     values["gen_ratio"].append(gen["mse"] / test["mse"])
             scored = gen or test
@@ -268,6 +267,8 @@ def evaluation_rows(
                 gate_split = "generalization" if gen else "test"
             if table.get("false_alarms") is not None:
                 values["gate_false_alarms"].append(table["false_alarms"])
+        for metric, per_seed in by_seed.items():  # one cell per seed: the MSE stats come from here
+            values[metric] = list(per_seed.values())
         task, model, variant = key
         rows.append(
             EvalRow(
@@ -333,7 +334,7 @@ def comparison_rows(rows: list[EvalRow], reference: str | None = None) -> list[C
                     p = float(ttest_ind(*logs, equal_var=False).pvalue)
                 shared = sorted(set(mine) & set(theirs))
                 higher = sum(mine[s] > theirs[s] for s in shared)
-                ratio = (sum(mine.values()) / len(mine)) / (sum(theirs.values()) / len(theirs))
+                ratio = getattr(row, metric).mean / getattr(ref, metric).mean
                 out.append(Comparison(task, row.label, ref.label, metric, ratio, p, higher,
                                       len(shared)))  # fmt: skip
     return out
@@ -623,9 +624,10 @@ def sweep_tables(
         if by_event is not None:
             written["event_png"] = by_event
     comparisons = comparison_rows(rows, reference)
+    compare_md = comparison_markdown(comparisons) if comparisons else ""
     if comparisons:
         written["compare_md"] = out / "comparison.md"
-        written["compare_md"].write_text(comparison_markdown(comparisons))
+        written["compare_md"].write_text(compare_md)
     from jobs.sweep import _FAILURES_FILE
 
     costs = cost_rows(records, variants)
@@ -641,7 +643,7 @@ def sweep_tables(
     if comparisons:
         text += [
             "\n## Against the reference row (Welch's t-test on the log MSE over seeds)\n",
-            written["compare_md"].read_text(),
+            compare_md,
         ]
     plan_paths = [Path(r["folder"]) / "plan.json" for r in records if "plan" in r.get("stages", {})]
     plan_rows: list[Any] = []
