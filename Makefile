@@ -88,9 +88,10 @@ rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/me
 	status=0; \
 	$(GATELORD) sweep --config sweeps/tables23.toml --seeds $(RRC_SEEDS) || status=1; \
 	$(GATELORD) sweep --config sweeps/c4-output-gate.toml --seeds $(RRC_SEEDS) || status=1; \
-	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4; \
+	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4 runs/sweeps/d6; \
 	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/c5-penalty/; \
 	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/d3/; \
+	cp -rn runs/sweeps/tables23/rrc-*-base-s* runs/sweeps/d6/; \
 	cp -rn runs/sweeps/c4-output-gate/rrc-gatelord-base-s* runs/sweeps/d4/; \
 	for s in c5-penalty d3 d4 d6 planning; do \
 		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \

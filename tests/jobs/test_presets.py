@@ -33,7 +33,7 @@ EXPECTED = {
         SEEDS,
     ),
     "d4": (12, {("rrc", m, "base") for m in RRC_MODELS}, SEEDS),
-    "d6": (3, {("rrc", "crnn", "base")}, SEEDS),
+    "d6": (15, {("rrc", m, "base") for m in (*RRC_MODELS, "crnn")}, SEEDS),
     "billiard": (
         33,
         {("billiard", m, v) for m in RRC_MODELS for v in ("base", "teacher")}
@@ -177,9 +177,11 @@ def test_tables23_d3_d6_data_and_learning_rates(expand):
     assert {c.train_config().lr for c in expand("tables23")} == {0.005}  # Table 1, Sec. 6.2
     lrs = {(c.model, c.train_config().lr) for c in expand("d3")}  # Table 1, D.3
     assert lrs == {("gatelord", 0.005), ("lstm", 0.001), ("gru", 0.001), ("elman", 0.001)}
-    for cell in expand("d6"):  # D.6: 3 clock modules with periods 1, 4, 8; lr 0.001
-        assert cell.model_config().crnn_periods == (1, 4, 8)
-        assert cell.train_config().lr == 0.001
+    lrs = {(c.model, c.train_config().lr) for c in expand("d6")}  # D.6: the CRNN's 0.001
+    assert lrs == {("crnn", 0.001), *((m, 0.005) for m in RRC_MODELS)}
+    for cell in expand("d6"):  # D.6: 3 clock modules with periods 1, 4, 8
+        if cell.model == "crnn":
+            assert cell.model_config().crnn_periods == (1, 4, 8)
 
 
 def test_d4_and_c4_train_and_test_on_d_random(expand):
@@ -286,6 +288,9 @@ def test_shared_cells_have_the_same_hashes(expand):
     assert len(gatelord) == 3
     for name in ("d3", "c5-penalty"):
         assert hashes(name, "gatelord") == gatelord, name
+    table3 = hashes("tables23")  # D.6 is Table 3 with the CRNN row: the other 12 are copied
+    assert len(table3) == 12
+    assert {k: v for k, v in hashes("d6").items() if k[0] != "crnn"} == table3
     assert hashes("c4-output-gate", "gatelord") == hashes("d4", "gatelord")
     assert len(hashes("d4", "gatelord")) == 3
     billiard = hashes("billiard")  # Billiard: C.1 and C.3 share the base cells, C.2 sigma 0.1
