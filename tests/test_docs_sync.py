@@ -1,6 +1,7 @@
 """docs/sync_tables.py: marked tables in docs pages are rewritten from their sweep outputs."""
 
 import importlib.util
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,10 +29,46 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
 
 def test_docs_pages_mark_the_sweep_tables():
     results = (ROOT / "docs" / "results.md").read_text()
-    for sweep in ("tables23", "c5-penalty", "c4-output-gate", "d3"):
+    for sweep in ("tables23", "c5-penalty", "c4-output-gate", "d3", "d4", "d6", "planning"):
         for table in ("evaluation", "comparison", "cost"):
             assert f"<!-- table: runs/sweeps/{sweep}/tables/{table}.md -->" in results
     assert "<!-- table: runs/sweeps/d3/tables/vs-tables23.md -->" in results
     text = (ROOT / "docs" / "fetch.md").read_text()
     for sweep in ("fetch-d7", "fetch-d7-paper", "fetch-d8"):
         assert f"<!-- table: runs/sweeps/{sweep}/tables/evaluation.md -->" in text
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces -> '-'."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    seen: dict[str, int] = {}
+    out = set()
+    fenced = False
+    for line in path.read_text().splitlines():
+        fenced ^= line.startswith("```")
+        if fenced or not line.startswith("#"):
+            continue
+        slug = _slug(line.lstrip("#"))
+        out.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+        seen[slug] = seen.get(slug, 0) + 1
+    return out
+
+
+def test_slug_follows_github():
+    assert _slug("D.6: the Clockwork RNN (Table 3, row CRNN; 3 seeds)") == (
+        "d6-the-clockwork-rnn-table-3-row-crnn-3-seeds")
+    assert _slug("The planning preset: RRC `short` cells") == "the-planning-preset-rrc-short-cells"
+
+
+def test_every_link_into_the_docs_names_a_heading_that_exists():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken = []
+    for page in pages:
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)#([^)\s]+)\)", page.read_text()):
+            linked = page if not target else (page.parent / target).resolve()
+            if linked.suffix == ".md" and anchor not in _anchors(linked):
+                broken.append(f"{page.name}: {target}#{anchor}")
+    assert not broken, broken
