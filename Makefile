@@ -79,8 +79,9 @@ billiard-sweeps: | data/billiard/meta.json
 
 RRC_SEEDS ?= 0-2
 # The RRC presets (docs/results.md): Tables 2-3, C.4, C.5, D.3, D.4, D.6 and planning. C.5 and
-# D.3 reuse the GateL0RD cells of Tables 2-3, D.4 the `base` cells of C.4 (same settings hash:
-# skipped); every preset runs when another fails and the rule fails at the end if any did. Then
+# D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells, D.4 the `base` cells of
+# C.4 (same settings hash: skipped), planning's RRC `base` cells the trainings of Tables 2-3
+# (only their plan stage runs); every preset runs when another fails and the rule fails at the end if any did. Then
 # D.3 against Tables 2-3 (docs/compare_sweeps.py) and the docs tables (docs/sync_tables.py).
 # About 30 core-hours for 3 seeds on this machine, half of it the Shepherd planning cells.
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
@@ -88,10 +89,11 @@ rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/me
 	status=0; \
 	$(GATELORD) sweep --config sweeps/tables23.toml --seeds $(RRC_SEEDS) || status=1; \
 	$(GATELORD) sweep --config sweeps/c4-output-gate.toml --seeds $(RRC_SEEDS) || status=1; \
-	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4 runs/sweeps/d6; \
+	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4 runs/sweeps/d6 runs/sweeps/planning; \
 	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/c5-penalty/; \
 	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/d3/; \
 	cp -rn runs/sweeps/tables23/rrc-*-base-s* runs/sweeps/d6/; \
+	cp -rn runs/sweeps/tables23/rrc-*-base-s* runs/sweeps/planning/; \
 	cp -rn runs/sweeps/c4-output-gate/rrc-gatelord-base-s* runs/sweeps/d4/; \
 	for s in c5-penalty d3 d4 d6 planning; do \
 		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \

@@ -61,8 +61,8 @@ EXPECTED = {
         SEEDS,
     ),
     "planning": (
-        27,
-        {("rrc", m, "short") for m in RRC_MODELS}
+        39,
+        {("rrc", m, v) for m in RRC_MODELS for v in ("base", "short")}
         | {("rrc", "gatelord", "paper")}
         | {("shepherd", m, "plan") for m in RRC_MODELS},
         SEEDS,
@@ -258,10 +258,10 @@ def test_c5_l1_l2_penalties_with_sigmoid_gates(expand):
 def test_planning_uses_the_bundled_schedules_and_plans(expand):
     cells = expand("planning")
     schedules = {(c.task, c.variant): c.train_config().schedule for c in cells}
-    assert schedules == {("rrc", "short"): "short", ("rrc", "paper"): "paper",
-                         ("shepherd", "plan"): "plan"}  # fmt: skip
+    assert schedules == {("rrc", "base"): "gap", ("rrc", "short"): "short",
+                         ("rrc", "paper"): "paper", ("shepherd", "plan"): "plan"}  # fmt: skip
     epochs = {c.variant: c.train_config().epochs for c in cells}
-    assert epochs == {"short": 300, "paper": 5000, "plan": 2500}
+    assert epochs == {"base": 3000, "short": 300, "paper": 5000, "plan": 2500}
     for cell in cells:
         options = cell.plan_options()
         assert options["episodes"] == 50 and options["planner"] == "icem"
@@ -291,6 +291,10 @@ def test_shared_cells_have_the_same_hashes(expand):
     table3 = hashes("tables23")  # D.6 is Table 3 with the CRNN row: the other 12 are copied
     assert len(table3) == 12
     assert {k: v for k, v in hashes("d6").items() if k[0] != "crnn"} == table3
+    trained = {  # planning's RRC `base` cells: the Tables 2-3 trainings, plus a plan stage
+        (c.model, c.seed): c.hashes()["train"] for c in expand("planning") if c.variant == "base"
+    }
+    assert trained == {(c.model, c.seed): c.hashes()["train"] for c in expand("tables23")}
     assert hashes("c4-output-gate", "gatelord") == hashes("d4", "gatelord")
     assert len(hashes("d4", "gatelord")) == 3
     billiard = hashes("billiard")  # Billiard: C.1 and C.3 share the base cells, C.2 sigma 0.1
