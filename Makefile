@@ -81,8 +81,9 @@ RRC_SEEDS ?= 0-2
 # The RRC presets (docs/results.md): Tables 2-3, C.4, C.5, D.3, D.4, D.6 and planning. C.5 and
 # D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells, D.4 the `base` cells of
 # C.4 (same settings hash: skipped), planning's RRC `base` cells the trainings of Tables 2-3
-# (only their plan stage runs); every preset runs when another fails and the rule fails at the end if any did. Then
-# D.3 against Tables 2-3 (docs/compare_sweeps.py) and the docs tables (docs/sync_tables.py).
+# (only their plan stage runs); every preset runs when another fails and the rule fails at the
+# end if any did. Then D.3 against Tables 2-3 (docs/compare_sweeps.py) and the docs tables
+# (docs/sync_tables.py).
 # About 30 core-hours for 3 seeds on this machine, half of it the Shepherd planning cells.
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 		data/shepherd-colored/meta.json

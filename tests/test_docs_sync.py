@@ -65,10 +65,11 @@ def test_slug_follows_github():
 
 def test_every_link_into_the_docs_names_a_heading_that_exists():
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    anchors = {page.resolve(): _anchors(page) for page in pages}
     broken = []
     for page in pages:
         for target, anchor in re.findall(r"\]\(([^)#\s]*)#([^)\s]+)\)", page.read_text()):
-            linked = page if not target else (page.parent / target).resolve()
-            if linked.suffix == ".md" and anchor not in _anchors(linked):
+            linked = (page if not target else page.parent / target).resolve()
+            if linked.suffix == ".md" and anchor not in anchors.get(linked, set()):
                 broken.append(f"{page.name}: {target}#{anchor}")
     assert not broken, broken
