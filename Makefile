@@ -82,8 +82,8 @@ RRC_SEEDS ?= 0-2
 # D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells, D.4 the `base` cells of
 # C.4 (same settings hash: skipped), planning's RRC `base` cells the trainings of Tables 2-3
 # (only their plan stage runs); every preset runs when another fails and the rule fails at the
-# end if any did. Then D.3 against Tables 2-3 (docs/compare_sweeps.py) and the docs tables
-# (docs/sync_tables.py).
+# end if any did. Then D.3 against Tables 2-3 (docs/compare_sweeps.py), the planning tables per
+# task (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (docs/sync_tables.py).
 # About 30 core-hours for 3 seeds on this machine, half of it the Shepherd planning cells.
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 		data/shepherd-colored/meta.json
@@ -98,6 +98,8 @@ rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/me
 	cp -rn runs/sweeps/c4-output-gate/rrc-gatelord-base-s* runs/sweeps/d4/; \
 	for s in c5-penalty d3 d4 d6 planning; do \
 		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \
+	for t in rrc shepherd; do $(GATELORD) -q table runs/sweeps/planning --tasks $$t \
+		--out runs/sweeps/planning/tables/$$t > /dev/null || status=1; done; \
 	$(PY) docs/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
 		--out runs/sweeps/d3/tables/vs-tables23.md || status=1; \
 	$(PY) docs/sync_tables.py; exit $$status

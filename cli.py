@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from jobs.argtypes import count as _count
+from jobs.argtypes import names as _names
 from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
@@ -590,7 +591,10 @@ def cmd_table(args: argparse.Namespace) -> int:
 
     if len(args.results) == 1 and is_sweep_folder(args.results[0]):
         out = None if args.out == Path("results/planning") else args.out  # default OUT/tables
-        return table_command(args.results[0], out, reference=args.reference)
+        return table_command(args.results[0], out, reference=args.reference, tasks=args.tasks)
+    if args.tasks:
+        raise UserError(f"--tasks {','.join(args.tasks)}: only for a `gatelord sweep` folder, "
+                        f"not for plan JSON files ({args.results[0]}, ...)")
 
     written = write_tables(args.results, args.out, with_plot=args.plot, reference=args.reference)
     print(written["md"].read_text(), end="")
@@ -990,6 +994,15 @@ def build_parser() -> argparse.ArgumentParser:
         "table and FOLDER/tables/comparison.md (each row's mean test and generalisation MSE "
         "against it, Welch's t-test on the log MSE over seeds, seeds on which it is higher; "
         "default there: the task's GateL0RD row)",
+    )
+    p.add_argument(
+        "--tasks",
+        type=_names,
+        default=None,
+        metavar="TASKS",
+        help="for a sweep folder: only the cells of these tasks (comma-separated, e.g. shepherd), "
+        "in every table, the cost and the notes - one table per task, e.g. with --out "
+        "FOLDER/tables/shepherd; an unknown task is an error that lists the ones present",
     )
     p.set_defaults(func=cmd_table)
 

@@ -49,6 +49,7 @@ import io
 import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -206,6 +207,25 @@ def finished_cells(folder: str | Path) -> tuple[list[dict[str, Any]], dict[str, 
     names = {r["name"] for r in records}
     unfinished = sorted(n for n in listed if n not in names and n not in stale)
     return records, {"stale": stale, "unfinished": unfinished}
+
+
+def _of_tasks(
+    folder: Path,
+    records: list[dict[str, Any]],
+    excluded: dict[str, list[str]],
+    tasks: Sequence[str],
+) -> tuple[list[dict[str, Any]], dict[str, list[str]]]:
+    """The records and excluded cell names (``TASK-MODEL-VARIANT-sSEED``) of ``tasks`` only."""
+    present = sorted({r["task"] for r in records})
+    missing = [t for t in tasks if t not in present]
+    if missing:
+        raise SweepError(
+            f"{folder}: no finished cells of task {', '.join(map(repr, missing))}; the finished "
+            f"cells here are of: {', '.join(present)}"
+        )
+    kept = [r for r in records if r["task"] in tasks]
+    names = {k: [n for n in v if n.split("-", 1)[0] in tasks] for k, v in excluded.items()}
+    return kept, names
 
 
 def _variant_order(folder: Path, records: list[dict[str, Any]]) -> list[str]:
@@ -587,6 +607,7 @@ def sweep_tables(
     *,
     with_plot: bool = True,
     reference: str | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> SweepTables:
     """Writes the evaluation and planning tables of a sweep folder (module docstring).
 
@@ -598,9 +619,11 @@ def sweep_tables(
             compared with: in ``comparison.md`` (default: the task's GateL0RD row; see
             :func:`comparison_rows`) and in the planning table (Fisher exact test, see
             :func:`jobs.tables.add_significance`; default: the task's best row).
+        tasks: only the cells of these tasks (every table, the cost and the notes); e.g. one
+            table per task of a sweep whose tasks were run on different machines.
 
     Raises:
-        SweepError: if the folder holds no finished cell.
+        SweepError: if the folder holds no finished cell (of ``tasks``, where given).
     """
     from jobs.tables import aggregate, load_results, plot, to_csv, to_markdown
 
@@ -610,6 +633,8 @@ def sweep_tables(
         raise SweepError(
             f"{folder}: no finished sweep cells (OUT/NAME/cell.json); run `gatelord sweep` first"
         )
+    if tasks:
+        records, excluded = _of_tasks(folder, records, excluded, tasks)
     out = folder / "tables" if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     variants = _variant_order(folder, records)
@@ -674,9 +699,10 @@ def table_command(
     *,
     with_plot: bool = True,
     reference: str | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> int:
     """``gatelord table SWEEP_FOLDER``: writes the tables, prints the Markdown, returns 0."""
-    tables = sweep_tables(folder, out_dir, with_plot=with_plot, reference=reference)
+    tables = sweep_tables(folder, out_dir, with_plot=with_plot, reference=reference, tasks=tasks)
     sys.stdout.write(tables.markdown)
     for path in tables.written.values():
         print(f"wrote {path}", file=sys.stderr)

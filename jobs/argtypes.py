@@ -27,3 +27,8 @@ def positive_int(text: str) -> int:
 def count(text: str) -> int:
     """An integer >= 0."""
     return _integer(text, 0, "an integer >= 0")
+
+
+def names(text: str) -> tuple[str, ...]:
+    """A comma-separated list of names (``rrc,shepherd``); blanks around commas are dropped."""
+    return tuple(s for s in (p.strip() for p in text.split(",")) if s)

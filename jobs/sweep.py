@@ -96,7 +96,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from jobs.argtypes import count, positive_int
+from jobs.argtypes import count, names, positive_int
 from jobs.grid import (
     Cell,
     SweepError,
@@ -332,8 +332,8 @@ def run_sweep(
         raise SweepError("--workers > 1 and --address need --backend ray")
     if workers is not None and workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")
-    names = [c.name for c in cells]
-    if len(set(names)) != len(names):
+    cell_names = [c.name for c in cells]
+    if len(set(cell_names)) != len(cell_names):
         raise SweepError("the grid holds a cell twice (variants with the same name?)")
     out = Path(out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -441,10 +441,6 @@ def format_summary(result: SweepResult, out: str | Path) -> str:
 
 
 # --- command line ---------------------------------------------------------------------------
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(s for s in (p.strip() for p in text.split(",")) if s)
-
-
 _HELP_DESCRIPTION = """\
 Run a grid of tasks x model types x seeds x named variants. Every cell trains a
 world model, evaluates it and (with --plan-episodes) plans with it, into
@@ -500,17 +496,17 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="FILE.toml",
         help="grid file (sweeps/*.toml); the options below override it",
     )
-    grid.add_argument("--tasks", type=_names, default=None, help="comma-separated: rrc,shepherd")
+    grid.add_argument("--tasks", type=names, default=None, help="comma-separated: rrc,shepherd")
     grid.add_argument(
         "--models",
-        type=_names,
+        type=names,
         default=None,
         help="comma-separated model types: gatelord,lstm,gru,elman,crnn",
     )
     grid.add_argument("--seeds", default=None, help="seeds: 0,1,2 or 0-19")
     grid.add_argument(
         "--variants",
-        type=_names,
+        type=names,
         default=None,
         help="run only these variants of the --config file (comma-separated)",
     )

@@ -29,9 +29,12 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
 
 def test_docs_pages_mark_the_sweep_tables():
     results = (ROOT / "docs" / "results.md").read_text()
-    for sweep in ("tables23", "c5-penalty", "c4-output-gate", "d3", "d4", "d6", "planning"):
+    sweeps = ("tables23", "c5-penalty", "c4-output-gate", "d3", "d4", "d6")
+    # the planning preset's tasks ran on different machines: one table per task
+    folders = [f"{sweep}/tables" for sweep in sweeps] + ["planning/tables/rrc"]
+    for folder in folders:
         for table in ("evaluation", "comparison", "cost"):
-            assert f"<!-- table: runs/sweeps/{sweep}/tables/{table}.md -->" in results
+            assert f"<!-- table: runs/sweeps/{folder}/{table}.md -->" in results
     assert "<!-- table: runs/sweeps/d3/tables/vs-tables23.md -->" in results
     text = (ROOT / "docs" / "fetch.md").read_text()
     for sweep in ("fetch-d7", "fetch-d7-paper", "fetch-d8"):

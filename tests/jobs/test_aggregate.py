@@ -226,6 +226,45 @@ def _welch_p(a, b):
     return 2 * t.sf(abs(ma - mb) / math.sqrt(sa + sb), df)
 
 
+def test_tasks_keeps_only_those_tasks_cells(tmp_path, capsys):
+    folder = tmp_path / "sweep"
+    for seed in (0, 1):
+        _cell(folder, "rrc", "gatelord", "base", seed, test=1.0, plan=(2, 2), seconds=(60, 0, 0))
+        _cell(folder, "shepherd", "gatelord", "plan", seed, test=3.0, plan=(seed, 2),
+              seconds=(600, 0, 0))  # fmt: skip
+    _cell(folder, "shepherd", "gru", "plan", 0, test=5.0, plan=(0, 2), seconds=(300, 0, 0))
+    listed = ["rrc-gru-base-s0", "shepherd-gru-plan-s1", "shepherd-gatelord-plan-s0"]
+    cells = {name: {"hash": "h"} for name in listed}
+    (folder / "sweep.json").write_text(json.dumps({"kind": "sweep", "cells": cells}))
+
+    tables = sweep_tables(folder, tmp_path / "shepherd", with_plot=False, tasks=["shepherd"])
+    assert [(r.task, r.model) for r in tables.eval_rows] == [
+        ("shepherd", "gatelord"), ("shepherd", "gru"),
+    ]  # fmt: skip
+    assert {r.task for r in tables.plan_rows} == {"shepherd"}
+    assert [(r.model, r.successes, r.episodes) for r in tables.plan_rows] == [
+        ("gatelord-plan", 1, 4), ("gru-plan", 0, 2),
+    ]  # fmt: skip
+    assert [(r.task, r.cells) for r in tables.cost_rows] == [("shepherd", 2), ("shepherd", 1)]
+    assert "not finished: shepherd-gru-plan-s1" in tables.markdown
+    assert "rrc" not in tables.markdown
+    assert (tmp_path / "shepherd" / "planning.md").is_file()
+
+    both = sweep_tables(folder, tmp_path / "all", with_plot=False)
+    assert {r.task for r in both.eval_rows} == {"rrc", "shepherd"}
+    with pytest.raises(SweepError, match=r"no finished cells of task 'fetch'.*rrc, shepherd"):
+        sweep_tables(folder, tmp_path / "x", tasks=["shepherd", "fetch"])
+
+    from cli import main
+
+    assert main(["table", str(folder), "--tasks", "rrc", "--out", str(tmp_path / "rrc")]) == 0
+    printed = capsys.readouterr().out
+    assert "| rrc | gatelord | base |" in printed and "shepherd" not in printed
+    assert main(["table", str(folder / "shepherd-gru-plan-s0" / "plan.json"), "--tasks",
+                 "rrc"]) == 2  # fmt: skip
+    assert "--tasks rrc: only for a `gatelord sweep` folder" in capsys.readouterr().err
+
+
 def test_comparison_against_the_gatelord_row_by_hand(tmp_path):
     folder = tmp_path / "sweep"
     for seed, (test, gen) in enumerate([(1.0, 10.0), (2.0, 20.0), (4.0, 40.0)]):
