@@ -340,12 +340,14 @@ def run_sweep(
     runner = runner or run_cell
     start = time.perf_counter()
     result = SweepResult(total=len(cells))
-    todo = []
+    todo, resumed = [], []
     for cell in cells:
-        if cell_status(cell, out) == "done":
+        status = cell_status(cell, out)
+        if status == "done":
             result.skipped.append(cell.name)
-        else:
-            todo.append(cell)
+        else:  # cells an earlier run left partial go first: their work is half done
+            (resumed if status == "partial" else todo).append(cell)
+    todo = resumed + todo
     _update_sweep_record(out, cells, source)
     if result.skipped:
         logger.info("%d of %d cells are done already: skipped", len(result.skipped), len(cells))
@@ -446,10 +448,11 @@ Run a grid of tasks x model types x seeds x named variants. Every cell trains a
 world model, evaluates it and (with --plan-episodes) plans with it, into
 OUT/TASK-MODEL-VARIANT-sSEED/ (log: OUT/logs/NAME.log). A rerun skips finished
 cells, redoes cells whose settings changed (only the stages that changed) or
-whose files are partial, and resumes an interrupted training; Ctrl-C stops
-cleanly. Cells run as Ray tasks (one CPU each; a cell whose worker dies is
-retried) or one after another in this process. At the end the evaluation and
-planning tables are written to OUT/tables (again: `gatelord table OUT`)."""
+whose files are partial, and resumes an interrupted training (such cells run
+first); Ctrl-C stops cleanly. Cells run as Ray tasks (one CPU each; a cell whose
+worker dies is retried) or one after another in this process. At the end the
+evaluation and planning tables are written to OUT/tables (again: `gatelord table
+OUT`)."""
 
 _HELP_EPILOG = """\
 examples:

@@ -100,6 +100,23 @@ def test_ctrl_c_stops_and_the_rerun_resumes(tmp_path, rrc_data):
     assert result.skipped == [cells[0].name] and [o["name"] for o in result.done] == [cells[1].name]
 
 
+def test_interrupted_cells_run_first(tmp_path, rrc_data):
+    """A cell with a partial folder (an earlier run's work) goes before the new ones."""
+    from jobs.cell import partial_dir
+
+    cells = make_cells(rrc_data, models=("gatelord", "gru"), seeds=(0, 1))
+    out = tmp_path / "sweep"
+    partial_dir(out, cells[3]).mkdir(parents=True)
+    calls = []
+
+    def runner(cell, out_dir):
+        calls.append(cell.name)
+        return {"name": cell.name, "status": "done", "seconds": 0.0}
+
+    run_sweep(cells, out, backend="local", runner=runner, show_progress=False)
+    assert calls == [cells[3].name, cells[0].name, cells[1].name, cells[2].name]
+
+
 def test_smoke_preset_parses_and_runs_locally(tmp_path, rrc_data, capsys):
     out = tmp_path / "smoke"
     argv = [
