@@ -14,7 +14,8 @@ GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
 	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
-	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps rrc-sweeps
+	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps rrc-sweeps \
+	planning-shepherd planning-cells-save
 
 setup: $(STAMP)
 
@@ -223,6 +224,34 @@ shepherd-planning: $(STAMP)
 	done
 	$(GATELORD) table results/shepherd-planning/*-s100.json --reference gatelord \
 		--out results/shepherd-planning/table --plot
+
+# The planning preset's Shepherd cells (12, 2.5 h each with two on the 2 cores) take several
+# sessions of a machine that starts bare each time, so their finished cells and the resume files
+# of the ones in flight are kept in git: sweeps/cells/planning (0.4 MB a cell; README
+# there). `make planning-shepherd` copies them into runs/sweeps/planning, runs the rest,
+# copies them back and writes the Shepherd tables. `make planning-cells-save` copies them back
+# by hand: the finished cells at any time, the resume files only with no sweep running (stop it
+# with Ctrl-C, which stops cleanly).
+CELLS := sweeps/cells/planning
+planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
+	mkdir -p runs/sweeps/planning && cp -rn $(CELLS)/. runs/sweeps/planning/
+	status=0; $(GATELORD) sweep --config sweeps/planning.toml --variants plan || status=1; \
+	$(MAKE) planning-cells-save || status=1; \
+	$(GATELORD) -q table runs/sweeps/planning --tasks shepherd \
+		--out runs/sweeps/planning/tables/shepherd > /dev/null || status=1; \
+	$(PY) docs/sync_tables.py; exit $$status
+
+planning-cells-save:
+	mkdir -p $(CELLS)/logs
+	for d in runs/sweeps/planning/shepherd-*/; do [ -f $$d/cell.json ] || continue; \
+		n=$$(basename $$d); rm -rf $(CELLS)/$$n $(CELLS)/.partial/$$n; cp -r $$d $(CELLS)/$$n; done
+	cp runs/sweeps/planning/logs/shepherd-*.log $(CELLS)/logs/
+	cp runs/sweeps/planning/sweep.json $(CELLS)/
+	@if pgrep -f "[p]ython.*sweep --config sweeps/planning.toml" > /dev/null; then \
+		echo "a planning sweep is running: its resume files are not saved (stop it first)"; \
+	else rm -rf $(CELLS)/.partial; \
+		for d in runs/sweeps/planning/.partial/shepherd-*/; do [ -d $$d ] || continue; \
+			mkdir -p $(CELLS)/.partial && cp -r $$d $(CELLS)/.partial/; done; fi
 
 test: $(STAMP)
 	$(VENV)/bin/pytest

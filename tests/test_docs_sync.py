@@ -31,7 +31,8 @@ def test_docs_pages_mark_the_sweep_tables():
     results = (ROOT / "docs" / "results.md").read_text()
     sweeps = ("tables23", "c5-penalty", "c4-output-gate", "d3", "d4", "d6")
     # the planning preset's tasks ran on different machines: one table per task
-    folders = [f"{sweep}/tables" for sweep in sweeps] + ["planning/tables/rrc"]
+    folders = [f"{sweep}/tables" for sweep in sweeps]
+    folders += [f"planning/tables/{task}" for task in ("rrc", "shepherd")]
     for folder in folders:
         for table in ("evaluation", "comparison", "cost"):
             assert f"<!-- table: runs/sweeps/{folder}/{table}.md -->" in results

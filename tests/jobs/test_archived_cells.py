@@ -1,0 +1,74 @@
+"""The planning preset's Shepherd cells kept in git (sweeps/cells/planning, README there).
+
+A finished cell there must be complete (every file with its recorded SHA-256, as a rerun of
+the sweep checks before it skips the cell) and be the preset's cell: the settings hash that
+`sweeps/planning.toml` gives it on the full datasets of `make data`. A partial cell's resume
+state must be for the preset's training (else the sweep would wipe it).
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+import jobs.grid as grid
+from environments.datasets import GenerateConfig
+from jobs.cell import _is_done, read_record
+from jobs.grid import expand_grid, load_sweep_file
+
+ROOT = Path(__file__).resolve().parents[2]
+CELLS = ROOT / "sweeps" / "cells" / "planning"
+FINISHED = sorted(p.parent for p in CELLS.glob("*/cell.json"))
+PARTIAL = sorted(p.parent for p in CELLS.glob(".partial/*/stages.json"))
+# `gatelord generate --task shepherd [--action-beta 3]` with its defaults
+FULL_SIZES = {"train": 12800, "val": 6400, "test": 12800}
+
+
+def test_the_folder_holds_cells():
+    assert FINISHED or PARTIAL, f"{CELLS}: no cells (see its README)"
+
+
+@pytest.fixture(scope="module")
+def preset_cells():
+    """The planning preset's cells, each dataset identified as the archived cells record it."""
+    records = [read_record(folder) for folder in FINISHED]
+    ids = {}
+    for record in records:
+        ids["shepherd-colored"] = record["resolved"]["train"]["data"]
+        ids["shepherd"] = record["resolved"]["train"]["gen_data"]
+    if not ids:  # only partial cells: their datasets cannot be read back, any stand-in will do
+        pytest.skip("no finished cell")
+
+    def identity(folder, task, where):
+        return ids.get(Path(folder).name, {"task": task, "stand-in": Path(folder).name})
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(grid, "_dataset_identity", identity)
+        spec = load_sweep_file(ROOT / "sweeps" / "planning.toml")
+        return {cell.name: cell for cell in expand_grid(spec)}
+
+
+@pytest.mark.parametrize("folder", FINISHED, ids=lambda p: p.name)
+def test_a_finished_cell_is_complete_and_the_presets(folder, preset_cells):
+    record = read_record(folder)
+    assert record is not None and record["name"] == folder.name
+    assert _is_done(folder, record["hashes"]), f"{folder}: a file is missing or changed"
+    assert {"train", "evaluate", "plan"} <= set(record["stages"])
+    assert (CELLS / "logs" / f"{folder.name}.log").is_file()
+    cell = preset_cells[folder.name]
+    assert cell.hashes() == record["hashes"]
+    for key, beta in (("data", 3.0), ("gen_data", 0.0)):
+        ident = record["resolved"]["train"][key]
+        assert (ident["task"], ident["policy"], ident["sizes"]) == (
+            "shepherd", "released", FULL_SIZES
+        )  # fmt: skip
+        assert ident["seed"] == GenerateConfig(task="shepherd").seed
+        assert ident["config"]["action_beta"] == beta
+
+
+@pytest.mark.parametrize("folder", PARTIAL, ids=lambda p: p.name)
+def test_a_partial_cell_resumes_the_presets_training(folder, preset_cells):
+    state = json.loads((folder / "stages.json").read_text())
+    assert state["train_hash"] == preset_cells[folder.name].hashes()["train"]
+    assert (folder / "model.state.pt").is_file()
+    assert not (CELLS / folder.name).exists(), "finished and partial at once"
