@@ -30,14 +30,12 @@ def test_the_folder_holds_cells():
 
 @pytest.fixture(scope="module")
 def preset_cells():
-    """The planning preset's cells, each dataset identified as the archived cells record it."""
-    records = [read_record(folder) for folder in FINISHED]
-    ids = {}
-    for record in records:
-        ids["shepherd-colored"] = record["resolved"]["train"]["data"]
-        ids["shepherd"] = record["resolved"]["train"]["gen_data"]
-    if not ids:  # only partial cells: their datasets cannot be read back, any stand-in will do
+    """The planning preset's cells, each dataset identified as a kept finished cell records it
+    (every finished cell's hash is then checked against these, so one cell's record will do)."""
+    if not FINISHED:  # the datasets' identities are only recorded in finished cells
         pytest.skip("no finished cell")
+    train = read_record(FINISHED[0])["resolved"]["train"]
+    ids = {"shepherd-colored": train["data"], "shepherd": train["gen_data"]}
 
     def identity(folder, task, where):
         return ids.get(Path(folder).name, {"task": task, "stand-in": Path(folder).name})
