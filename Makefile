@@ -85,7 +85,8 @@ RRC_SEEDS ?= 0-2
 # (only their plan stage runs); every preset runs when another fails and the rule fails at the
 # end if any did. Then D.3 against Tables 2-3 (docs/compare_sweeps.py), the planning tables per
 # task (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (docs/sync_tables.py).
-# About 30 core-hours for 3 seeds on this machine, half of it the Shepherd planning cells.
+# About 29 core-hours for 3 seeds on this machine for the RRC cells (the cost tables in
+# docs/results.md), and 25-30 more for the 12 Shepherd planning cells (2026-12-17's speed).
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 		data/shepherd-colored/meta.json
 	status=0; \
@@ -226,12 +227,13 @@ shepherd-planning: $(STAMP)
 		--out results/shepherd-planning/table --plot
 
 # The planning preset's Shepherd cells (12, 2.1-2.5 h each with two on the 2 cores) take several
-# sessions of a machine that starts bare each time, so their finished cells and the resume files
+# sessions of a machine that may start bare each time, so their finished cells and the resume files
 # of the ones in flight are kept in git: sweeps/cells/planning (0.4 MB a cell; README
 # there). `make planning-shepherd` copies them into runs/sweeps/planning, runs the rest,
 # copies them back and writes the Shepherd tables. `make planning-cells-save` copies them back
 # by hand: the finished cells at any time, the resume files only with no sweep running (stop it
-# with Ctrl-C, which stops cleanly).
+# with Ctrl-C; a sweep started with `nohup ... &` ignores SIGINT, stop it with SIGTERM: the
+# resume files are written atomically, so the last one saved, at most 10 epochs back, is kept).
 CELLS := sweeps/cells/planning
 planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
 	mkdir -p runs/sweeps/planning && cp -rn $(CELLS)/. runs/sweeps/planning/
