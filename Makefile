@@ -232,8 +232,8 @@ shepherd-planning: $(STAMP)
 # there). `make planning-shepherd` copies them into runs/sweeps/planning, runs the rest,
 # copies them back and writes the Shepherd tables. `make planning-cells-save` copies them back
 # by hand: the finished cells at any time, the resume files only with no sweep running (stop it
-# with Ctrl-C; a sweep started with `nohup ... &` ignores SIGINT, stop it with SIGTERM: the
-# resume files are written atomically, so the last one saved, at most 10 epochs back, is kept).
+# with Ctrl-C, or SIGTERM where SIGINT is ignored, as in a `nohup ... &` job: the sweep cancels
+# its cells and exits with 143; the last resume file, at most 10 epochs back, is kept).
 CELLS := sweeps/cells/planning
 planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
 	mkdir -p runs/sweeps/planning && cp -rn $(CELLS)/. runs/sweeps/planning/

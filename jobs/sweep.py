@@ -21,7 +21,8 @@ retried: they are logged, counted as failed and listed at the end. Every cell wo
 ``OUT/.partial/NAME`` and publishes its folder by a rename after writing ``cell.json``, so a
 killed worker leaves nothing that counts and its retry (or a rerun) resumes the training from
 its resume file. Ctrl-C cancels the Ray tasks (their workers are killed), shuts down a Ray
-started here and exits with code 130; rerun the same command to continue.
+started here and exits with code 130; SIGTERM (``kill``, a cluster scheduler's stop, the end
+of a batch job's time) does the same and exits with 143. Rerun the same command to continue.
 
 Ray: ``--workers N`` starts a local Ray with N worker CPUs (default: all cores) - no dashboard,
 no usage statistics, ``OMP_NUM_THREADS=1`` in the workers. ``--address`` joins a running
@@ -89,7 +90,9 @@ import dataclasses
 import importlib.util
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -144,7 +147,9 @@ class SweepResult:
     failed: list[dict[str, Any]] = field(default_factory=list)
     """Outcomes of the failed cells (``error``, ``log``)."""
     interrupted: bool = False
-    """Ctrl-C stopped the run; the cells left resume on a rerun."""
+    """Ctrl-C or SIGTERM stopped the run; the cells left resume on a rerun."""
+    stopped_by: str = ""
+    """What stopped an interrupted run: ``"Ctrl-C"`` or ``"SIGTERM"``."""
     seconds: float = 0.0
     """Wall time of the run."""
 
@@ -269,6 +274,38 @@ class _RayBackend:
 
 
 # --- the driver -----------------------------------------------------------------------------
+class SweepTerminated(KeyboardInterrupt):
+    """SIGTERM reached the sweep: it stops as after Ctrl-C (a cell's ``KeyboardInterrupt`` path)."""
+
+
+@contextlib.contextmanager
+def _sigterm_stops_cleanly():
+    """Turns SIGTERM into :class:`SweepTerminated` until the clean-up starts; ignores it then.
+
+    Yields a list: append to it when the clean-up starts (a SIGTERM there, or a second one,
+    is logged and ignored, so that the Ray tasks are cancelled and Ray shut down). Installed
+    after ``ray.init``, whose own handler exits at once without cancelling the tasks; the
+    previous handler comes back at the end. A no-op outside the main thread (signals go there).
+    """
+    stopping: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield stopping
+        return
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        if stopping:
+            logger.warning("SIGTERM while stopping: ignored (SIGKILL stops at once)")
+            return
+        stopping.append("SIGTERM")
+        raise SweepTerminated("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield stopping
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
     """``OUT/sweep.json``: every cell ever run here with its current settings hash."""
     from jobs.cell import read_json, write_json_atomic
@@ -316,8 +353,9 @@ def run_sweep(
         source: where the grid came from, recorded in ``OUT/sweep.json``.
 
     Returns:
-        The :class:`SweepResult`; ``interrupted`` after Ctrl-C (Ray tasks cancelled, a Ray
-        started here shut down). Failures are also written to ``OUT/failures.json``.
+        The :class:`SweepResult`; ``interrupted`` after Ctrl-C or SIGTERM (``stopped_by``
+        says which; Ray tasks cancelled, a Ray started here shut down). Failures are also
+        written to ``OUT/failures.json``.
 
     Raises:
         SweepError: bad backend options, or a Ray cluster that cannot be joined.
@@ -360,48 +398,53 @@ def run_sweep(
         where = f"epoch {info['epoch']}/{info['epochs']}" if "epoch" in info else stage
         bar.set_postfix_str(f"{_counts(result, runner_state)} | {cell.name} {where}")
 
+    def record(cell: Cell, outcome: dict[str, Any]) -> None:
+        outcome.setdefault("log", str(log_path(out, cell)))
+        if outcome.get("status") == "failed":
+            result.failed.append(outcome)
+            message = f"cell {cell.name} failed: {outcome.get('error')} (log {outcome['log']})"
+            if show:
+                bar.write(message, file=sys.stderr)
+            else:
+                logger.warning(message)
+        else:
+            result.done.append(outcome)
+            if not show:
+                logger.info(
+                    "cell %s %s in %.1f s (%d/%d)",
+                    cell.name,
+                    outcome.get("status"),
+                    outcome.get("seconds", 0.0),
+                    len(result.done) + len(result.failed),
+                    len(todo),
+                )
+        bar.update(1)
+
     if backend == "ray" and todo:
         executor: Any = _RayBackend(runner, out, workers or os.cpu_count() or 1, address, retries)
     else:
         executor = _LocalBackend(runner, out, on_progress if runner is run_cell else None)
-    try:
-        for cell in todo:
-            executor.submit(cell)
-        runner_state["running"] = executor.running()
-        bar.set_postfix_str(_counts(result, runner_state))
-        while executor.pending():
-            for cell, outcome in executor.wait(timeout=1.0):
-                outcome.setdefault("log", str(log_path(out, cell)))
-                if outcome.get("status") == "failed":
-                    result.failed.append(outcome)
-                    message = (
-                        f"cell {cell.name} failed: {outcome.get('error')} (log {outcome['log']})"
-                    )
-                    if show:
-                        bar.write(message, file=sys.stderr)
-                    else:
-                        logger.warning(message)
-                else:
-                    result.done.append(outcome)
-                    if not show:
-                        logger.info(
-                            "cell %s %s in %.1f s (%d/%d)",
-                            cell.name,
-                            outcome.get("status"),
-                            outcome.get("seconds", 0.0),
-                            len(result.done) + len(result.failed),
-                            len(todo),
-                        )
-                bar.update(1)
+    with _sigterm_stops_cleanly() as stopping:
+        try:
+            for cell in todo:
+                executor.submit(cell)
             runner_state["running"] = executor.running()
             bar.set_postfix_str(_counts(result, runner_state))
-    except KeyboardInterrupt:
-        result.interrupted = True
-        executor.cancel()
-    finally:
-        executor.close()
-        bar.close()
-        result.seconds = time.perf_counter() - start
+            while executor.pending():
+                for cell, outcome in executor.wait(timeout=1.0):
+                    record(cell, outcome)
+                runner_state["running"] = executor.running()
+                bar.set_postfix_str(_counts(result, runner_state))
+        except KeyboardInterrupt as err:
+            stopping.append("clean-up")
+            result.interrupted = True
+            result.stopped_by = "SIGTERM" if isinstance(err, SweepTerminated) else "Ctrl-C"
+            executor.cancel()
+        finally:
+            stopping.append("clean-up")
+            executor.close()
+            bar.close()
+            result.seconds = time.perf_counter() - start
     with contextlib.suppress(OSError):
         (out / ".partial").rmdir()  # only when empty
     failures = out / _FAILURES_FILE
@@ -433,7 +476,8 @@ def format_summary(result: SweepResult, out: str | Path) -> str:
         )
     if result.interrupted:
         left = result.total - len(result.skipped) - len(result.done) - len(result.failed)
-        lines.append(f"interrupted: {left} cells left; rerun the same command to resume them")
+        by = f" by {result.stopped_by}" if result.stopped_by else ""
+        lines.append(f"interrupted{by}: {left} cells left; rerun the same command to resume them")
     if result.failed:
         lines.append(f"failed cells (also in {Path(out) / _FAILURES_FILE}):")
         lines.extend(
@@ -449,7 +493,7 @@ world model, evaluates it and (with --plan-episodes) plans with it, into
 OUT/TASK-MODEL-VARIANT-sSEED/ (log: OUT/logs/NAME.log). A rerun skips finished
 cells, redoes cells whose settings changed (only the stages that changed) or
 whose files are partial, and resumes an interrupted training (such cells run
-first); Ctrl-C stops cleanly. Cells run as Ray tasks (one CPU each; a cell whose
+first); Ctrl-C or SIGTERM stops cleanly. Cells run as Ray tasks (one CPU each; a cell whose
 worker dies is retried) or one after another in this process. At the end the
 evaluation and planning tables are written to OUT/tables (again: `gatelord table
 OUT`)."""
@@ -620,7 +664,7 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """``gatelord sweep``: 0 when every cell is done, 1 if some failed, 130 after Ctrl-C."""
+    """``gatelord sweep``: 0 all done, 1 some failed, 130 after Ctrl-C, 143 after SIGTERM."""
     spec = spec_from_args(args)
     if not spec.out:
         raise SweepError("no sweep folder: pass --out DIR (or [grid] out = ... in the TOML file)")
@@ -662,5 +706,5 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             for path in tables.written.values():
                 logger.info("wrote %s", path)
     if result.interrupted:
-        return 130
+        return 143 if result.stopped_by == "SIGTERM" else 130
     return 1 if result.failed else 0

@@ -1,9 +1,10 @@
 """The Ray backend: 2 local workers, a worker killed mid-cell and retried, joining a cluster,
-Ctrl-C. Each test starts its own small Ray (10-25 s here): the retry test runs by default, the
-other two are marked slow (`pytest -m slow tests/jobs`)."""
+Ctrl-C and SIGTERM. Each test starts its own small Ray (10-25 s here): the retry test runs by
+default, the others are marked slow (`pytest -m slow tests/jobs`)."""
 
 import _thread
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -73,7 +74,8 @@ def test_join_a_running_cluster_with_address(tmp_path, rrc_data):
 
 
 @pytest.mark.slow
-def test_ctrl_c_cancels_the_tasks_and_shuts_ray_down(tmp_path, rrc_data):
+@pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
+def test_ctrl_c_or_sigterm_cancels_the_tasks_and_shuts_ray_down(tmp_path, rrc_data, stop):
     cells = make_cells(rrc_data, models=("gru",), seeds=(0,))
     pid_file = tmp_path / f"pid-{cells[0].name}"
 
@@ -81,12 +83,15 @@ def test_ctrl_c_cancels_the_tasks_and_shuts_ray_down(tmp_path, rrc_data):
         deadline = time.time() + 120
         while not pid_file.exists() and time.time() < deadline:
             time.sleep(0.2)
-        _thread.interrupt_main()
+        if stop == "SIGTERM":  # after ray.init, which installs a handler of its own
+            os.kill(os.getpid(), signal.SIGTERM)
+        else:
+            _thread.interrupt_main()
 
     threading.Thread(target=interrupt_when_running, daemon=True).start()
     result = run_sweep(cells, tmp_path, backend="ray", workers=1, runner=sleep_forever,
                        show_progress=False)  # fmt: skip
-    assert result.interrupted and not result.done
+    assert result.interrupted and result.stopped_by == stop and not result.done
     assert not ray.is_initialized()
     pid = int(pid_file.read_text())
     for _ in range(50):  # the worker is killed

@@ -1,14 +1,19 @@
-"""`gatelord sweep --backend local` end to end, reruns, failures, Ctrl-C, the dry run."""
+"""`gatelord sweep --backend local` end to end, reruns, failures, Ctrl-C, SIGTERM, the dry run."""
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from jobs.aggregate import is_sweep_folder
 from jobs.cell import cell_status, read_record
-from jobs.sweep import format_summary, run_sweep
+from jobs.sweep import _sigterm_stops_cleanly, format_summary, run_sweep
 from tests.jobs.helpers import FAST, make_cells, parse
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -94,10 +99,74 @@ def test_ctrl_c_stops_and_the_rerun_resumes(tmp_path, rrc_data):
 
     result = run_sweep(cells, out, backend="local", runner=runner, show_progress=False)
     assert result.interrupted and len(result.done) == 1
-    assert "interrupted: 1 cells left" in format_summary(result, out)
+    assert "interrupted by Ctrl-C: 1 cells left" in format_summary(result, out)
     assert [cell_status(c, out) for c in cells] == ["done", "new"]
     result = run_sweep(cells, out, backend="local", show_progress=False)
     assert result.skipped == [cells[0].name] and [o["name"] for o in result.done] == [cells[1].name]
+
+
+def test_sigterm_stops_like_ctrl_c_and_restores_the_handler(tmp_path, rrc_data):
+    cells = make_cells(rrc_data, models=("gatelord", "gru"))
+    out = tmp_path / "sweep"
+    calls = []
+
+    def runner(cell, out_dir):
+        calls.append(cell.name)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler's stop; the handler raises
+            time.sleep(5)  # (not reached)
+        return {"name": cell.name, "status": "done", "seconds": 0.0}
+
+    def before(signum, frame):  # stands in for the default handler, which would end pytest
+        pass
+
+    default = signal.signal(signal.SIGTERM, before)
+    try:
+        result = run_sweep(cells, out, backend="local", runner=runner, show_progress=False)
+        assert signal.getsignal(signal.SIGTERM) is before
+    finally:
+        signal.signal(signal.SIGTERM, default)
+    assert result.interrupted and result.stopped_by == "SIGTERM" and len(result.done) == 1
+    assert "interrupted by SIGTERM: 1 cells left" in format_summary(result, out)
+
+
+def test_sigterm_during_the_clean_up_is_ignored():
+    def outside(signum, frame):
+        raise AssertionError("the sweep's handler was not installed")
+
+    default = signal.signal(signal.SIGTERM, outside)
+    try:
+        with _sigterm_stops_cleanly() as stopping:
+            stopping.append("clean-up")
+            os.kill(os.getpid(), signal.SIGTERM)  # logged, not raised
+            time.sleep(0.05)
+    finally:
+        signal.signal(signal.SIGTERM, default)
+
+
+def test_cli_exits_143_on_sigterm_and_keeps_the_resume_file(tmp_path, rrc_data):
+    """The real command in a subprocess, stopped mid-training as a batch scheduler would."""
+    out = tmp_path / "sweep"
+    argv = _argv(rrc_data, out, "--models", "gru", "--epochs", "100000", "--set", "eval_every=1")
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "cli.py"), "sweep", *argv, "--no-tables"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    try:
+        resume = list((out / ".partial").glob("*/model.state.pt"))
+        deadline = time.time() + 120
+        while not resume and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            resume = list((out / ".partial").glob("*/model.state.pt"))
+        assert resume, proc.communicate(timeout=10)[0] if proc.poll() is not None else "no file"
+        proc.send_signal(signal.SIGTERM)
+        printed, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, printed
+    assert "interrupted by SIGTERM: 1 cells left" in printed
+    assert resume[0].is_file()  # the resume file stays for the rerun
 
 
 def test_interrupted_cells_run_first(tmp_path, rrc_data):
