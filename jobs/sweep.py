@@ -282,8 +282,10 @@ class SweepTerminated(KeyboardInterrupt):
 def _sigterm_stops_cleanly():
     """Turns SIGTERM into :class:`SweepTerminated` until the clean-up starts; ignores it then.
 
-    Yields a list: append to it when the clean-up starts (a SIGTERM there, or a second one,
-    is logged and ignored, so that the Ray tasks are cancelled and Ray shut down). Installed
+    Yields a list that holds ``"SIGTERM"`` once one came (``ray.wait`` turns the exception
+    into a plain ``KeyboardInterrupt``, so that list tells the two apart); append to it when the
+    clean-up starts (a SIGTERM there, or a second one, is logged and ignored, so that the Ray
+    tasks are cancelled and Ray shut down). Installed
     after ``ray.init``, whose own handler exits at once without cancelling the tasks; the
     previous handler comes back at the end. A no-op outside the main thread (signals go there).
     """
@@ -435,10 +437,10 @@ def run_sweep(
                     record(cell, outcome)
                 runner_state["running"] = executor.running()
                 bar.set_postfix_str(_counts(result, runner_state))
-        except KeyboardInterrupt as err:
-            stopping.append("clean-up")
+        except KeyboardInterrupt:  # Ray's C++ calls re-raise SweepTerminated as a plain one
             result.interrupted = True
-            result.stopped_by = "SIGTERM" if isinstance(err, SweepTerminated) else "Ctrl-C"
+            result.stopped_by = "SIGTERM" if "SIGTERM" in stopping else "Ctrl-C"
+            stopping.append("clean-up")
             executor.cancel()
         finally:
             stopping.append("clean-up")
