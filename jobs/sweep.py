@@ -278,32 +278,41 @@ class SweepTerminated(KeyboardInterrupt):
     """SIGTERM reached the sweep: it stops as after Ctrl-C (a cell's ``KeyboardInterrupt`` path)."""
 
 
+@dataclass
+class _StopState:
+    """What :func:`_sigterm_stops_cleanly` saw and what the driver is doing."""
+
+    sigterm: bool = False
+    """A SIGTERM came (``ray.wait`` re-raises its exception as a plain ``KeyboardInterrupt``,
+    so this, not the exception type, tells it from Ctrl-C)."""
+    cleaning_up: bool = False
+    """Set when the clean-up starts: a SIGTERM then is logged and ignored, so that the Ray
+    tasks are still cancelled and Ray shut down."""
+
+
 @contextlib.contextmanager
 def _sigterm_stops_cleanly():
-    """Turns SIGTERM into :class:`SweepTerminated` until the clean-up starts; ignores it then.
+    """Turns the first SIGTERM into :class:`SweepTerminated`; yields the :class:`_StopState`.
 
-    Yields a list that holds ``"SIGTERM"`` once one came (``ray.wait`` turns the exception
-    into a plain ``KeyboardInterrupt``, so that list tells the two apart); append to it when the
-    clean-up starts (a SIGTERM there, or a second one, is logged and ignored, so that the Ray
-    tasks are cancelled and Ray shut down). Installed
-    after ``ray.init``, whose own handler exits at once without cancelling the tasks; the
-    previous handler comes back at the end. A no-op outside the main thread (signals go there).
+    Installed after ``ray.init``, whose own handler exits at once without cancelling the tasks;
+    the previous handler comes back at the end. A no-op outside the main thread (signals go
+    there only).
     """
-    stopping: list[str] = []
+    state = _StopState()
     if threading.current_thread() is not threading.main_thread():
-        yield stopping
+        yield state
         return
 
     def on_sigterm(signum: int, frame: Any) -> None:
-        if stopping:
+        if state.sigterm or state.cleaning_up:
             logger.warning("SIGTERM while stopping: ignored (SIGKILL stops at once)")
             return
-        stopping.append("SIGTERM")
+        state.sigterm = True
         raise SweepTerminated("SIGTERM")
 
     previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        yield stopping
+        yield state
     finally:
         signal.signal(signal.SIGTERM, previous)
 
@@ -426,7 +435,7 @@ def run_sweep(
         executor: Any = _RayBackend(runner, out, workers or os.cpu_count() or 1, address, retries)
     else:
         executor = _LocalBackend(runner, out, on_progress if runner is run_cell else None)
-    with _sigterm_stops_cleanly() as stopping:
+    with _sigterm_stops_cleanly() as stop:
         try:
             for cell in todo:
                 executor.submit(cell)
@@ -437,13 +446,13 @@ def run_sweep(
                     record(cell, outcome)
                 runner_state["running"] = executor.running()
                 bar.set_postfix_str(_counts(result, runner_state))
-        except KeyboardInterrupt:  # Ray's C++ calls re-raise SweepTerminated as a plain one
+        except KeyboardInterrupt:
             result.interrupted = True
-            result.stopped_by = "SIGTERM" if "SIGTERM" in stopping else "Ctrl-C"
-            stopping.append("clean-up")
-            executor.cancel()
+            result.stopped_by = "SIGTERM" if stop.sigterm else "Ctrl-C"
         finally:
-            stopping.append("clean-up")
+            stop.cleaning_up = True
+            if result.interrupted:
+                executor.cancel()
             executor.close()
             bar.close()
             result.seconds = time.perf_counter() - start

@@ -84,7 +84,8 @@ def test_failed_cell_is_summarised_with_its_log(tmp_path, rrc_data, capsys):
     assert not (out / "failures.json").exists()
 
 
-def test_ctrl_c_stops_and_the_rerun_resumes(tmp_path, rrc_data):
+@pytest.mark.parametrize("stop", ["Ctrl-C", "SIGTERM"])
+def test_ctrl_c_or_sigterm_stops_and_the_rerun_resumes(tmp_path, rrc_data, stop):
     cells = make_cells(rrc_data, models=("gatelord", "gru"))
     out = tmp_path / "sweep"
     calls = []
@@ -94,28 +95,11 @@ def test_ctrl_c_stops_and_the_rerun_resumes(tmp_path, rrc_data):
 
         calls.append(cell.name)
         if len(calls) == 2:
-            raise KeyboardInterrupt
-        return run_cell(cell, out_dir)
-
-    result = run_sweep(cells, out, backend="local", runner=runner, show_progress=False)
-    assert result.interrupted and len(result.done) == 1
-    assert "interrupted by Ctrl-C: 1 cells left" in format_summary(result, out)
-    assert [cell_status(c, out) for c in cells] == ["done", "new"]
-    result = run_sweep(cells, out, backend="local", show_progress=False)
-    assert result.skipped == [cells[0].name] and [o["name"] for o in result.done] == [cells[1].name]
-
-
-def test_sigterm_stops_like_ctrl_c_and_restores_the_handler(tmp_path, rrc_data):
-    cells = make_cells(rrc_data, models=("gatelord", "gru"))
-    out = tmp_path / "sweep"
-    calls = []
-
-    def runner(cell, out_dir):
-        calls.append(cell.name)
-        if len(calls) == 2:
+            if stop == "Ctrl-C":
+                raise KeyboardInterrupt
             os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler's stop; the handler raises
             time.sleep(5)  # (not reached)
-        return {"name": cell.name, "status": "done", "seconds": 0.0}
+        return run_cell(cell, out_dir)
 
     def before(signum, frame):  # stands in for the default handler, which would end pytest
         pass
@@ -123,11 +107,14 @@ def test_sigterm_stops_like_ctrl_c_and_restores_the_handler(tmp_path, rrc_data):
     default = signal.signal(signal.SIGTERM, before)
     try:
         result = run_sweep(cells, out, backend="local", runner=runner, show_progress=False)
-        assert signal.getsignal(signal.SIGTERM) is before
+        assert signal.getsignal(signal.SIGTERM) is before  # the sweep's handler is gone
     finally:
         signal.signal(signal.SIGTERM, default)
-    assert result.interrupted and result.stopped_by == "SIGTERM" and len(result.done) == 1
-    assert "interrupted by SIGTERM: 1 cells left" in format_summary(result, out)
+    assert result.interrupted and result.stopped_by == stop and len(result.done) == 1
+    assert f"interrupted by {stop}: 1 cells left" in format_summary(result, out)
+    assert [cell_status(c, out) for c in cells] == ["done", "new"]
+    result = run_sweep(cells, out, backend="local", show_progress=False)
+    assert result.skipped == [cells[0].name] and [o["name"] for o in result.done] == [cells[1].name]
 
 
 def test_sigterm_during_the_clean_up_is_ignored():
@@ -136,8 +123,8 @@ def test_sigterm_during_the_clean_up_is_ignored():
 
     default = signal.signal(signal.SIGTERM, outside)
     try:
-        with _sigterm_stops_cleanly() as stopping:
-            stopping.append("clean-up")
+        with _sigterm_stops_cleanly() as stop:
+            stop.cleaning_up = True
             os.kill(os.getpid(), signal.SIGTERM)  # logged, not raised
             time.sleep(0.05)
     finally:
