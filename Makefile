@@ -138,7 +138,8 @@ checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 # "Shepherd with learned models") on data/shepherd-colored, snapshots for the planning curve
 # (the run behind the bundled GateL0RD was made in legs - 1000 epochs, then `--resume --epochs`
 # 2000 and 3000, which continue it exactly; its 2500-epoch snapshot has the weights this rule
-# makes).
+# makes on a machine of the same CPU type - on another one the last bits differ and the run
+# grows apart, docs/results.md "The planning preset").
 checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
 		--schedule plan --snapshots 80,300,600,1000,1500,2000 \
