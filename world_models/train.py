@@ -6,7 +6,9 @@ the first k is the real observation with probability ``p_i = max(ss_decay ** i, 
 model's own prediction otherwise. Every ``eval_every`` epochs the model is scored by fully
 autoregressive rollouts (teacher_prob = 0, eval mode) on the validation set and, if given, a
 generalisation set; the best-validation weights are kept as a checkpoint at ``out`` and a resume
-file beside it lets an interrupted run continue bit for bit.
+file beside it lets an interrupted run continue bit for bit. Bit for bit holds on one machine
+type: another CPU makes MKL and PyTorch choose other kernels, whose results differ in the last
+bits, so the summary records the machine of every leg of a run (``legs``, :func:`machine`).
 
 Files written next to ``out`` (all replaced atomically, so an interrupt never leaves them
 half-written):
@@ -22,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import platform
 import shutil
 import time
 from collections.abc import Callable, Iterable
@@ -48,6 +51,7 @@ __all__ = [
     "clip_and_step",
     "default_train_config",
     "is_complete",
+    "machine",
     "make_optimizer",
     "resume_path",
     "train",
@@ -394,6 +398,27 @@ def clip_and_step(
     optimizer.step()
 
 
+def machine() -> dict[str, str]:
+    """What decides this machine's floating-point results: CPU model, kernel level, torch build.
+
+    Two machines that differ here can give different weights for the same seed and data.
+    """
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            cpu = next(
+                (line.split(":", 1)[1].strip() for line in info if line.startswith("model name")),
+                cpu,
+            )
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch": str(torch.__version__),
+    }
+
+
 def _load_state(
     path: Path, config: TrainConfig, task: str, model: torch.nn.Module
 ) -> dict[str, Any]:
@@ -471,6 +496,7 @@ def train(
     batch_gen = torch.Generator().manual_seed(config.seed)
     model_gen = torch.Generator(device=device).manual_seed(config.seed + _MODEL_SEED_OFFSET)
     history: list[dict[str, Any]] = []
+    legs: list[dict[str, Any]] = []
     best_val, best_epoch, start, train_s, wall_s = math.inf, 0, 0, 0.0, 0.0
     if resume:
         state = _load_state(state_path, config, task, model)
@@ -482,9 +508,11 @@ def train(
         history = list(state["history"])
         best_val, best_epoch = state["best_val_mse"], state["best_epoch"]
         start, train_s, wall_s = state["epoch"], state["train_s"], state["wall_s"]
+        legs = list(state.get("legs", []))  # resume files written before legs were kept: []
         logger.info("resuming %s at epoch %d of %d", out, start, config.epochs)
     elif state_path.exists():
         logger.warning("starting over: replacing the earlier run's resume file %s", state_path)
+    legs.append({"from_epoch": start, **machine()})
 
     def summary(epochs_done: int) -> dict[str, Any]:
         best = next((h for h in history if h["epoch"] == best_epoch), {})
@@ -504,6 +532,7 @@ def train(
             "train_config": config.to_dict(),
             "history_len": len(history),
             "history": history,
+            "legs": legs,
         }
 
     def evaluate_and_save(epoch_done: int, loss: float, mse: float, p: float, window: list[float]):
@@ -530,7 +559,7 @@ def train(
             "optimizer_state": optimizer.state_dict(), "batch_rng": batch_gen.get_state(),
             "model_rng": model_gen.get_state(), "torch_rng": torch.get_rng_state(),
             "history": history, "best_val_mse": best_val, "best_epoch": best_epoch,
-            "train_s": train_s, "wall_s": wall_s,
+            "train_s": train_s, "wall_s": wall_s, "legs": legs,
         }  # fmt: skip
         atomic_write(state_path, lambda tmp: torch.save(state, tmp))
         _write_metrics(metrics_path, history)

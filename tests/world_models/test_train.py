@@ -16,6 +16,7 @@ from world_models.train import (
     PLAN_SS_EPOCHS,
     TrainConfig,
     default_train_config,
+    machine,
     resume_path,
     snapshot_path,
     train,
@@ -286,3 +287,24 @@ def test_seconds_per_epoch_rrc_size(tmp_path, model_type, record_property):
     result = train(model, data, data, config, out=tmp_path / "model.pt", task="rrc")
     record_property("seconds_per_epoch", result.seconds_per_epoch)
     print(f"{model_type} ({model.config.impl}): {result.seconds_per_epoch:.2f} s/epoch")
+
+
+def test_summary_records_the_machine_of_every_leg(tmp_path, splits):
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, splits, "legs", stop_at=3)  # the resume file is at epoch 2
+    out = tmp_path / "legs" / "model.pt"
+    cut_state = torch.load(resume_path(out), weights_only=True)
+    here = machine()
+    assert set(here) == {"cpu", "cpu_capability", "torch"}
+    assert here["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert here["torch"] == str(torch.__version__) and type(here["torch"]) is str
+    assert cut_state["legs"] == [{"from_epoch": 0, **here}]
+    _run(tmp_path, splits, "legs", resume=True)
+    legs = load_checkpoint(out, task="toy")[1]["summary"]["legs"]
+    assert legs == [{"from_epoch": 0, **here}, {"from_epoch": 2, **here}]
+    # a resume file from before legs were kept continues with the legs from there on
+    del cut_state["legs"]
+    cut_state["best_val_mse"] = math.inf  # so that the resumed leg writes the checkpoint
+    torch.save(cut_state, resume_path(out))
+    _run(tmp_path, splits, "legs", resume=True)
+    assert load_checkpoint(out, task="toy")[1]["summary"]["legs"] == [{"from_epoch": 2, **here}]
