@@ -461,9 +461,9 @@ def train(
     """Trains ``model`` in place and keeps its best-validation checkpoint at ``out``.
 
     Reproducible: the same model initialisation, data and config give bit-identical weights on
-    one machine type (on another CPU, MKL's kernels can differ in the last bits, which long runs
-    amplify); ``resume=True`` continues from the resume file exactly as if the run had not
-    stopped. A
+    one machine type (on another CPU, MKL's and PyTorch's kernels can differ in the last bits,
+    which long runs amplify; the summary's ``legs`` name the machines); ``resume=True``
+    continues from the resume file exactly as if the run had not stopped. A
     ``KeyboardInterrupt`` (also one raised by ``progress``) leaves the last good checkpoint and
     resume file intact and is re-raised. Epochs in records are counts of completed epochs.
 
