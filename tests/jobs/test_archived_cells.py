@@ -2,11 +2,10 @@
 
 A finished cell there must be complete (every file with its recorded SHA-256, as a rerun of
 the sweep checks before it skips the cell) and be the preset's cell: the settings hash that
-`sweeps/planning.toml` gives it on the full datasets of `make data`. A partial cell's resume
-state must be for the preset's training (else the sweep would wipe it).
+`sweeps/planning.toml` gives it on the full datasets of `make data`. All 12 cells are finished
+(docs/results.md reports them), so no resume state is left.
 """
 
-import json
 from pathlib import Path
 
 import pytest
@@ -19,13 +18,12 @@ from jobs.grid import expand_grid, load_sweep_file
 ROOT = Path(__file__).resolve().parents[2]
 CELLS = ROOT / "sweeps" / "cells" / "planning"
 FINISHED = sorted(p.parent for p in CELLS.glob("*/cell.json"))
-PARTIAL = sorted(p.parent for p in CELLS.glob(".partial/*/stages.json"))
 # `gatelord generate --task shepherd [--action-beta 3]` with its defaults
 FULL_SIZES = {"train": 12800, "val": 6400, "test": 12800}
 
 
 def test_the_folder_holds_cells():
-    assert FINISHED or PARTIAL, f"{CELLS}: no cells (see its README)"
+    assert FINISHED, f"{CELLS}: no cells (see its README)"
 
 
 @pytest.fixture(scope="module")
@@ -64,9 +62,8 @@ def test_a_finished_cell_is_complete_and_the_presets(folder, preset_cells):
         assert ident["config"]["action_beta"] == beta
 
 
-@pytest.mark.parametrize("folder", PARTIAL, ids=lambda p: p.name)
-def test_a_partial_cell_resumes_the_presets_training(folder, preset_cells):
-    state = json.loads((folder / "stages.json").read_text())
-    assert state["train_hash"] == preset_cells[folder.name].hashes()["train"]
-    assert (folder / "model.state.pt").is_file()
-    assert not (CELLS / folder.name).exists(), "finished and partial at once"
+def test_every_shepherd_cell_of_the_preset_is_finished(preset_cells):
+    shepherd = {name for name, cell in preset_cells.items() if cell.task == "shepherd"}
+    assert {p.name for p in FINISHED} == shepherd
+    assert len(shepherd) == 12  # 4 models x training seeds 0-2
+    assert not (CELLS / ".partial").exists(), "resume files of a finished preset"
