@@ -227,7 +227,7 @@ shepherd-planning: $(STAMP)
 	$(GATELORD) table results/shepherd-planning/*-s100.json --reference gatelord \
 		--out results/shepherd-planning/table --plot
 
-# The planning preset's Shepherd cells (12, 2.1-2.5 h each with two on the 2 cores) take several
+# The planning preset's Shepherd cells (12, 2.1-3.2 h each with two on the 2 cores) take several
 # sessions of a machine that may start bare each time, so their finished cells and the resume files
 # of the ones in flight are kept in git: sweeps/cells/planning (0.4 MB a cell; README
 # there). `make planning-shepherd` copies them into runs/sweeps/planning, runs the rest,
