@@ -83,8 +83,8 @@ RRC_SEEDS ?= 0-2
 # D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells, D.4 the `base` cells of
 # C.4 (same settings hash: skipped), planning's RRC `base` cells the trainings of Tables 2-3
 # (only their plan stage runs); every preset runs when another fails and the rule fails at the
-# end if any did. Then D.3 against Tables 2-3 (docs/compare_sweeps.py), the planning tables per
-# task (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (docs/sync_tables.py).
+# end if any did. Then D.3 against Tables 2-3 (scripts/compare_sweeps.py), the planning tables per
+# task (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (scripts/sync_tables.py).
 # About 29 core-hours for 3 seeds on this machine for the RRC cells (the cost tables in
 # docs/results.md), and 25-30 more for the 12 Shepherd planning cells (2026-12-17's speed).
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
@@ -102,9 +102,9 @@ rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/me
 		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \
 	for t in rrc shepherd; do $(GATELORD) -q table runs/sweeps/planning --tasks $$t \
 		--out runs/sweeps/planning/tables/$$t > /dev/null || status=1; done; \
-	$(PY) docs/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
+	$(PY) scripts/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
 		--out runs/sweeps/d3/tables/vs-tables23.md || status=1; \
-	$(PY) docs/sync_tables.py; exit $$status
+	$(PY) scripts/sync_tables.py; exit $$status
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time
@@ -171,13 +171,13 @@ evaluate-checkpoints: $(STAMP) data
 		$(GATELORD) -q evaluate --model checkpoints/shepherd-$$m.pt --data data/shepherd \
 			--json results/eval/shepherd-$$m.json --plots results/eval/shepherd-$$m; \
 	done
-	$(PY) docs/eval_table.py results/eval/rrc-*.json results/eval/shepherd-*.json
+	$(PY) scripts/eval_table.py results/eval/rrc-*.json results/eval/shepherd-*.json
 
 # RRC, short schedule, seeds $(SEEDS) for every model (run with `make -j2 seeds`; seed 0 is the
 # bundled checkpoint's run): evaluate each and print mean ± std over seeds (README table).
 SEED_RUNS := $(foreach m,$(MODELS),$(foreach s,$(SEEDS),results/eval/seeds/rrc-$(m)-s$(s).json))
 seeds: $(SEED_RUNS)
-	$(PY) docs/seed_table.py $(SEED_RUNS)
+	$(PY) scripts/seed_table.py $(SEED_RUNS)
 
 results/eval/seeds/rrc-%.json: runs/rrc-%/model.pt
 	$(GATELORD) -q evaluate --model $< --data data/rrc-time --gen-data data/rrc-random --json $@
@@ -190,7 +190,7 @@ runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 # cut at 3000 epochs), then D_random MSE against epochs. GateL0RD 21.5-45 min, GRU 1.5 h here:
 # `make -j2 gap`.
 gap: runs/rrc-gatelord-gap-s0/model.pt runs/rrc-gru-gap-s0/model.pt
-	$(PY) docs/plot_gap.py results/gap.png --x epoch gatelord=runs/rrc-gatelord-gap-s0 \
+	$(PY) scripts/plot_gap.py results/gap.png --x epoch gatelord=runs/rrc-gatelord-gap-s0 \
 		gru=runs/rrc-gru-gap-s0
 
 runs/rrc-%-gap-s0/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
@@ -242,7 +242,7 @@ planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
 	$(MAKE) planning-cells-save || status=1; \
 	$(GATELORD) -q table runs/sweeps/planning --tasks shepherd \
 		--out runs/sweeps/planning/tables/shepherd > /dev/null || status=1; \
-	$(PY) docs/sync_tables.py; exit $$status
+	$(PY) scripts/sync_tables.py; exit $$status
 
 planning-cells-save:
 	mkdir -p $(CELLS)/logs
@@ -263,7 +263,7 @@ test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
 
 figures: $(STAMP)
-	$(PY) docs/render_envs.py
+	$(PY) scripts/render_envs.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_generate.py

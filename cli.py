@@ -770,7 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(RRC 5000, Shepherd 10000, Fetch 5000, Billiard 5000); gap: RRC only, the paper's "
         "settings cut at the shortest length measured to show GateL0RD's generalisation gap "
         "over GRU; plan: Shepherd only, 2500 epochs with p at p_min from epoch 400 (models "
-        "that plan: docs/results.md; 60-80 min per model here)",
+        "that plan: docs/results-shepherd.md; 60-80 min per model here)",
     )
     p.add_argument(
         "--regime",

@@ -67,7 +67,7 @@ ROUND_FILES = ("planner.npz", "model.pt")
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RefineConfig:
-    """Settings of :func:`refine` (defaults: the Shepherd recipe measured in docs/results.md)."""
+    """Settings of :func:`refine` (defaults: the Shepherd recipe in docs/results-shepherd.md)."""
 
     rounds: int = 3
     """Collect-and-fine-tune rounds."""

@@ -1,14 +1,15 @@
-"""docs/sync_tables.py: marked tables in docs pages are rewritten from their sweep outputs."""
+"""scripts/sync_tables.py: marked tables in docs pages are rewritten from their sweep outputs."""
 
 import importlib.util
 import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "sync_tables.py"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("sync_tables", ROOT / "docs" / "sync_tables.py")
+    spec = importlib.util.spec_from_file_location("sync_tables", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -28,7 +29,8 @@ def test_sync_replaces_marked_blocks_and_keeps_missing_ones(tmp_path):
 
 
 def test_docs_pages_mark_the_sweep_tables():
-    results = (ROOT / "docs" / "results.md").read_text()
+    results = "".join((ROOT / "docs" / f"results{world}.md").read_text()
+                      for world in ("", "-rrc", "-shepherd"))
     sweeps = ("tables23", "c5-penalty", "c4-output-gate", "d3", "d4", "d6")
     # the planning preset's tasks ran on different machines: one table per task
     folders = [f"{sweep}/tables" for sweep in sweeps]

@@ -313,7 +313,7 @@ def test_docs_compare_sweeps_pairs_each_row_with_its_models_base_row(tmp_path, m
     import sys
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[2] / "docs" / "compare_sweeps.py"
+    path = Path(__file__).resolve().parents[2] / "scripts" / "compare_sweeps.py"
     spec = importlib.util.spec_from_file_location("compare_sweeps", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

@@ -1,9 +1,9 @@
-"""The planning preset's Shepherd cells kept in git (sweeps/cells/planning, README there).
+"""The planning preset's Shepherd cells kept in git (archive/sweeps/planning, README there).
 
 A finished cell there must be complete (every file with its recorded SHA-256, as a rerun of
 the sweep checks before it skips the cell) and be the preset's cell: the settings hash that
 `sweeps/planning.toml` gives it on the full datasets of `make data`. All 12 cells are finished
-(docs/results.md reports them), so no resume state is left.
+(docs/results-shepherd.md reports them), so no resume state is left.
 """
 
 from pathlib import Path
@@ -16,7 +16,7 @@ from jobs.cell import _is_done, read_record
 from jobs.grid import expand_grid, load_sweep_file
 
 ROOT = Path(__file__).resolve().parents[2]
-CELLS = ROOT / "sweeps" / "cells" / "planning"
+CELLS = ROOT / "archive" / "sweeps" / "planning"
 FINISHED = sorted(p.parent for p in CELLS.glob("*/cell.json"))
 # `gatelord generate --task shepherd [--action-beta 3]` with its defaults
 FULL_SIZES = {"train": 12800, "val": 6400, "test": 12800}

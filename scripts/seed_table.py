@@ -1,6 +1,6 @@
 """Mean ± std over seeds of `gatelord evaluate --json` files, one row per task and model.
 
-Usage: ``python docs/seed_table.py FILE...`` (e.g. ``results/eval/seeds/rrc-*.json``); the std
+Usage: ``python scripts/seed_table.py FILE...`` (e.g. ``results/eval/seeds/rrc-*.json``); the std
 is the sample standard deviation (n - 1), as in the supplement's tables.
 """
 

@@ -1,6 +1,6 @@
 """How well Shepherd checkpoints predict under the planner's actions, not only the data's.
 
-Usage: python docs/action_shift.py CHECKPOINT.pt ... [--episodes 5] [--samples 64]
+Usage: python scripts/action_shift.py CHECKPOINT.pt ... [--episodes 5] [--samples 64]
 
 From the start states of planning episodes (planning env, seeds 7000 + i), each model and the
 ground-truth simulator roll out the same action sequences for 60 steps:

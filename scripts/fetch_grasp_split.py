@@ -5,7 +5,7 @@ autoregressive error per input against the time since the first grasp onset) and
 model, the mean over its seeds of the error on inputs before the grasp onset and on inputs from
 the onset on (weighted by the number of sequences at each offset), as a Markdown table.
 
-Usage: ``python docs/fetch_grasp_split.py runs/sweeps/fetch-d7 [--split generalization]``
+Usage: ``python scripts/fetch_grasp_split.py runs/sweeps/fetch-d7 [--split generalization]``
 """
 
 from __future__ import annotations

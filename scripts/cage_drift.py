@@ -1,6 +1,6 @@
 """Where a Shepherd model believes a dropped cage stays, against the ground truth.
 
-Usage: python docs/cage_drift.py [--starts N] CHECKPOINT.pt ...
+Usage: python scripts/cage_drift.py [--starts N] CHECKPOINT.pt ...
 
 From N planning starts (the planning env, env seeds 777000 + i: the agent at the right holding
 the cage), the model and the ground truth (``environments.datasets.replay``) roll out the

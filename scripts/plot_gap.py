@@ -1,6 +1,6 @@
 """Generalisation MSE (D_random) against training time or epochs for runs of `gatelord train`.
 
-Usage: python docs/plot_gap.py OUT.png [--x train_s|wall_s|epoch] [--metric gen_mse|val_mse]
+Usage: python scripts/plot_gap.py OUT.png [--x train_s|wall_s|epoch] [--metric gen_mse|val_mse]
        LABEL=RUN_DIR[,RUN_DIR...] ...
 (each RUN_DIR holds the metrics.jsonl that `gatelord train` writes beside its checkpoint; the
 runs of one label are seeds, drawn as mean +- std)

@@ -1,6 +1,6 @@
 """Autoregressive RRC prediction error split by observation part and by control.
 
-Usage: ``python docs/error_split.py CHECKPOINT.pt [DATA_DIR ...]`` (default: data/rrc-time and
+Usage: ``python scripts/error_split.py CHECKPOINT.pt [DATA_DIR ...]`` (default: data/rrc-time and
 data/rrc-random, test split). Prints the MSE on the agent dims (x, y), on the robot dims, and on
 the robot dims of sequences with and without the control event.
 """

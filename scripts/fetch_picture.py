@@ -1,8 +1,8 @@
-"""Render FetchPickAndPlacePO-v0 headless (MUJOCO_GL=egl) for the README: docs/fetch.png.
+"""Render FetchPickAndPlacePO-v0 headless (MUJOCO_GL=egl): docs/figures/fetch.png.
 
 Three episodes of the bundled distilled data policy (``checkpoints/fetch-policy.pt``, if
 present; else the start scenes only), each shown at steps 0, 15 and 35; the red sphere is the
-goal. Usage: python docs/fetch_picture.py [--out docs/fetch.png] [--seeds 0 1 2]
+goal. Usage: python scripts/fetch_picture.py [--out docs/figures/fetch.png] [--seeds 0 1 2]
 """
 
 import argparse
@@ -21,7 +21,7 @@ STEPS = (0, 15, 35)
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("docs/fetch.png"))
+    p.add_argument("--out", type=Path, default=Path("docs/figures/fetch.png"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--policy", type=Path, default=Path("checkpoints/fetch-policy.pt"))
     args = p.parse_args()

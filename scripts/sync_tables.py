@@ -6,7 +6,7 @@ A docs page marks a generated table with the file it comes from::
     | task | model | ... |
     <!-- end table -->
 
-``python docs/sync_tables.py`` rewrites every marked block of ``docs/*.md`` and ``README.md``
+``python scripts/sync_tables.py`` rewrites every marked block of ``docs/*.md`` and ``README.md``
 from its file (written by ``gatelord table SWEEP`` or ``gatelord sweep``); ``--check`` only
 reports blocks that differ and exits 1 if any does. Blocks whose file is missing (a sweep not
 run on this machine) are left as they are and listed.

@@ -1,6 +1,6 @@
 """Error of the predicted sheep after its reappearance, per Shepherd checkpoint.
 
-Usage: python docs/sheep_error.py --data data/shepherd [--size N] CHECKPOINT.pt ...
+Usage: python scripts/sheep_error.py --data data/shepherd [--size N] CHECKPOINT.pt ...
 
 Fully autoregressive predictions (as in planning) on the test split; scored at the predicted
 steps where the real sheep has left the stable (visible, y < 0) and is not yet caught, in arena

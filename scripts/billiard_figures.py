@@ -1,7 +1,7 @@
 """Billiard Ball figures from the sweep (supplement Fig. 16, 17):
-``python docs/billiard_figures.py [--sweep runs/sweeps/billiard] [--seed 0]``.
+``python scripts/billiard_figures.py [--sweep runs/sweeps/billiard] [--seed 0]``.
 
-Writes, into docs/:
+Writes, into docs/figures/:
 
 * ``billiard-trajectory.png`` - one test sequence predicted autoregressively by GateL0RD
   (lambda 1e-3 and 1e-2), GRU and LSTM: real positions, the two given inputs, the predictions
@@ -41,7 +41,7 @@ from world_models.plots import (  # noqa: E402
     plot_trajectory,
 )
 
-OUT = Path(__file__).parent
+OUT = Path(__file__).resolve().parents[1] / "docs" / "figures"
 LAMBDAS = {"lambda0": 0.0, "base": 1e-3, "lambda1e-2": 1e-2, "lambda1e-1": 1e-1}
 
 

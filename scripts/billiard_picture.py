@@ -1,4 +1,6 @@
-"""The README picture of Billiard Ball: ``python docs/billiard_picture.py`` -> docs/billiard.png.
+"""The README picture of Billiard Ball: ``python scripts/billiard_picture.py``.
+
+Writes docs/figures/billiard.png.
 
 Left: the MuJoCo scene from the top camera (``BilliardBall-v0``, ``render()``). Right: five shots
 of the dataset's distribution (``billiard.simulate``, seed 3) in observation units, with the
@@ -18,7 +20,7 @@ import numpy as np  # noqa: E402
 import environments  # noqa: E402, F401
 from environments import billiard as bb  # noqa: E402
 
-OUT = Path(__file__).parent / "billiard.png"
+OUT = Path(__file__).resolve().parents[1] / "docs" / "figures" / "billiard.png"
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Markdown table of `gatelord evaluate --json` files: ``python docs/eval_table.py FILE...``."""
+"""Markdown table of `gatelord evaluate --json` files: ``python scripts/eval_table.py FILE...``."""
 
 import json
 import sys

@@ -1,4 +1,4 @@
-"""Render the README pictures of both environments: ``python docs/render_envs.py``."""
+"""Render the README pictures of both environments: ``python scripts/render_envs.py``."""
 
 from pathlib import Path
 
@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 
 import environments  # noqa: E402, F401
 
-OUT = Path(__file__).parent
+OUT = Path(__file__).resolve().parents[1] / "docs" / "figures"
 
 
 def rollout_frame(env_id: str, seed: int, steps: int, action) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Planning success rate against training epochs, from `gatelord plan` results files.
 
-Usage: python docs/plot_planning_curve.py OUT.png LABEL:EPOCHS=RESULTS.json[,RESULTS.json] ...
+Usage: python scripts/plot_planning_curve.py OUT.png LABEL:EPOCHS=RESULTS.json[,RESULTS.json] ...
 (the files of one point are pooled: e.g. several plan seeds of one checkpoint, or several
 training seeds; each point is drawn with its 95% Wilson interval)
 """

@@ -6,9 +6,9 @@ generalisation MSE, Welch's t-test on the log MSE over the seeds and the seeds o
 row is the higher - :func:`jobs.aggregate.comparison_rows`, the test of ``tables/comparison.md``,
 with the reference taken from the other sweep. Rows are named ``SWEEP:LABEL``.
 
-Usage: ``python docs/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 --out
+Usage: ``python scripts/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 --out
 runs/sweeps/d3/tables/vs-tables23.md`` (prints the Markdown table; ``--out`` also writes it, for
-``docs/sync_tables.py``).
+``scripts/sync_tables.py``).
 """
 
 from __future__ import annotations
