@@ -1,5 +1,8 @@
 # Two commands for a fresh machine: `make demo` (set up + main job) and `make test`.
+# Set-up and the pins' reasons: docs/installation.md.
 PYTHON ?= python3
+# extra pip arguments for torch, e.g. TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
+TORCH_PIP_ARGS ?=
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -13,17 +16,17 @@ EPISODES ?= 10
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
-	evaluate-checkpoints seeds paper-checkpoint gap shepherd-planning fetch-data fetch-policy \
-	fetch-planning fetch-checkpoints billiard-data billiard-checkpoint billiard-sweeps rrc-sweeps \
-	planning-shepherd planning-cells-save
+	evaluate-checkpoints seeds paper-checkpoint gap plan-shepherd-checkpoints fetch-data \
+	fetch-policy fetch-planning fetch-checkpoints billiard-data billiard-checkpoint \
+	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
-	$(VENV)/bin/pip install -q torch==2.13.0
-	$(VENV)/bin/pip install -q -e '.[dev,scale]'
+	$(VENV)/bin/pip install -q torch==2.13.0 $(TORCH_PIP_ARGS)
+	$(VENV)/bin/pip install -q -e '.[dev,scale,fast]'
 	$(PY) -c "from world_models import fused_steps; print('fast-path loops:', fused_steps.backend())"
 	touch $(STAMP)
 
@@ -35,7 +38,7 @@ demo: $(STAMP)
 data: data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 	data/shepherd-colored/meta.json
 
-# Fetch Pick&Place (README "Fetch datasets"): the three full-size sets from the bundled data
+# Fetch Pick&Place (docs/datasets.md): the three full-size sets from the bundled data
 # policy, sharded and resumable (rerun after Ctrl-C), on a local Ray with $(FETCH_WORKERS) workers.
 FETCH_WORKERS ?= 2
 fetch-data: data/fetch-diverse/meta.json data/fetch-grasp/meta.json data/fetch-grasp-later/meta.json
@@ -44,7 +47,7 @@ data/fetch-%/meta.json: | $(STAMP)
 	$(GATELORD) generate --task fetch --dataset $* --workers $(FETCH_WORKERS) --out data/fetch-$*
 
 # The distilled data policy: guided-iCEM expert episodes + behaviour cloning + DAgger
-# (environments/fetch_policy.py; ~40 min on one core here). Bundled as checkpoints/fetch-policy.pt.
+# (docs/fetch.md). Bundled as checkpoints/fetch-policy.pt.
 fetch-policy: | $(STAMP)
 	$(GATELORD) fetch-policy --out checkpoints/fetch-policy.pt --seed 0
 
@@ -53,7 +56,7 @@ fetch-planning: | $(STAMP)
 	$(GATELORD) plan --task fetch --model oracle --episodes 20 --seed 100 \
 		--json results/fetch/oracle-s100.json
 
-# Billiard Ball (docs/billiard.md): the B.2 dataset (~70 s), the bundled GateL0RD (the seed-0
+# Billiard Ball (docs/billiard.md): the B.2 dataset, the bundled GateL0RD (the seed-0
 # base cell of sweeps/billiard.toml; the sweep skips finished cells) and the experiments' sweeps.
 billiard-data: data/billiard/meta.json
 
@@ -67,39 +70,38 @@ checkpoints/billiard-gatelord.pt: | data/billiard/meta.json
 	cp runs/sweeps/billiard/billiard-gatelord-base-s0/model.pt $@
 
 BILLIARD_SEEDS ?= 0-2
-# The ablations reuse the `base` cells of sweeps/billiard.toml (same settings hash: skipped), and
-# run on when one fails (C.1's Heaviside runs can diverge); the rule fails at the end if any did.
+# C.1 and C.3 reuse the `base` cells of sweeps/billiard.toml (`--reuse`: finished cells with the
+# same settings hash are copied, then skipped); every ablation runs when another fails (C.1's
+# Heaviside runs can diverge) and the rule fails at the end if any did.
 billiard-sweeps: | data/billiard/meta.json
 	$(GATELORD) sweep --config sweeps/billiard.toml --seeds $(BILLIARD_SEEDS)
-	mkdir -p runs/sweeps/c1-gate-type runs/sweeps/c3-no-init
-	cp -rn runs/sweeps/billiard/billiard-gatelord-base-s* runs/sweeps/c1-gate-type/
-	cp -rn runs/sweeps/billiard/billiard-*-base-s* runs/sweeps/c3-no-init/
-	status=0; for s in c1-gate-type c2-gate-noise c3-no-init; do \
-		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(BILLIARD_SEEDS) || status=1; done; \
-		exit $$status
+	status=0; \
+	$(GATELORD) sweep --config sweeps/c1-gate-type.toml --seeds $(BILLIARD_SEEDS) \
+		--reuse runs/sweeps/billiard || status=1; \
+	$(GATELORD) sweep --config sweeps/c2-gate-noise.toml --seeds $(BILLIARD_SEEDS) || status=1; \
+	$(GATELORD) sweep --config sweeps/c3-no-init.toml --seeds $(BILLIARD_SEEDS) \
+		--reuse runs/sweeps/billiard || status=1; \
+	exit $$status
 
 RRC_SEEDS ?= 0-2
-# The RRC presets (docs/results.md): Tables 2-3, C.4, C.5, D.3, D.4, D.6 and planning. C.5 and
-# D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells, D.4 the `base` cells of
-# C.4 (same settings hash: skipped), planning's RRC `base` cells the trainings of Tables 2-3
-# (only their plan stage runs); every preset runs when another fails and the rule fails at the
-# end if any did. Then D.3 against Tables 2-3 (scripts/compare_sweeps.py), the planning tables per
-# task (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (scripts/sync_tables.py).
-# About 29 core-hours for 3 seeds on this machine for the RRC cells (the cost tables in
-# docs/results.md), and 25-30 more for the 12 Shepherd planning cells (2026-12-17's speed).
+# The RRC presets (docs/results-rrc.md): Tables 2-3, C.4, C.5, D.3, D.4, D.6 and planning.
+# `--reuse DIR` copies DIR's finished cells with the same settings hashes before a sweep runs, so
+# they are skipped: C.5 and D.3 reuse the GateL0RD cells of Tables 2-3, D.6 all Tables 2-3 cells,
+# D.4 the `base` cells of C.4, planning's RRC `base` cells the trainings of Tables 2-3 (only their
+# plan stage runs). Every preset runs when another fails and the rule fails at the end if any did.
+# Then D.3 against Tables 2-3 (scripts/compare_sweeps.py), the planning tables per task
+# (runs/sweeps/planning/tables/rrc, .../shepherd) and the docs tables (scripts/sync_tables.py).
+# What the cells cost: the cost tables in docs/results-rrc.md and docs/results-shepherd.md.
 rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/meta.json \
 		data/shepherd-colored/meta.json
 	status=0; \
 	$(GATELORD) sweep --config sweeps/tables23.toml --seeds $(RRC_SEEDS) || status=1; \
 	$(GATELORD) sweep --config sweeps/c4-output-gate.toml --seeds $(RRC_SEEDS) || status=1; \
-	mkdir -p runs/sweeps/c5-penalty runs/sweeps/d3 runs/sweeps/d4 runs/sweeps/d6 runs/sweeps/planning; \
-	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/c5-penalty/; \
-	cp -rn runs/sweeps/tables23/rrc-gatelord-base-s* runs/sweeps/d3/; \
-	cp -rn runs/sweeps/tables23/rrc-*-base-s* runs/sweeps/d6/; \
-	cp -rn runs/sweeps/tables23/rrc-*-base-s* runs/sweeps/planning/; \
-	cp -rn runs/sweeps/c4-output-gate/rrc-gatelord-base-s* runs/sweeps/d4/; \
-	for s in c5-penalty d3 d4 d6 planning; do \
-		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) || status=1; done; \
+	for s in c5-penalty d3 d6 planning; do \
+		$(GATELORD) sweep --config sweeps/$$s.toml --seeds $(RRC_SEEDS) \
+			--reuse runs/sweeps/tables23 || status=1; done; \
+	$(GATELORD) sweep --config sweeps/d4.toml --seeds $(RRC_SEEDS) \
+		--reuse runs/sweeps/c4-output-gate || status=1; \
 	for t in rrc shepherd; do $(GATELORD) -q table runs/sweeps/planning --tasks $$t \
 		--out runs/sweeps/planning/tables/$$t > /dev/null || status=1; done; \
 	$(PY) scripts/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
@@ -112,8 +114,8 @@ data/rrc-random/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset random --out data/rrc-random
 data/shepherd/meta.json: | $(STAMP)
 	$(GATELORD) generate --task shepherd --out data/shepherd
-# The released generator plus iCEM-like colored-noise actions in half of the sequences (README,
-# "Planning results"): the data the bundled Shepherd checkpoints are trained on.
+# The released generator plus iCEM-like colored-noise actions in half of the sequences
+# (docs/datasets.md): the data the bundled Shepherd checkpoints are trained on.
 data/shepherd-colored/meta.json: | $(STAMP)
 	$(GATELORD) generate --task shepherd --action-beta 3 --out data/shepherd-colored
 
@@ -125,8 +127,8 @@ checkpoints/rrc-%.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --out runs/rrc-$*-s0/model.pt
 	cp runs/rrc-$*-s0/model.pt $@
 
-# GateL0RD trained with the paper's RRC schedule (5000 epochs; 73 min here with one to three
-# other jobs on the cores), bundled as checkpoints/rrc-gatelord-paper.pt.
+# GateL0RD trained with the paper's RRC schedule (5000 epochs; docs/results.md), bundled as
+# checkpoints/rrc-gatelord-paper.pt.
 paper-checkpoint: checkpoints/rrc-gatelord-paper.pt
 
 checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
@@ -134,22 +136,21 @@ checkpoints/rrc-%-paper.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 		--seed 0 --schedule paper --out runs/rrc-$*-paper-s0/model.pt
 	cp runs/rrc-$*-paper-s0/model.pt $@
 
-# Shepherd: the `plan` schedule (2500 epochs, p at p_min from epoch 400; docs/results.md
-# "Shepherd with learned models") on data/shepherd-colored, snapshots for the planning curve
-# (the run behind the bundled GateL0RD was made in legs - 1000 epochs, then `--resume --epochs`
-# 2000 and 3000, which continue it exactly; its 2500-epoch snapshot has the weights this rule
-# makes on a machine of the same CPU type - on another one the last bits differ and the run
-# grows apart, docs/results.md "The planning preset").
+# Shepherd: the `plan` schedule (2500 epochs, p at p_min from epoch 400; docs/results-shepherd.md)
+# on data/shepherd-colored, snapshots for the planning curve (the run behind the bundled
+# GateL0RD was made in legs - 1000 epochs, then `--resume --epochs` 2000 and 3000, which continue
+# it exactly; its 2500-epoch snapshot has the weights this rule makes on a machine of the same
+# CPU type - on another one the last bits differ and the run grows apart).
 checkpoints/shepherd-%.pt: | data/shepherd-colored/meta.json
 	$(GATELORD) train --task shepherd --model $* --data data/shepherd-colored --seed 0 \
 		--schedule plan --snapshots 80,300,600,1000,1500,2000 \
 		--out runs/shepherd-$*-colored-plan-s0/model.pt
 	cp runs/shepherd-$*-colored-plan-s0/model.pt $@
 
-# Fetch world models (README "Fetch world models"): the seed-0 cells of the D.7 sweep (grasp set,
-# short schedule: 1000 epochs, 3-6 min each) and of the D.8 sweep (diverse set, 3 layers, 300
-# epochs, 15-20 min each; GateL0RD and GRU, the models that plan Fetch). The sweeps are resumable
-# and skip finished cells, so with the sweeps already run this only copies.
+# Fetch world models (docs/world-models.md): the seed-0 cells of the D.7 sweep (grasp set, short
+# schedule: 1000 epochs) and of the D.8 sweep (diverse set, 3 layers, 300 epochs; GateL0RD and
+# GRU, the models that plan Fetch). The sweeps are resumable and skip finished cells, so with the
+# sweeps already run this only copies.
 FETCH_CHECKPOINTS := $(foreach m,$(MODELS),checkpoints/fetch-$(m).pt) \
 	checkpoints/fetch-diverse-gatelord.pt checkpoints/fetch-diverse-gru.pt
 fetch-checkpoints: $(FETCH_CHECKPOINTS)
@@ -174,7 +175,7 @@ evaluate-checkpoints: $(STAMP) data
 	$(PY) scripts/eval_table.py results/eval/rrc-*.json results/eval/shepherd-*.json
 
 # RRC, short schedule, seeds $(SEEDS) for every model (run with `make -j2 seeds`; seed 0 is the
-# bundled checkpoint's run): evaluate each and print mean ± std over seeds (README table).
+# bundled checkpoint's run): evaluate each and print mean ± std over seeds (docs/results.md).
 SEED_RUNS := $(foreach m,$(MODELS),$(foreach s,$(SEEDS),results/eval/seeds/rrc-$(m)-s$(s).json))
 seeds: $(SEED_RUNS)
 	$(PY) scripts/seed_table.py $(SEED_RUNS)
@@ -186,9 +187,8 @@ runs/rrc-%/model.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
 	$(GATELORD) train --task rrc --model $(word 1,$(subst -s, ,$*)) --data data/rrc-time \
 		--gen-data data/rrc-random --seed $(word 2,$(subst -s, ,$*)) --out $@
 
-# The generalisation gap (README): GateL0RD and GRU with `--schedule gap` (the paper's settings,
-# cut at 3000 epochs), then D_random MSE against epochs. GateL0RD 21.5-45 min, GRU 1.5 h here:
-# `make -j2 gap`.
+# The generalisation gap (docs/results.md): GateL0RD and GRU with `--schedule gap` (the paper's
+# settings, cut at 3000 epochs), then D_random MSE against epochs (run with `make -j2 gap`).
 gap: runs/rrc-gatelord-gap-s0/model.pt runs/rrc-gru-gap-s0/model.pt
 	$(PY) scripts/plot_gap.py results/gap.png --x epoch gatelord=runs/rrc-gatelord-gap-s0 \
 		gru=runs/rrc-gru-gap-s0
@@ -215,10 +215,10 @@ reproduce-planning: $(STAMP)
 	done
 	$(GATELORD) table results/planning/*-s*.json --out results/planning/table --plot
 
-# Shepherd planning over 100 unseen episodes per bundled checkpoint (plan seed 100: env seeds
+# Plan with each bundled Shepherd checkpoint over 100 unseen episodes (plan seed 100: env seeds
 # 100000-100099) and the table with two-sided Fisher p-values against GateL0RD.
 SHEPHERD_PLAN_MODELS ?= gatelord gru lstm elman
-shepherd-planning: $(STAMP)
+plan-shepherd-checkpoints: $(STAMP)
 	mkdir -p results/shepherd-planning
 	for m in $(SHEPHERD_PLAN_MODELS); do \
 		$(GATELORD) -q plan --task shepherd --model checkpoints/shepherd-$$m.pt --episodes 100 \
@@ -227,34 +227,26 @@ shepherd-planning: $(STAMP)
 	$(GATELORD) table results/shepherd-planning/*-s100.json --reference gatelord \
 		--out results/shepherd-planning/table --plot
 
-# The planning preset's Shepherd cells (12, 2.1-3.2 h each with two on the 2 cores) take several
-# sessions of a machine that may start bare each time, so their finished cells and the resume files
-# of the ones in flight are kept in git: sweeps/cells/planning (0.4 MB a cell; README
-# there). `make planning-shepherd` copies them into runs/sweeps/planning, runs the rest,
-# copies them back and writes the Shepherd tables. `make planning-cells-save` copies them back
-# by hand: the finished cells at any time, the resume files only with no sweep running (stop it
-# with Ctrl-C, or SIGTERM where SIGINT is ignored, as in a `nohup ... &` job: the sweep cancels
-# its cells and exits with 143; the last resume file, at most 10 epochs back, is kept).
-CELLS := sweeps/cells/planning
-planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
-	mkdir -p runs/sweeps/planning && cp -rn $(CELLS)/. runs/sweeps/planning/
-	status=0; $(GATELORD) sweep --config sweeps/planning.toml --variants plan || status=1; \
-	$(MAKE) planning-cells-save || status=1; \
+# The planning preset's Shepherd cells: their trainings outlast a session on a machine that may
+# start bare, so the finished cells are kept in git (archive/sweeps/planning, README there).
+# `make sweep-planning-shepherd` runs the preset's Shepherd cells reusing the archived ones (all
+# 12 are finished: it only writes the tables), saves the finished cells back to the archive and
+# writes the Shepherd tables; `make archive-planning-cells` saves them by hand.
+CELLS := archive/sweeps/planning
+sweep-planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
+	status=0; $(GATELORD) sweep --config sweeps/planning.toml --variants plan \
+		--reuse $(CELLS) || status=1; \
+	$(MAKE) archive-planning-cells || status=1; \
 	$(GATELORD) -q table runs/sweeps/planning --tasks shepherd \
 		--out runs/sweeps/planning/tables/shepherd > /dev/null || status=1; \
 	$(PY) scripts/sync_tables.py; exit $$status
 
-planning-cells-save:
+archive-planning-cells:
 	mkdir -p $(CELLS)/logs
 	for d in runs/sweeps/planning/shepherd-*/; do [ -f $$d/cell.json ] || continue; \
-		n=$$(basename $$d); rm -rf $(CELLS)/$$n $(CELLS)/.partial/$$n; cp -r $$d $(CELLS)/$$n; done
-	cp runs/sweeps/planning/logs/shepherd-*.log $(CELLS)/logs/
+		n=$$(basename $$d); rm -rf $(CELLS)/$$n; cp -r $$d $(CELLS)/$$n; \
+		cp runs/sweeps/planning/logs/$$n.log $(CELLS)/logs/; done
 	cp runs/sweeps/planning/sweep.json $(CELLS)/
-	@if pgrep -f "[p]ython.*sweep --config sweeps/planning.toml" > /dev/null; then \
-		echo "a planning sweep is running: its resume files are not saved (stop it first)"; \
-	else rm -rf $(CELLS)/.partial; \
-		for d in runs/sweeps/planning/.partial/shepherd-*/; do [ -d $$d ] || continue; \
-			mkdir -p $(CELLS)/.partial && cp -r $$d $(CELLS)/.partial/; done; fi
 
 test: $(STAMP)
 	$(VENV)/bin/pytest
@@ -265,8 +257,11 @@ test-slow: $(STAMP)
 figures: $(STAMP)
 	$(PY) scripts/render_envs.py
 
+# Every benchmark in benchmarks/ with its default arguments, one after another on one thread
+# (BENCHMARKS.md has what each measures and the numbers; some take several minutes).
+BENCHMARKS := $(sort $(wildcard benchmarks/bench_*.py))
 bench: $(STAMP)
-	$(PY) benchmarks/bench_generate.py
+	for b in $(BENCHMARKS); do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) data runs results

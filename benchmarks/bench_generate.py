@@ -1,4 +1,4 @@
-"""Time full-size dataset generation (issue: RRC 3 x 6.4k < 60 s, Shepherd < 5 min).
+"""Time full-size dataset generation (goals: RRC 3 x 6.4k < 60 s, Shepherd < 5 min).
 
 Usage: python benchmarks/bench_generate.py [--out DIR]   (1 torch thread)
 """

@@ -1,4 +1,4 @@
-"""The README picture of Billiard Ball: ``python scripts/billiard_picture.py``.
+"""The picture of Billiard Ball in the docs: ``python scripts/billiard_picture.py``.
 
 Writes docs/figures/billiard.png.
 

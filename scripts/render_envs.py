@@ -1,4 +1,4 @@
-"""Render the README pictures of both environments: ``python scripts/render_envs.py``."""
+"""Render the docs pictures of RRC and Shepherd: ``python scripts/render_envs.py``."""
 
 from pathlib import Path
 
