@@ -1,7 +1,8 @@
 # Two commands for a fresh machine: `make demo` (set up + main job) and `make test`.
 # Set-up and the pins' reasons: docs/installation.md.
 PYTHON ?= python3
-# extra pip arguments for torch, e.g. TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
+# extra pip arguments for torch (docs/installation.md), e.g.
+# TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
 TORCH_PIP_ARGS ?=
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -70,15 +71,17 @@ checkpoints/billiard-gatelord.pt: | data/billiard/meta.json
 	cp runs/sweeps/billiard/billiard-gatelord-base-s0/model.pt $@
 
 BILLIARD_SEEDS ?= 0-2
-# C.1 and C.3 reuse the `base` cells of sweeps/billiard.toml (`--reuse`: finished cells with the
-# same settings hash are copied, then skipped); every ablation runs when another fails (C.1's
-# Heaviside runs can diverge) and the rule fails at the end if any did.
+# C.1 and C.3 reuse the `base` cells of sweeps/billiard.toml, C.2 its `lambda1e-2` GateL0RD
+# cells (`--reuse`: finished cells with the same settings hash are copied, then skipped); every
+# ablation runs when another fails (C.1's Heaviside runs can diverge) and the rule fails at the
+# end if any did.
 billiard-sweeps: | data/billiard/meta.json
 	$(GATELORD) sweep --config sweeps/billiard.toml --seeds $(BILLIARD_SEEDS)
 	status=0; \
 	$(GATELORD) sweep --config sweeps/c1-gate-type.toml --seeds $(BILLIARD_SEEDS) \
 		--reuse runs/sweeps/billiard || status=1; \
-	$(GATELORD) sweep --config sweeps/c2-gate-noise.toml --seeds $(BILLIARD_SEEDS) || status=1; \
+	$(GATELORD) sweep --config sweeps/c2-gate-noise.toml --seeds $(BILLIARD_SEEDS) \
+		--reuse runs/sweeps/billiard || status=1; \
 	$(GATELORD) sweep --config sweeps/c3-no-init.toml --seeds $(BILLIARD_SEEDS) \
 		--reuse runs/sweeps/billiard || status=1; \
 	exit $$status
@@ -233,20 +236,23 @@ plan-shepherd-checkpoints: $(STAMP)
 # 12 are finished: it only writes the tables), saves the finished cells back to the archive and
 # writes the Shepherd tables; `make archive-planning-cells` saves them by hand.
 CELLS := archive/sweeps/planning
+# copy the finished Shepherd cells of runs/sweeps/planning (with their logs) and the sweep record
+# into $(CELLS); one shell line, so that `make -n` only prints it
+SAVE_CELLS := mkdir -p $(CELLS)/logs && \
+	for d in runs/sweeps/planning/shepherd-*/; do [ -f $$d/cell.json ] || continue; \
+		n=$$(basename $$d); rm -rf $(CELLS)/$$n && cp -r $$d $(CELLS)/$$n && \
+		cp runs/sweeps/planning/logs/$$n.log $(CELLS)/logs/ || exit 1; done && \
+	cp runs/sweeps/planning/sweep.json $(CELLS)/
 sweep-planning-shepherd: | data/shepherd/meta.json data/shepherd-colored/meta.json
 	status=0; $(GATELORD) sweep --config sweeps/planning.toml --variants plan \
 		--reuse $(CELLS) || status=1; \
-	$(MAKE) archive-planning-cells || status=1; \
+	( $(SAVE_CELLS) ) || status=1; \
 	$(GATELORD) -q table runs/sweeps/planning --tasks shepherd \
 		--out runs/sweeps/planning/tables/shepherd > /dev/null || status=1; \
 	$(PY) scripts/sync_tables.py; exit $$status
 
 archive-planning-cells:
-	mkdir -p $(CELLS)/logs
-	for d in runs/sweeps/planning/shepherd-*/; do [ -f $$d/cell.json ] || continue; \
-		n=$$(basename $$d); rm -rf $(CELLS)/$$n; cp -r $$d $(CELLS)/$$n; \
-		cp runs/sweeps/planning/logs/$$n.log $(CELLS)/logs/; done
-	cp runs/sweeps/planning/sweep.json $(CELLS)/
+	$(SAVE_CELLS)
 
 test: $(STAMP)
 	$(VENV)/bin/pytest
