@@ -170,16 +170,18 @@ def _fetch_policy_path(args: argparse.Namespace) -> Path:
     """The data policy checkpoint: ``--policy``, else the default; rebuilt if asked."""
     path = args.policy if args.policy is not None else DEFAULT_FETCH_POLICY
     if args.rebuild_policy:
-        from environments.fetch_policy import build_policy
+        from jobs.fetch_policy import FetchPolicyConfig, build_fetch_policy
 
-        logger.info("building the data policy %s (environments/fetch_policy.py)", path)
-        build_policy(path, seed=args.seed, progress=sys.stderr.isatty())
+        logger.info("building the data policy %s (jobs/fetch_policy.py)", path)
+        build_fetch_policy(
+            FetchPolicyConfig(out=path, seed=args.seed, progress=sys.stderr.isatty())
+        )
     elif not path.is_file():
         if args.policy is not None:
             raise UserError(f"--policy {path} does not exist")
         raise UserError(
             f"no data policy at {path}: pass --policy PATH, or --rebuild-policy to build it "
-            "(distilled from the APEX-style expert, environments/fetch_policy.py; takes hours)"
+            "(distilled from the APEX-style expert, jobs/fetch_policy.py; takes hours)"
         )
     return path
 
@@ -189,6 +191,7 @@ def _generate_fetch(args: argparse.Namespace) -> int:
     import time
 
     from environments import fetch_data as fd
+    from jobs.fetch_expert import policy_sources
 
     dataset = args.dataset or "diverse"
     if dataset not in fd.DATASETS:
@@ -205,7 +208,7 @@ def _generate_fetch(args: argparse.Namespace) -> int:
     try:
         config = fd.FetchDataConfig(
             dataset=dataset,
-            sources=fd.policy_sources(_fetch_policy_path(args), expert_share=share),
+            sources=policy_sources(_fetch_policy_path(args), expert_share=share),
             sizes=args.sizes,
             seed=args.seed,
             grasp_criterion=args.grasp_criterion or "contact",
@@ -575,10 +578,11 @@ def cmd_refine(args: argparse.Namespace) -> int:
 # --- table ----------------------------------------------------------------------------------
 def cmd_fetch_policy(args: argparse.Namespace) -> int:
     """Build the Fetch data policy and print its report."""
-    from environments.fetch_policy import build_policy
+    from jobs.fetch_policy import FetchPolicyConfig, build_fetch_policy
 
     _set_threads(1)
-    report = build_policy(args.out, seed=args.seed, progress=sys.stderr.isatty())
+    config = FetchPolicyConfig(out=args.out, seed=args.seed, progress=sys.stderr.isatty())
+    report = build_fetch_policy(config)
     print(json.dumps(report.get("summary", report), indent=2, default=str))
     logger.info("wrote %s", args.out)
     return 0
@@ -676,14 +680,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         type=Path,
         default=None,
-        help="data policy checkpoint (environments/fetch_policy.py; default "
+        help="data policy checkpoint (environments/fetch_mlp.py; default "
         f"{DEFAULT_FETCH_POLICY})",
     )
     fetch.add_argument(
         "--rebuild-policy",
         action="store_true",
-        help="build the data policy first (fetch_policy.build_policy, into --policy or the "
-        "default path; slow), then generate",
+        help="build the data policy first (jobs.fetch_policy.build_fetch_policy, into --policy "
+        "or the default path; slow), then generate",
     )
     fetch.add_argument(
         "--grasp-criterion",
@@ -1014,7 +1018,7 @@ def build_parser() -> argparse.ArgumentParser:
         "fetch-policy",
         help="build the Fetch data policy (APEX-style expert + distillation)",
         description="Distil the policy that `generate --task fetch` runs from the guided iCEM "
-        "expert on the MuJoCo ground truth (environments/fetch_policy.py: behaviour-cloning "
+        "expert on the MuJoCo ground truth (jobs/fetch_policy.py: behaviour-cloning "
         "bootstrap, expert episodes, DAgger relabelling; about 40 min on one core) and write it "
         "as a weights-only checkpoint with its report (expert and policy success rates).",
     )

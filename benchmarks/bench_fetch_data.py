@@ -5,7 +5,7 @@ Prints, for the generation stage: episodes/s per core with ``env.step`` and with
 ``grasp`` (local backend, one process), and the wall-time ratio of 2 Ray workers to 1 on the
 same shards (Ray started beforehand, so its start-up is reported apart).
 
-The data policy is ``--policy PATH`` (a ``fetch_policy`` checkpoint), else
+The data policy is ``--policy PATH`` (a ``fetch_mlp`` checkpoint), else
 ``checkpoints/fetch-policy.pt`` if it exists, else a proportional reach-grasp-lift controller
 defined here for the benchmark only (its cost per call is small next to a step).
 

@@ -27,7 +27,7 @@ def main() -> None:
     args = p.parse_args()
     policy = None
     if args.policy.exists():
-        from environments.fetch_policy import load_policy
+        from environments.fetch_mlp import load_policy
 
         policy, _ = load_policy(args.policy)
     env = gym.make("FetchPickAndPlacePO-v0", render_mode="rgb_array", width=320, height=320)

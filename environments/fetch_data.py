@@ -3,8 +3,9 @@
 Every sequence comes from a 50-step episode of ``FetchPickAndPlacePO-v0`` driven by a *data
 policy* (:mod:`environments.fetch_sources`: a callable ``policy(state [B, 25] float64, goal
 [B, 3]) -> actions [B, 4]``, an object with ``.act``, a checkpoint path, or a source spec such
-as the guided expert, :class:`ExpertSource`). Per episode with seed s: ``env.reset(seed=s)``,
-then 50 steps of ``clip(policy(state_t, goal) + sigma * n_t, -1, 1)`` cast to float32, where
+as the guided expert, ``jobs.fetch_expert.ExpertSource``, passed in by the caller). Per
+episode with seed s: ``env.reset(seed=s)``, then 50 steps of ``clip(policy(state_t, goal) +
+sigma * n_t, -1, 1)`` cast to float32, where
 ``n [50, 4]`` is colored noise (power 1 / f**3 over time, unit variance, ``colorednoise``) and
 sigma is drawn per episode from :data:`NOISE_SCALES` - no noise gives the policy's clean
 reach-grasp-lift, large noise pushes, slides and flicks. Noise, sigma and the source come from
@@ -77,12 +78,9 @@ from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
 from environments.fetch_minari import export_minari
 from environments.fetch_sources import (
     EXPERT_SHARE,
-    ExpertActor,
-    ExpertSource,
     FetchDataError,
     Policy,
     PolicySource,
-    policy_sources,
     resolve_policy,
     source_fingerprints,
     source_from_path,
@@ -385,7 +383,7 @@ def run_episode(env, fast: FastFetchStep | None, policy: Policy, seed: int, nois
         fast: its :class:`FastFetchStep`, or None to use ``env.step``.
         policy: the data policy. If it has ``begin_episode(env, seed)``, that is called right
             after ``env.reset(seed=seed)``, before the first action (per-episode state, e.g.
-            :class:`ExpertActor`).
+            ``jobs.fetch_expert.ExpertActor``).
         seed: env seed.
         noise: ``[T, 4]`` noise added to the policy's actions (already scaled).
     """
@@ -762,8 +760,6 @@ def replay(arrays: dict[str, np.ndarray], i: int, env=None) -> np.ndarray:
 __all__: Sequence[str] = (
     "DATASETS",
     "EXPERT_SHARE",
-    "ExpertActor",
-    "ExpertSource",
     "FetchDataConfig",
     "FetchDataError",
     "FetchDataResult",
@@ -776,7 +772,6 @@ __all__: Sequence[str] = (
     "generate_shard",
     "geometric_grasps",
     "object_moved",
-    "policy_sources",
     "replay",
     "run_episode",
     "source_from_path",

@@ -32,11 +32,20 @@ PLANNER_DEFAULTS = {"num_samples": 40, "num_iterations": 3}
 TABLE = ((1.05, 0.40, 0.40), (0.50, 0.70, 0.02))  # top of the table: min corner, size (metres)
 
 
-def goal_cost(pred_obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """``[N, H]`` cost of predicted observations ``[N, H, 11]`` towards ``goal [3]``."""
-    obj = pred_obs[..., 3:6]
-    to_goal = (obj - goal.to(pred_obs)).norm(dim=-1)
-    to_object = pred_obs[..., 6:9].norm(dim=-1)
+def goal_cost(pred_obs: torch.Tensor | np.ndarray, goal: torch.Tensor | np.ndarray):
+    """``[N, H]`` cost of predicted observations ``[N, H, 11]`` towards ``goal [3]``.
+
+    Torch tensors give a tensor (the planning task's cost); numpy arrays give a numpy array,
+    with ``np.linalg.norm`` (the guided expert of the Fetch data policy plans with it, in float64
+    on the simulator's observations). The two norms may differ in the last bit.
+    """
+    if isinstance(pred_obs, np.ndarray):
+        to_goal = np.linalg.norm(pred_obs[..., 3:6] - goal, axis=-1)
+        to_object = np.linalg.norm(pred_obs[..., 6:9], axis=-1)
+    else:
+        obj = pred_obs[..., 3:6]
+        to_goal = (obj - goal.to(pred_obs)).norm(dim=-1)
+        to_object = pred_obs[..., 6:9].norm(dim=-1)
     return to_goal + GRIPPER_WEIGHT * to_object
 
 

@@ -26,7 +26,7 @@ def test_the_bundled_set_is_complete():
 def test_bundled_fetch_policy_loads_and_acts():
     import numpy as np
 
-    from environments.fetch_policy import load_policy
+    from environments.fetch_mlp import load_policy
 
     policy, report = load_policy(FETCH_POLICY)
     assert FETCH_POLICY.stat().st_size < 1_000_000

@@ -1,4 +1,4 @@
-"""Fetch dataset generator: flags, windows, seeds, shards, expert source, Ray, bad input, Minari."""
+"""Fetch dataset generator: flags, windows, seeds, shards, Ray, bad input, Minari, CLI."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from environments import fetch_data as fd
+from environments import fetch_mlp
 from environments.datasets import load_dataset
 from environments.fetch import FetchPickAndPlacePOEnv
 
@@ -381,101 +382,6 @@ def test_broken_policy(tmp_path):
         fd.generate_fetch_dataset(config("diverse", sources=(bad,)), tmp_path / "b")
 
 
-# --- expert episodes -----------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def expert(tmp_path_factory):
-    """(checkpoint of an untrained FetchPolicy, a tiny ExpertConfig: ~1 s per episode).
-
-    The guidance starts weak (1e-3, factor 10) so that random candidates win some plans: then
-    the weight, the warm start and the planner's seed each change the episode when not reset
-    (each of the three resets left out makes the determinism test below fail).
-    """
-    fetch_policy = pytest.importorskip("environments.fetch_policy")
-    ckpt = tmp_path_factory.mktemp("expert") / "policy.pt"
-    fetch_policy.save_policy(fetch_policy.FetchPolicy(), ckpt)
-    tiny = fetch_policy.ExpertConfig(
-        num_samples=6,
-        horizon=4,
-        num_iterations=1,
-        num_elites=4,
-        num_noisy_proposals=1,
-        guidance_init=1e-3,
-        guidance_min=1e-4,
-        guidance_max=1.0,
-        guidance_factor=10.0,
-    )
-    return ckpt, tiny
-
-
-def test_expert_episode_depends_only_on_its_seed(env, expert):
-    ckpt, tiny = expert
-    actor = fd.ExpertSource(ckpt, tiny).make_actor(env)
-    fast = fd.FastFetchStep(env)
-    noise = 0.3 * fd.colored_noise(np.random.default_rng(0))
-    first = fd.run_episode(env, fast, actor, 7, noise)
-    assert actor.expert.weight != tiny.guidance_init  # the episode moved the guidance weight
-    fd.run_episode(env, fast, actor, 8, noise)
-    again = fd.run_episode(env, fast, actor, 7, noise)
-    # the expert plans from env.unwrapped.mj_data: the fast step must advance that same data
-    assert fast.data is env.unwrapped.mj_data
-    slow = fd.run_episode(env, None, actor, 7, noise)
-    for a, b, c in zip(first, again, slow, strict=True):
-        np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a, c)
-    with pytest.raises(ValueError, match="not the one the expert reads"):
-        actor.begin_episode(FetchPickAndPlacePOEnv(), 7)
-
-
-def test_expert_shard_and_fingerprint(expert):
-    import dataclasses
-    import hashlib
-    import pickle
-
-    ckpt, tiny = expert
-    source = fd.ExpertSource(ckpt, tiny)
-    assert pickle.loads(pickle.dumps(source)) == source
-    digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
-    assert source.fingerprint.startswith(f"expert-v1 sha256:{digest} config:")
-    assert '"horizon": 4' in source.fingerprint and '"num_samples": 6' in source.fingerprint
-    other = fd.ExpertSource(ckpt, dataclasses.replace(tiny, horizon=5))
-    assert other.fingerprint != source.fingerprint
-    assert fd.ExpertSource(ckpt).fingerprint == fd.ExpertSource(ckpt, type(tiny)()).fingerprint
-    with pytest.raises(ValueError, match="does not exist"):
-        _ = fd.ExpertSource(ckpt.with_name("none.pt")).fingerprint
-    # through the per-process actor cache: the episode of seed 501 alone and after seed 500
-    src = (fd.PolicySource("expert", source),)
-    alone = fd.generate_shard(fd.ShardSpec("train", 0, 501, 1, src, (0.25,)))
-    after = fd.generate_shard(fd.ShardSpec("train", 0, 500, 2, src, (0.25,)))
-    for key in alone:
-        if key != "seconds":
-            np.testing.assert_array_equal(alone[key][0], after[key][1])
-
-
-def test_expert_share_in_dataset(tmp_path, expert):
-    ckpt, tiny = expert
-    assert fd.policy_sources(ckpt) == (fd.source_from_path(ckpt),)  # share 0: as before
-    assert [s.name for s in fd.policy_sources(ckpt, 1.0)] == ["expert"]
-    with pytest.raises(ValueError, match="expert_share"):
-        fd.policy_sources(ckpt, 1.5)
-    sources = fd.policy_sources(ckpt, expert_share=0.5, expert=tiny)
-    assert [(s.name, s.weight) for s in sources] == [("distilled", 0.5), ("expert", 0.5)]
-    fd.generate_fetch_dataset(
-        config("diverse", sizes=(3, 1, 1), sources=sources, seed=1), tmp_path / "e"
-    )
-    meta, splits = load_dataset(tmp_path / "e")
-    assert meta["policy"] == "distilled+expert"
-    assert meta["sources"][1]["name"] == "expert" and meta["sources"][1]["weight"] == 0.5
-    assert meta["sources"][1]["fingerprint"].startswith("expert-v1 sha256:")
-    assert '"horizon": 4' in meta["sources"][1]["fingerprint"]
-    data = splits["train"]
-    stats = meta["statistics"]["train"]
-    assert set(stats["source_share"]) == {"distilled", "expert"}
-    assert stats["source_share"]["expert"] == (data["source"] == 1).mean()
-    i = int(np.argmax(data["source"] == 1))
-    assert data["source"][i] == 1  # an expert episode, which replays exactly through env.step
-    np.testing.assert_array_equal(fd.replay(data, i).astype(np.float32), data["obs"][i])
-
-
 # --- Ray, Minari, CLI ----------------------------------------------------------------------
 def test_ray_two_workers_equal_local(tmp_path, grasp_sets):
     pytest.importorskip("ray")
@@ -508,9 +414,8 @@ def test_minari_export(grasp_sets, tmp_path, monkeypatch):
 def test_cli_fetch(tmp_path, capsys, monkeypatch):
     from cli import main
 
-    fetch_policy = pytest.importorskip("environments.fetch_policy")
     ckpt = tmp_path / "policy.pt"
-    fetch_policy.save_policy(fetch_policy.FetchPolicy(), ckpt)
+    fetch_mlp.save_policy(fetch_mlp.FetchPolicy(), ckpt)
     out = tmp_path / "cli"
     args = ["generate", "--task", "fetch", "--out", str(out), "--policy", str(ckpt)]
     code = main([*args, "--dataset", "diverse", "--sizes", "2,2,2", "--shard-episodes", "2"])

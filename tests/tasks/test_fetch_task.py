@@ -158,3 +158,23 @@ def test_true_success_reads_the_simulator_state_as_the_env_info():
     assert bool(task.for_episode({"goal": obj}).true_success(sim, state)[0])
     assert not bool(task.for_episode({"goal": obj + [0, 0, 0.05]}).true_success(sim, state)[0])
     env.close()
+
+
+def test_cost_numpy_path_is_the_expert_float64_formula():
+    """The numpy path (the data expert's) is bit-identical to the formula it replaced."""
+    from tasks.fetch import goal_cost
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n, h = rng.integers(1, 40, size=2)
+        scale = 10.0 ** rng.uniform(-3, 1)
+        obs, goal = rng.normal(size=(n, h, 11)) * scale, rng.normal(size=3) * scale
+        # the expert's former numpy copy of the cost, with its own weight 0.1
+        to_goal = np.linalg.norm(obs[..., 3:6] - goal, axis=-1)
+        to_object = np.linalg.norm(obs[..., 6:9], axis=-1)
+        cost = goal_cost(obs, goal)
+        assert isinstance(cost, np.ndarray) and cost.dtype == np.float64
+        np.testing.assert_array_equal(cost, to_goal + 0.1 * to_object)
+        # the torch path (the planning task's) agrees to rounding
+        torch_cost = goal_cost(torch.from_numpy(obs), torch.from_numpy(goal))
+        np.testing.assert_allclose(cost, torch_cost.numpy(), rtol=1e-14, atol=0)
