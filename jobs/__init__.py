@@ -18,6 +18,9 @@ Modules:
     :mod:`jobs.cell`       one cell: train -> evaluate -> plan into its own folder, resumable.
     :mod:`jobs.sweep`      ``gatelord sweep``: run the cells locally or as Ray tasks.
     :mod:`jobs.aggregate`  ``gatelord table SWEEP_FOLDER``: evaluation and planning tables.
+    :mod:`jobs.fetch_policy`  ``gatelord fetch-policy``: distil the Fetch data policy from
+                           the guided expert of :mod:`jobs.fetch_expert` (which is also a
+                           data source of the Fetch datasets).
 
 The names below are imported lazily, so ``import jobs`` does not import torch or Ray.
 """
