@@ -13,6 +13,8 @@ imports nothing heavy. ``docs/adding-a-world.md`` walks through adding one.
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +24,7 @@ __all__ = [
     "get_world",
     "planning_world_names",
     "register_world",
+    "resolve",
     "unregister_world",
     "world_names",
 ]
@@ -33,8 +36,11 @@ class DatasetKind:
 
     Attributes:
         sizes: sequences in (train, val, test) at the paper's size.
-        steps: actions per sequence T (observations T + 1).
-        events: per-step event arrays stored beside ``obs`` and ``actions``.
+        steps: the generator's ``steps``: transitions per sequence T, so a sequence holds
+            ``obs [T + 1, obs_dim]`` and ``actions [T, act_dim]`` (also where act_dim is 0).
+            This is the length the models train on - for a Fetch grasp set the 25-step window,
+            not the 50-step episode it is cut from.
+        events: per-step bool event arrays ``[T + 1]`` stored beside ``obs`` and ``actions``.
         description: one line for ``--help`` and the docs.
     """
 
@@ -59,7 +65,9 @@ class World:
         datasets: dataset kind -> :class:`DatasetKind`; the first is the default.
         generator: ``module:function`` that writes a dataset folder, called by
             :func:`jobs.generation.generate` as ``generator(out, *, dataset, sizes, seed,
-            progress=None, **options) -> Path`` (``options``: the world's own settings).
+            progress=None, **options) -> Path`` (``dataset`` / ``sizes`` None: the default
+            kind / its paper sizes; ``progress(done, total)``; ``options``: the world's own
+            settings). The folder is what :func:`environments.datasets.load_dataset` reads.
         event: the hidden event the gates are scored against (an event array of the data).
         event_window: (lead, window) of the gate table: a gate opening up to ``lead`` inputs
             before or ``window`` inputs after an event onset counts as a hit.
@@ -69,7 +77,11 @@ class World:
             balance_key).
         training_by_model: model type -> fields that differ for it.
         training_by_dataset: dataset kind -> fields that differ on it.
-        schedules: schedule name (``paper``, ``short``, ...) -> epochs and evaluation interval.
+        schedules: schedule name (``paper``, ``short``, ``gap``, ``plan``; the names
+            :class:`~world_models.train.TrainConfig` knows) -> ``epochs``, ``eval_every`` and
+            optionally ``ss_epochs``: the scheduled-sampling decay then reaches ``p_min`` at that
+            epoch whatever the run's length. How ``short`` compresses the decay is the
+            trainer's rule (:func:`~world_models.train.default_train_config`).
         schedules_by_dataset: schedule -> dataset kind -> fields that differ on it.
         teacher_lr: model type (``"*"`` for any) -> learning rate under teacher forcing; empty:
             the scheduled-sampling rate.
@@ -103,6 +115,19 @@ class World:
         for key in ("obs_dim", "act_dim"):
             if self.model.get(key, getattr(self, key)) != getattr(self, key):
                 raise ValueError(f"world {self.name!r}: model {key} differs from the world's")
+        if self.event not in self.events:
+            raise ValueError(f"world {self.name!r}: event {self.event!r} is in no dataset kind")
+        balance = self.training.get("balance_key")
+        if balance is not None and balance not in self.events:
+            raise ValueError(f"world {self.name!r}: balance_key {balance!r} is in no dataset kind")
+        by_dataset = [*self.model_by_dataset, *self.training_by_dataset]
+        by_dataset += [k for kinds in self.schedules_by_dataset.values() for k in kinds]
+        unknown = sorted(set(by_dataset) - set(self.datasets))
+        if unknown:
+            raise ValueError(f"world {self.name!r}: settings for unknown dataset kinds {unknown}")
+        unknown = sorted(set(self.schedules_by_dataset) - set(self.schedules))
+        if unknown:
+            raise ValueError(f"world {self.name!r}: settings for unknown schedules {unknown}")
 
     @property
     def default_dataset(self) -> str:
@@ -122,6 +147,10 @@ class World:
                 f"expected one of {', '.join(self.datasets)}"
             )
         return self.datasets[kind]
+
+    def load_generator(self) -> Callable[..., Any]:
+        """The dataset generator :attr:`generator` names (imported now, not with the registry)."""
+        return resolve(self.generator)
 
     @property
     def events(self) -> tuple[str, ...]:
@@ -172,6 +201,21 @@ def planning_world_names() -> tuple[str, ...]:
     return tuple(name for name, world in _WORLDS.items() if world.planning)
 
 
+def resolve(path: str) -> Any:
+    """The object a ``module:name`` path names (``environments.datasets:generate_rrc``).
+
+    Raises:
+        ValueError: for a path without ``:``, or a module without that name.
+    """
+    module, sep, name = path.partition(":")
+    if not (sep and module and name):
+        raise ValueError(f"resolve: expected 'module:name', got {path!r}")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except AttributeError:
+        raise ValueError(f"resolve: module {module!r} has no {name!r}") from None
+
+
 # --- the worlds of the paper ---------------------------------------------------------------
 # Sizes: supplement B.2-B.5. Training: B.1 and Table 1. Schedules: "paper" as the supplement
 # (RRC 5k epochs; Shepherd 10k); "short" fits a 2-core machine (docs/world-models.md).
@@ -190,7 +234,7 @@ register_world(World(
         "random": DatasetKind(sizes=(6400, 6400, 6400), steps=50, events=("controlled",),
                               description="D_random: i.i.d. uniform actions"),
     },
-    generator="environments.datasets:generate_world",
+    generator="environments.datasets:generate_rrc",
     event="controlled",
     model=dict(latent_dim=8, init_layers=(16,), init_steps=1, pre_layers=(32, 16, 8)),
     training=dict(lr=0.005, gate_lambda=1e-3, p_min=0.02, balance_key="controlled"),
@@ -221,7 +265,7 @@ register_world(World(
             events=("gate_open", "cage_carried", "caught", "visible"),
             description="i.i.d. random actions"),
     },
-    generator="environments.datasets:generate_world",
+    generator="environments.datasets:generate_shepherd",
     event="gate_open",
     # f_init as the three hidden layers 64 -> 32 -> 16 (B.4), then the output layer to the latent
     model=dict(latent_dim=8, init_layers=(64, 32, 16), init_steps=2, pre_layers=(64, 32, 16)),
@@ -229,8 +273,8 @@ register_world(World(
     schedules={
         "paper": dict(epochs=10000, eval_every=50),
         "short": dict(epochs=80, eval_every=4),
-        # reaches p_min = 0.05 at epoch 400 whatever the length (docs/results-shepherd.md)
-        "plan": dict(epochs=2500, eval_every=10, ss_decay=0.05 ** (1.0 / 400)),
+        # p reaches p_min at epoch 400 whatever the length (docs/results-shepherd.md)
+        "plan": dict(epochs=2500, eval_every=10, ss_epochs=400),
     },
     planning=True,
 ))
@@ -285,7 +329,7 @@ register_world(World(
                                 events=("collision", "pocketed"),
                                 description="B.2: one shot per sequence, no actions"),
     },
-    generator="environments.billiard_data:generate_world",
+    generator="environments.billiard_data:generate_billiard",
     event="collision",
     event_window=(0, 1),  # a model may change its latent at the bounce or one input later
     model=dict(latent_dim=8, init_layers=(64, 32, 16), init_steps=2, pre_layers=(64, 32, 16),

@@ -1,43 +1,30 @@
 """Partially observable worlds of the GateL0RD paper, their simulators and datasets.
 
-Importing this package registers the Gymnasium ids ``RobotRemoteControl-v0`` (50-step limit)
-``Shepherd-v0`` (100-step limit), ``FetchPickAndPlacePO-v0`` (50-step limit; MuJoCo and
-gymnasium-robotics are imported when it is made) and ``BilliardBall-v0`` (50-step limit, MuJoCo,
-no actions).
+Importing this package registers the Gymnasium id of every world of :mod:`core.worlds`
+(``RobotRemoteControl-v0``, ``Shepherd-v0``, ``FetchPickAndPlacePO-v0`` - MuJoCo and
+gymnasium-robotics are imported when it is made - and ``BilliardBall-v0``, MuJoCo, no actions)
+with the registry's entry point and time limit. A world registered later (a test's toy world)
+gets its id from :func:`register_envs`.
 """
 
 from gymnasium.envs.registration import register, registry
 
-if "RobotRemoteControl-v0" not in registry:
-    register(
-        id="RobotRemoteControl-v0",
-        entry_point="environments.robot_remote_control:RobotRemoteControlEnv",
-        max_episode_steps=50,
-    )
-if "Shepherd-v0" not in registry:
-    register(
-        id="Shepherd-v0",
-        entry_point="environments.shepherd:ShepherdEnv",
-        max_episode_steps=100,
-    )
+from core.worlds import get_world, world_names
 
-if "FetchPickAndPlacePO-v0" not in registry:
-    register(
-        id="FetchPickAndPlacePO-v0",
-        entry_point="environments.fetch:FetchPickAndPlacePOEnv",
-        max_episode_steps=50,
-    )
 
-if "BilliardBall-v0" not in registry:
-    register(
-        id="BilliardBall-v0",
-        entry_point="environments.billiard:BilliardBallEnv",
-        max_episode_steps=50,
-    )
+def register_envs() -> None:
+    """Registers the Gymnasium id of every world in the registry that has none yet."""
+    for name in world_names():
+        world = get_world(name)
+        if world.env_id not in registry:
+            register(
+                id=world.env_id,
+                entry_point=world.entry_point,
+                max_episode_steps=world.max_episode_steps,
+            )
 
-ENV_IDS = {
-    "rrc": "RobotRemoteControl-v0",
-    "shepherd": "Shepherd-v0",
-    "fetch": "FetchPickAndPlacePO-v0",
-    "billiard": "BilliardBall-v0",
-}
+
+register_envs()
+
+ENV_IDS = {name: get_world(name).env_id for name in world_names()}
+"""World name -> Gymnasium id, of the worlds registered when this package was imported."""

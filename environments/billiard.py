@@ -53,6 +53,8 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
+from core.worlds import get_world  # noqa: E402
+
 TABLE_HALF = (1.0, 0.5)  # metres: the cloth is [-1, 1] x [-0.5, 0.5]
 BALL_RADIUS = 0.03  # m
 BALL_MASS = 0.17  # kg
@@ -65,8 +67,8 @@ TIMESTEP = 0.002  # s per MuJoCo step
 SUBSTEPS = 20  # MuJoCo steps per observation step (0.04 s)
 SPEED_RANGE = (0.25, 2.0)  # m/s, initial speed
 START_MARGIN = 0.15  # m: shots start this far inside the cushions
-STEPS = 50  # observation steps per sequence (supplement B.2)
-OBS_DIM, ACT_DIM = 2, 0
+STEPS = get_world("billiard").dataset("billiard").steps  # per sequence (supplement B.2)
+OBS_DIM, ACT_DIM = get_world("billiard").obs_dim, get_world("billiard").act_dim  # core.worlds
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 

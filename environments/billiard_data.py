@@ -28,21 +28,24 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
 
+from core.worlds import get_world
 from environments import billiard as bb
 from environments import datasets as dsets
 
 SPLITS = dsets.SPLITS
-DEFAULT_SIZES = (12800, 3200, 3200)
+DATASET = get_world("billiard").default_dataset  # the one dataset kind, "billiard"
+DEFAULT_SIZES = get_world("billiard").dataset(DATASET).sizes
 SPEED_BINS = 4
 POCKET_MIN_FRACTION = 0.15
 MAX_CANDIDATES_PER_SEQUENCE = 50  # a bin that needs more shots than this per sequence fails
-EVENTS = ("collision", "pocketed")
+EVENTS = get_world("billiard").dataset(DATASET).events
 
 Progress = Callable[[int, int], None]
 
@@ -171,7 +174,7 @@ def generate_billiard_dataset(config: BilliardDataConfig, out: str | Path,
         meta = {
             "format_version": dsets.FORMAT_VERSION,
             "task": "billiard",
-            "dataset": "billiard",
+            "dataset": DATASET,
             "sizes": dict(zip(SPLITS, config.sizes, strict=True)),
             "steps": config.steps,
             "obs_dim": bb.OBS_DIM,
@@ -188,6 +191,39 @@ def generate_billiard_dataset(config: BilliardDataConfig, out: str | Path,
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     return Path(out)
+
+
+def generate_billiard(
+    out: str | Path,
+    *,
+    dataset: str | None,
+    sizes: tuple[int, int, int] | None,
+    seed: int,
+    progress: Progress | None = None,
+    **options: Any,
+) -> Path:
+    """Billiard's generator in the registry: :func:`generate_billiard_dataset` as configured.
+
+    Args:
+        out: the dataset folder to write.
+        dataset: None or ``"billiard"``, the one kind.
+        sizes: sequences in (train, val, test); None: :data:`DEFAULT_SIZES`.
+        seed: the dataset's seed.
+        progress: called with (sequences done, total).
+        **options: other :class:`BilliardDataConfig` fields (``steps``, ``speed_bins``,
+            ``pocket_min``, ``chunk``, ``threads``).
+
+    Raises:
+        ValueError: for another dataset kind, an unknown option or a bad value.
+    """
+    get_world("billiard").dataset(dataset)  # names the kinds if ``dataset`` is not one
+    known = {f.name for f in fields(BilliardDataConfig)} - {"sizes", "seed"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"generate billiard: unknown options {unknown}; known: {sorted(known)}")
+    sizes = DEFAULT_SIZES if sizes is None else sizes
+    config = BilliardDataConfig(sizes=sizes, seed=seed, **options)
+    return generate_billiard_dataset(config, out, progress)
 
 
 def physics() -> dict:

@@ -23,7 +23,7 @@ import math
 import os
 import shutil
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ import colorednoise
 import numpy as np
 import torch
 
+from core.worlds import get_world, world_names
 from environments import robot_remote_control as rrc
 from environments import shepherd as shp
 from environments._geometry import clip_box_torch
@@ -39,16 +40,16 @@ logger = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 FORMAT_VERSION = 1
+# The worlds this module generates, and their dataset kinds ("policies" here), sizes, steps and
+# events, as the registry (core.worlds) gives them. This module loads the datasets of every
+# registered world (Fetch: fetch_data.py, Billiard: billiard_data.py generate theirs).
 TASKS = ("rrc", "shepherd")
-POLICIES = {"rrc": ("time", "random"), "shepherd": ("released", "random")}
-DEFAULT_POLICY = {"rrc": "time", "shepherd": "released"}
-DEFAULT_SIZES = {"rrc": (6400, 6400, 6400), "shepherd": (12800, 6400, 12800)}
-DEFAULT_STEPS = {"rrc": 50, "shepherd": 100}
-EVENTS = {"rrc": ("controlled",), "shepherd": ("gate_open", "cage_carried", "caught", "visible")}
-# Tasks whose datasets this module loads but another module generates (fetch: fetch_data.py,
-# billiard: billiard_data.py).
-LOADABLE_TASKS = (*TASKS, "fetch", "billiard")
-OBS_DIMS = {"rrc": (rrc.OBS_DIM, rrc.ACT_DIM), "shepherd": (shp.OBS_DIM, shp.ACT_DIM)}
+POLICIES = {task: tuple(get_world(task).datasets) for task in TASKS}
+DEFAULT_POLICY = {task: get_world(task).default_dataset for task in TASKS}
+DEFAULT_SIZES = {task: get_world(task).dataset(None).sizes for task in TASKS}
+DEFAULT_STEPS = {task: get_world(task).dataset(None).steps for task in TASKS}
+EVENTS = {task: get_world(task).events for task in TASKS}
+OBS_DIMS = {task: (get_world(task).obs_dim, get_world(task).act_dim) for task in TASKS}
 # Shepherd policy "released" (the default; the authors' released generator, DESIGN.md 5): four
 # equal parts, every sequence starting with the cage carried.
 SHEPHERD_PARTS = ("closed-left", "open-left", "open-right", "caught-right")
@@ -118,13 +119,14 @@ class GenerateConfig:
                 f"policy for task {self.task!r} must be one of {POLICIES[self.task]}, "
                 f"got {self.policy!r}"
             )
-        sizes = DEFAULT_SIZES[self.task] if self.sizes is None else tuple(self.sizes)
+        kind = get_world(self.task).dataset(self.policy)
+        sizes = kind.sizes if self.sizes is None else tuple(self.sizes)
         if len(sizes) != 3 or not all(isinstance(s, int) and s >= 2 for s in sizes):
             raise ValueError(
                 f"sizes must be three integers >= 2 (train, val, test), got {self.sizes!r}"
             )
         object.__setattr__(self, "sizes", sizes)
-        steps = DEFAULT_STEPS[self.task] if self.steps is None else self.steps
+        steps = kind.steps if self.steps is None else self.steps
         if not isinstance(steps, int) or steps < 2:
             raise ValueError(f"steps must be an integer >= 2, got {self.steps!r}")
         object.__setattr__(self, "steps", steps)
@@ -591,7 +593,7 @@ def generate_dataset(
             "steps": config.steps,
             "obs_dim": obs_dim,
             "act_dim": act_dim,
-            "events": list(EVENTS[config.task]),
+            "events": list(get_world(config.task).dataset(config.policy).events),
             "seed": config.seed,
             "config": asdict(config),
             "spec_hash": spec_hash(config),
@@ -600,6 +602,51 @@ def generate_dataset(
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     return Path(out)
+
+
+def generate_world(
+    task: str,
+    out: str | Path,
+    *,
+    dataset: str | None,
+    sizes: tuple[int, int, int] | None,
+    seed: int,
+    progress: Progress | None = None,
+    **options: Any,
+) -> Path:
+    """The registry's generator for ``task`` (``"rrc"`` or ``"shepherd"``): a dataset folder.
+
+    Builds :class:`GenerateConfig` with ``policy=dataset`` and runs :func:`generate_dataset`.
+
+    Args:
+        task: the world.
+        out: the dataset folder to write.
+        dataset: the dataset kind (the config's ``policy``); None: the world's default.
+        sizes: sequences in (train, val, test); None: the kind's paper sizes.
+        seed: the dataset's seed.
+        progress: called with (sequences done, total).
+        **options: other :class:`GenerateConfig` fields (``steps``, ``chunk``,
+            ``constant_speed``, ``action_beta``).
+
+    Raises:
+        ValueError: for an unknown option or a bad value.
+    """
+    known = {f.name for f in fields(GenerateConfig)} - {"task", "policy", "sizes", "seed"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"generate {task}: unknown options {unknown}; known: {sorted(known)}")
+    config = GenerateConfig(task=task, policy=dataset, sizes=sizes, seed=seed, **options)
+    return generate_dataset(config, out, progress)
+
+
+def generate_rrc(out: str | Path, **kwargs: Any) -> Path:
+    """Robot Remote Control's generator in the registry: :func:`generate_world` for ``rrc``."""
+    return generate_world("rrc", out, **kwargs)
+
+
+def generate_shepherd(out: str | Path, **kwargs: Any) -> Path:
+    """Shepherd's generator in the registry: :func:`generate_world` for ``shepherd``."""
+    return generate_world("shepherd", out, **kwargs)
 
 
 def package_version() -> str:
@@ -629,9 +676,9 @@ def load_meta(folder: str | Path) -> dict:
     for key in ("task", "obs_dim", "act_dim", "events", "steps"):
         if key not in meta:
             raise DatasetError(f"{path}: field {key!r} is missing")
-    if meta["task"] not in LOADABLE_TASKS:
+    if meta["task"] not in world_names():
         raise DatasetError(
-            f"{path}: field 'task' must be one of {LOADABLE_TASKS}, got {meta['task']!r}"
+            f"{path}: field 'task' must be one of {world_names()}, got {meta['task']!r}"
         )
     return meta
 

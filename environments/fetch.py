@@ -39,7 +39,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-OBS_DIM, ACT_DIM, STATE_DIM = 11, 4, 25
+from core.worlds import get_world
+
+OBS_DIM, ACT_DIM = get_world("fetch").obs_dim, get_world("fetch").act_dim  # core.worlds
+STATE_DIM = 25
 SUBSTEPS = 20
 POS_SCALE = 0.05  # metres of mocap displacement per unit action (the env's _set_action)
 GRIPPER_ROTATION = (1.0, 0.0, 1.0, 0.0)  # fixed quaternion delta, as _set_action adds it

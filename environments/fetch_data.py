@@ -72,6 +72,7 @@ from pathlib import Path
 import colorednoise
 import numpy as np
 
+from core.worlds import get_world
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
 from environments.fetch_minari import export_minari
@@ -102,14 +103,12 @@ from environments.shards import (
 logger = logging.getLogger(__name__)
 
 SPLITS = dsets.SPLITS
-DATASETS = ("diverse", "grasp", "grasp-later")
-DEFAULT_SIZES = {
-    "diverse": (12800, 6400, 6400),
-    "grasp": (3200, 640, 640),
-    "grasp-later": (640, 3200, 640),
-}
-EPISODE_STEPS = 50
-WINDOW_STEPS = 25  # actions per window of the grasp datasets (26 observations)
+# The dataset kinds, sizes and steps of the registry (core.worlds). The order of DATASETS fixes
+# the episode seed ranges (episode_seed): a new kind goes at the end.
+DATASETS = tuple(get_world("fetch").datasets)
+DEFAULT_SIZES = {name: kind.sizes for name, kind in get_world("fetch").datasets.items()}
+EPISODE_STEPS = get_world("fetch").dataset("diverse").steps  # diverse: whole episodes
+WINDOW_STEPS = get_world("fetch").dataset("grasp").steps  # actions per window of the grasp sets
 GRASP_STEP = {"grasp": (5, 5), "grasp-later": (6, 10)}  # window step of the first grasp (incl.)
 NOISE_BETA = 3.0
 # Per-episode noise scales (std of the colored noise added to the policy's action), drawn
@@ -133,7 +132,7 @@ _THRESHOLDS = {  # in meta.json and (their values) the spec hash
     "geometric_z_m": GEOMETRIC_Z,
 }
 GRASP_CRITERIA = ("contact", "geometric")
-EVENTS = ("grasped", "object_moved", "finger_contact", "grasped_geometric")
+EVENTS = get_world("fetch").events
 SHARD_EPISODES = 200
 SEED_BLOCK = 10_000_000  # episode seeds per (seed, dataset, split) range
 MAX_EPISODES_FACTOR = 20  # default cap on episodes per split: this many per wanted sequence

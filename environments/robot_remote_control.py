@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from core.worlds import get_world
 from environments import _render
 from environments._geometry import (
     DTYPE,
@@ -34,7 +35,7 @@ STEP_SIZE = 0.1  # displacement per unit action, arena units per step
 CONTROL_RADIUS = 0.1  # agent-computer distance that starts control
 GOAL_RADIUS = 0.1
 PLANNING_SCALE = 1.5  # planning variant: both radii x1.5 (supplement B.3)
-OBS_DIM, ACT_DIM = 4, 2
+OBS_DIM, ACT_DIM = get_world("rrc").obs_dim, get_world("rrc").act_dim  # core.worlds
 
 
 class RRCState(NamedTuple):

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from core.worlds import get_world
 from environments import _render
 from environments._geometry import (
     DTYPE,
@@ -46,7 +47,7 @@ STEP_SIZE = 0.1
 PLANNING_SCALE = 1.5
 PLANNING_START_X = 2.9
 MASK = (0.0, 1.5)  # observation of an occluded sheep, observation units
-OBS_DIM, ACT_DIM = 7, 3
+OBS_DIM, ACT_DIM = get_world("shepherd").obs_dim, get_world("shepherd").act_dim  # core.worlds
 
 
 class ShepherdState(NamedTuple):

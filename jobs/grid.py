@@ -29,9 +29,10 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from core.worlds import get_world, world_names
+
 __all__ = [
     "DEFAULT_VARIANT",
-    "TASKS",
     "Cell",
     "SweepError",
     "SweepSpec",
@@ -44,8 +45,6 @@ __all__ = [
     "settings_hash",
 ]
 
-TASKS = ("rrc", "shepherd", "fetch", "billiard")
-"""Tasks with world-model training (``gatelord train --task``)."""
 DEFAULT_VARIANT = "base"
 """Name of the one variant of a grid that defines none."""
 _VARIANT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}$")
@@ -222,10 +221,12 @@ def parse_path_map(values: Iterable[str], where: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for text in values:
         task, sep, folder = text.partition("=")
-        if sep and task in TASKS:
+        if sep and task in world_names():
             out[task] = folder
         elif sep and re.fullmatch(r"[a-z]+", task):
-            raise SweepError(f"{where} {text!r}: unknown task {task!r}; choose from {TASKS}")
+            raise SweepError(
+                f"{where} {text!r}: unknown task {task!r}; choose from {world_names()}"
+            )
         else:
             out["*"] = text
     return out
@@ -247,9 +248,11 @@ def _path_map(value: Any, where: str) -> dict[str, str]:
     if isinstance(value, str):
         return {"*": value}
     if isinstance(value, dict):
-        bad = [t for t in value if t not in TASKS]
+        bad = [t for t in value if t not in world_names()]
         if bad:
-            raise SweepError(f"{where}: unknown task {bad[0]!r}; choose from {', '.join(TASKS)}")
+            raise SweepError(
+                f"{where}: unknown task {bad[0]!r}; choose from {', '.join(world_names())}"
+            )
         if not all(isinstance(v, str) for v in value.values()):
             raise SweepError(f"{where}: folders must be strings, got {value!r}")
         return dict(value)
@@ -473,8 +476,6 @@ class Cell:
 
     def stage_settings(self) -> dict[str, dict[str, Any] | None]:
         """What determines each stage's output (the JSON-able record in ``cell.json``)."""
-        from world_models.evaluate import DEFAULT_EVENTS
-
         train_config = self.train_config().to_dict()
         train_config.pop("num_threads")
         train = {
@@ -491,7 +492,7 @@ class Cell:
         evaluate = {
             "gen_data": self.gen_id,
             "eval_size": self.settings.get("eval_size"),
-            "event": DEFAULT_EVENTS[self.task],
+            "event": get_world(self.task).event,
         }
         return {"train": train, "evaluate": evaluate, "plan": self.plan_options()}
 
@@ -544,7 +545,7 @@ def expand_grid(spec: SweepSpec) -> list[Cell]:
     from world_models.config import MODEL_TYPES
 
     where = spec.source
-    tasks = _choices("task", spec.tasks or (), TASKS, f"{where}: tasks")
+    tasks = _choices("task", spec.tasks or (), world_names(), f"{where}: tasks")
     models = _choices("model type", spec.models or (), MODEL_TYPES, f"{where}: models")
     if not spec.seeds:
         raise SweepError(f"{where}: no seeds (--seeds 0,1,2 or [grid] seeds = [0, 1, 2])")
@@ -562,7 +563,7 @@ def expand_grid(spec: SweepSpec) -> list[Cell]:
     for name, variant in variants.items():
         vwhere = f"{where} variant {name!r}"
         # a variant's tasks / models lists restrict it to that part of the grid
-        v_tasks = _choices("task", variant.get("tasks", tasks), TASKS, f"{vwhere}: tasks")
+        v_tasks = _choices("task", variant.get("tasks", tasks), world_names(), f"{vwhere}: tasks")
         v_models = variant.get("models", models)
         v_models = _choices("model type", v_models, MODEL_TYPES, f"{vwhere}: models")
         settings = {**shared, **variant, **overrides}

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 import environments  # noqa: F401  (registers the env ids)
+from core.worlds import planning_world_names
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -229,7 +230,16 @@ _REGISTRY: dict[str, Callable[[], Task]] = {}
 
 
 def register_task(name: str, factory: Callable[[], Task]) -> None:
-    """Make ``get_task(name)`` return ``factory()``."""
+    """Make ``get_task(name)`` return ``factory()``.
+
+    Raises:
+        ValueError: if ``name`` is not a world of :mod:`core.worlds` marked ``planning``.
+    """
+    if name not in planning_world_names():
+        raise ValueError(
+            f"register_task: {name!r} is not a planning world of core.worlds (planning=True); "
+            f"those are {', '.join(planning_world_names())}"
+        )
     _REGISTRY[name] = factory
 
 

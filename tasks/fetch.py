@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from core.worlds import get_world
 from environments import _render, fetch
 from tasks.base import Scene, Task, Visuals, register_task
 
@@ -86,13 +87,14 @@ VISUALS = Visuals(
 
 def make_task() -> Task:
     """The Fetch Pick&Place planning task."""
+    world = get_world("fetch")
     return Task(
-        name="fetch",
-        env_id="FetchPickAndPlacePO-v0",
+        name=world.name,
+        env_id=world.env_id,
         horizon=HORIZON,
         episode_steps=EPISODE_STEPS,
-        obs_dim=fetch.OBS_DIM,
-        act_dim=fetch.ACT_DIM,
+        obs_dim=world.obs_dim,
+        act_dim=world.act_dim,
         step_cost=_no_goal,
         success_key="is_success",
         description="Fetch Pick&Place: bring the cube to a goal on the table or in the air",

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from core.worlds import get_world
 from environments import _render
 from environments import robot_remote_control as rrc
 from tasks.base import Scene, Task, Visuals, register_task
@@ -76,13 +77,14 @@ VISUALS = Visuals(
 
 def make_task() -> Task:
     """The RRC planning task."""
+    world = get_world("rrc")
     return Task(
-        name="rrc",
-        env_id="RobotRemoteControl-v0",
+        name=world.name,
+        env_id=world.env_id,
         horizon=50,
         episode_steps=50,
-        obs_dim=rrc.OBS_DIM,
-        act_dim=rrc.ACT_DIM,
+        obs_dim=world.obs_dim,
+        act_dim=world.act_dim,
         step_cost=step_cost,
         success_key="success",
         description="Robot Remote Control: steer the robot into the goal area via the computer",

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from core.worlds import get_world
 from environments import _render
 from environments import shepherd as shp
 from tasks.base import Scene, Task, Visuals, register_task
@@ -110,13 +111,14 @@ VISUALS = Visuals(
 
 def make_task() -> Task:
     """The Shepherd planning task."""
+    world = get_world("shepherd")
     return Task(
-        name="shepherd",
-        env_id="Shepherd-v0",
+        name=world.name,
+        env_id=world.env_id,
         horizon=100,
         episode_steps=60,
-        obs_dim=shp.OBS_DIM,
-        act_dim=shp.ACT_DIM,
+        obs_dim=world.obs_dim,
+        act_dim=world.act_dim,
         step_cost=step_cost,
         success_key="caught",
         description="Shepherd: open the gate and catch the hidden sheep in the cage",

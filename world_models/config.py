@@ -4,7 +4,8 @@ One frozen, keyword-only dataclass, :class:`ModelConfig`, describes every model 
 wrapper (f_init, f_pre, recurrent core, f_post) and the options of each core. It round-trips
 through plain JSON-able dicts (:meth:`ModelConfig.to_dict`, :meth:`ModelConfig.from_dict`) so a
 checkpoint can rebuild its model from the file alone. :func:`default_model_config` gives the
-per-task sizes of the supplement.
+per-world sizes of the supplement, read from the world registry (:mod:`core.worlds`: a world's
+``obs_dim``, ``act_dim``, ``model`` and ``model_by_dataset``).
 """
 
 from __future__ import annotations
@@ -13,36 +14,13 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from core.worlds import get_world, world_names
+
 MODEL_TYPES = ("gatelord", "lstm", "gru", "elman", "crnn")
+"""Every model type (the recurrent cores); the CLI, the sweep and the trainer read this list."""
 GATE_TYPES = ("retanh", "sigmoid", "heaviside")
 GATE_PENALTIES = ("l0", "l1", "l2")
 IMPLS = ("reference", "fused")
-TASKS = ("rrc", "shepherd", "fetch", "billiard")
-
-# Per-task sizes (supplement B.2, B.3, B.4, B.5). Shepherd and Billiard: the supplement gives
-# f_init as the three layers 64 -> 32 -> 16 on the first two inputs, which does not end at the
-# latent size 8;
-# we keep 64, 32 and 16 as hidden widths and add the output layer to the latent size.
-_TASK_SIZES: dict[str, dict[str, Any]] = {
-    "rrc": dict(obs_dim=4, act_dim=2, latent_dim=8, init_layers=(16,), init_steps=1,
-                pre_layers=(32, 16, 8)),
-    "shepherd": dict(obs_dim=7, act_dim=3, latent_dim=8, init_layers=(64, 32, 16), init_steps=2,
-                     pre_layers=(64, 32, 16)),
-    "fetch": dict(obs_dim=11, act_dim=4, latent_dim=16, init_layers=(32,), init_steps=1,
-                  pre_layers=(64, 32, 16)),
-    # B.2: no actions; f_init on the first two inputs as Shepherd. B.1: the 3-layer versions
-    # (GateL0RD's g/r networks, 3 stacked baseline cells) predict Billiard best.
-    "billiard": dict(obs_dim=2, act_dim=0, latent_dim=8, init_layers=(64, 32, 16), init_steps=2,
-                     pre_layers=(64, 32, 16), num_layers=3),
-}
-# Sizes that depend on the dataset a task is trained on. Fetch (B.5, B.1): one-layer cells on the
-# filtered reach-grasp-lift sets (D.7), 3-layer g/r networks and 3 stacked baseline cells on the
-# diverse set (D.8). f_post stays linear for Fetch: the supplement's "a linear mapping two-layered
-# MLP f_post" is ambiguous and the authors' released Fetch settings use one read-out layer
-# (martius-lab/GateL0RD-paper, settings/FPP_grasping: postprocessing_layers 1).
-DATASET_SIZES: dict[tuple[str, str], dict[str, Any]] = {
-    ("fetch", "diverse"): dict(num_layers=3),
-}
 _TUPLE_FIELDS = ("init_layers", "pre_layers", "crnn_periods")
 
 
@@ -157,11 +135,15 @@ def default_model_config(task: str, model_type: str, dataset: str | None = None,
                          **overrides: Any) -> ModelConfig:
     """Returns the supplement's model sizes for ``task``, with ``overrides`` applied.
 
+    The sizes are the registry's (:func:`core.worlds.get_world`): the world's obs/act sizes and
+    ``model`` fields, then its ``model_by_dataset`` fields for ``dataset``.
+
     Args:
-        task: "rrc" (B.3), "shepherd" (B.4), "fetch" (B.5) or "billiard" (B.2).
+        task: a world of the registry: "rrc" (B.3), "shepherd" (B.4), "fetch" (B.5),
+            "billiard" (B.2).
         model_type: one of :data:`MODEL_TYPES`.
         dataset: the dataset name in the training data's ``meta.json`` (e.g. Fetch "grasp" or
-            "diverse"); selects the sizes of :data:`DATASET_SIZES` where it differs.
+            "diverse"); selects the world's sizes for that kind where they differ.
         **overrides: any :class:`ModelConfig` field.
 
     Returns:
@@ -170,9 +152,10 @@ def default_model_config(task: str, model_type: str, dataset: str | None = None,
     Raises:
         ValueError: for an unknown task, model type or field.
     """
-    _choice("task", task, TASKS, where="default_model_config")
-    fields = {**_TASK_SIZES[task], **DATASET_SIZES.get((task, dataset), {}),
-              "model_type": model_type}
+    _choice("task", task, world_names(), where="default_model_config")
+    world = get_world(task)
+    fields = {"obs_dim": world.obs_dim, "act_dim": world.act_dim, **world.model,
+              **world.model_by_dataset.get(dataset, {}), "model_type": model_type}
     known = {f.name for f in dataclasses.fields(ModelConfig)}
     unknown = sorted(set(overrides) - known)
     if unknown:

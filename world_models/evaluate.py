@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
+from core.worlds import get_world, world_names
 from world_models.data import SequenceData
 
 __all__ = [
@@ -38,19 +39,21 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-DEFAULT_EVENTS = {"rrc": "controlled", "shepherd": "gate_open", "fetch": "grasped",
-                  "billiard": "collision"}
-"""The hidden event gates are scored against per task: control onset, gate (lever) opening,
-the gripper grasping the object (both fingers touch it, MuJoCo contacts), the ball touching a
-cushion (MuJoCo touch sensors)."""
-DEFAULT_WINDOWS = {"rrc": (0, 0), "shepherd": (0, 0), "fetch": (2, 2), "billiard": (0, 1)}
-"""(lead, window) of the gate table per task: a gate opening up to ``lead`` inputs before or
-``window`` inputs after an event onset counts as a hit. 0 as in the paper for RRC and Shepherd;
-Fetch uses +/- 2 inputs: the fingers close over several steps and the contact flag is a
-threshold on them, so which input "is" the grasp is uncertain by about that much. Billiard uses
-1 input after: the onset is the input t whose next observation o_{t+1} comes after the contact;
-a model may change its latent there (predicting the bounce) or at input t + 1, the first input
-that shows the new direction."""
+DEFAULT_EVENTS = {name: get_world(name).event for name in world_names()}
+"""The hidden event gates are scored against per task (the registry's ``event``): control
+onset, gate (lever) opening, the gripper grasping the object (both fingers touch it, MuJoCo
+contacts), the ball touching a cushion (MuJoCo touch sensors)."""
+DEFAULT_WINDOWS = {name: get_world(name).event_window for name in world_names()}
+"""(lead, window) of the gate table per task (the registry's ``event_window``): a gate opening
+up to ``lead`` inputs before or ``window`` inputs after an event onset counts as a hit. 0 as in
+the paper for RRC and Shepherd; Fetch uses +/- 2 inputs: the fingers close over several steps
+and the contact flag is a threshold on them, so which input "is" the grasp is uncertain by
+about that much. Billiard uses 1 input after: the onset is the input t whose next observation
+o_{t+1} comes after the contact; a model may change its latent there (predicting the bounce) or
+at input t + 1, the first input that shows the new direction.
+
+Both tables hold the worlds registered when this module was imported; :func:`evaluate_model`
+reads the registry itself."""
 _EVAL_BATCH = 1024
 _ACTIVE_GATE_RATE = 0.01  # a latent dim "is used" if its gate opens in more than 1% of inputs
 _LATENT_CHANGE_TOL = 1e-3  # ... or if |h_t - h_0| ever exceeds this in some sequence
@@ -374,7 +377,7 @@ def evaluate_model(
         task: task name to record.
         checkpoint: checkpoint file the model came from, recorded with its SHA-256.
         window: tolerance in inputs after an onset for gate hits. None: the task's
-            :data:`DEFAULT_WINDOWS` (0 without a task, as in the paper).
+            ``event_window`` in the registry (0 without a known task, as in the paper).
         lead: tolerance in inputs before an onset for gate hits; None as for ``window``.
         batch_size: sequences per forward pass.
 
@@ -383,7 +386,8 @@ def evaluate_model(
         splits: {name: {...}}}.
     """
     config = model.config
-    default_lead, default_window = DEFAULT_WINDOWS.get(task, (0, 0))
+    known = task is not None and task in world_names()
+    default_lead, default_window = get_world(task).event_window if known else (0, 0)
     window = default_window if window is None else window
     lead = default_lead if lead is None else lead
     result: dict[str, Any] = {

@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from core.worlds import get_world, world_names
 from environments.shards import atomic_write
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
@@ -63,62 +64,22 @@ _MODEL_SEED_OFFSET = 7919  # the model's generator (noise, sampling) is seeded w
 # Settings that may change when resuming: they do not alter the weights of the epochs run.
 _RESUMABLE_CHANGES = frozenset({"epochs", "eval_every", "num_threads", "snapshots"})
 
-# Per task, from supplement B.3/B.4 and Table 1 (the Clockwork RNN's RRC rate is from D.6).
-_TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "rrc": {"lr": 0.005, "gate_lambda": 1e-3, "p_min": 0.02, "balance_key": "controlled"},
-    "shepherd": {"lr": 0.001, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
-    # B.5: lambda 1e-4 (D.7, and the authors' settings/FPP_grasping), p_min 0.05; Table 1: 0.005
-    # on the filtered grasp sets, 0.001 on the diverse set (_DATASET_DEFAULTS)
-    "fetch": {"lr": 0.005, "gate_lambda": 1e-4, "p_min": 0.05, "balance_key": None},
-    # B.2: scheduled sampling annealed to p = 0, Table 1's rate 0.0005 for every model; lambda
-    # 1e-3 as the Billiard GateL0RD of C.1 and C.3 (D.1's latent plots use 1e-2)
-    "billiard": {"lr": 0.0005, "gate_lambda": 1e-3, "p_min": 0.0, "balance_key": None},
-}
-_LR_OVERRIDES = {("rrc", "crnn"): 0.001}
 REGIMES = ("scheduled", "teacher")
 """Training regimes: scheduled sampling (every task's default) or teacher forcing throughout
 (p = 1, Sec. 6.1: it fails for autoregressive prediction)."""
-# Table 1, Billiard Ball with teacher forcing: 0.001, the Elman RNN 0.00005.
-_TEACHER_LR = {"billiard": 0.001, ("billiard", "elman"): 0.00005}
-_DATASET_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {("fetch", "diverse"): {"lr": 0.001}}
-# Paper: RRC 5k epochs (B.3; Table 2/3 report 5k-10k), Shepherd 10k (B.4).
-_PAPER = {
-    "rrc": {"epochs": 5000, "eval_every": 50},
-    "shepherd": {"epochs": 10000, "eval_every": 50},
-    "fetch": {"epochs": 5000, "eval_every": 50},
-    "billiard": {"epochs": 5000, "eval_every": 50},
-}
-# Short: the slowest baseline (LSTM/GRU, per-step loop) takes about 10 minutes with one torch
-# thread on this 2-core machine: measured ~1.9 s/epoch on RRC (6.4k x 50, 50 batches) and
-# ~7.8 s/epoch on Shepherd (12.8k x 100, 100 batches); GateL0RD's fused path takes ~0.85 and
-# ~4 s/epoch. Every model type gets the same epochs so that runs compare epoch for epoch.
-# Fetch: 1000 epochs on the grasp sets (3.2k x 24, 25 batches: ~0.15 s/epoch, under 3 minutes
-# per model), 300 on the diverse set (12.8k x 49, 100 batches, 3 layers: ~1.5-2 s/epoch).
-# Billiard: 300 epochs (12.8k x 49, 100 batches, 3 layers).
-_SHORT = {"rrc": {"epochs": 300, "eval_every": 5}, "shepherd": {"epochs": 80, "eval_every": 4},
-          "fetch": {"epochs": 1000, "eval_every": 20},
-          "billiard": {"epochs": 300, "eval_every": 10}}
-_SHORT_BY_DATASET = {("fetch", "diverse"): {"epochs": 300, "eval_every": 10}}
+# The per-world numbers (learning rates, lambda, p_min, schedules' epochs) are the registry's
+# (core.worlds: training, training_by_model, training_by_dataset, schedules,
+# schedules_by_dataset, teacher_lr); the rules that combine them are here.
 _SHORT_SS_FRACTION = 0.4  # a short run's teacher probability reaches p_min at 40% of its epochs
 # ... or, where p_min = 0 (Billiard), the paper's p at 40% of its 5000 epochs: 0.998 ** 2000
 _SHORT_SS_FLOOR = 0.998**2000
-# Gap: the cheapest RRC schedule measured to show the paper's generalisation gap (README,
-# "Bundled checkpoints and what they reach"): the paper's settings (ss_decay 0.998), cut at
-# GAP_EPOCHS.
-GAP_EPOCHS = 3000
-_GAP = {"rrc": {"epochs": GAP_EPOCHS, "eval_every": 50}}
-# Plan (Shepherd only): a schedule for models that plan (issue 9; docs/results.md, "Shepherd
-# with learned models": the best-validation checkpoint after 1000 / 1500 / 2000 / 2500 / 3000
-# epochs of training seed 0 planned 0.05 / 0.10 / 0.29 / 0.75 / 0.31 over 100 episodes, 2500
-# chosen on them; the untuned seed 1 planned 0.65 / 0.69 / 0.66 after 1000 / 2000 / 2500).
-# The decay does not depend on the length (p reaches p_min = 0.05 at epoch PLAN_SS_EPOCHS), so
-# a run cut at N epochs, or a snapshot of a longer run at N, is the same model.
-PLAN_EPOCHS, PLAN_SS_EPOCHS = 2500, 400
-_PLAN = {
-    "shepherd": {"epochs": PLAN_EPOCHS, "eval_every": 10,
-                 "ss_decay": 0.05 ** (1.0 / PLAN_SS_EPOCHS)},
-}  # fmt: skip
-_PRESETS = {"paper": _PAPER, "short": _SHORT, "gap": _GAP, "plan": _PLAN}
+GAP_EPOCHS = get_world("rrc").schedules["gap"]["epochs"]
+"""Epochs of the RRC ``gap`` schedule: the paper's settings (ss_decay 0.998) cut there."""
+PLAN_EPOCHS = get_world("shepherd").schedules["plan"]["epochs"]
+"""Epochs of the Shepherd ``plan`` schedule (a schedule for models that plan)."""
+PLAN_SS_EPOCHS = get_world("shepherd").schedules["plan"]["ss_epochs"]
+"""The ``plan`` schedule's p reaches p_min at this epoch whatever the run's length, so a run
+cut at N epochs, or a snapshot of a longer run at N, is the same model."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -247,10 +208,16 @@ def default_train_config(
     0.018. The decay is derived from the final ``epochs``, so overriding ``epochs`` rescales it
     unless ``ss_decay`` is given.
 
+    The numbers are the registry's (:func:`core.worlds.get_world`), merged in this order: the
+    world's ``training``, its ``training_by_model`` for ``model_type``, ``training_by_dataset``
+    for ``dataset``, the schedule's entry in ``schedules`` and ``schedules_by_dataset`` (an
+    ``ss_epochs`` there sets ``ss_decay = p_min ** (1 / ss_epochs)``), the regime, then
+    ``overrides``.
+
     Args:
-        task: "rrc", "shepherd", "fetch" or "billiard".
+        task: a world of the registry ("rrc", "shepherd", "fetch", "billiard", ...).
         model_type: model type name (only the Clockwork RNN changes the RRC learning rate).
-        schedule: "short", "paper", "gap" or "plan".
+        schedule: "short", "paper", "gap" or "plan" (those the world defines).
         dataset: the training data's dataset name (``meta.json``); Fetch "diverse" trains with
             Table 1's full-data rate 0.001 instead of 0.005.
         regime: "scheduled" (scheduled sampling, the default) or "teacher" (teacher forcing at
@@ -263,18 +230,21 @@ def default_train_config(
     Raises:
         ValueError: for an unknown task, model type, schedule or field.
     """
-    if task not in _TASK_DEFAULTS:
+    if task not in world_names():
         raise ValueError(
-            f"default_train_config: task must be one of {sorted(_TASK_DEFAULTS)}, got {task!r}"
+            f"default_train_config: task must be one of {sorted(world_names())}, got {task!r}"
         )
-    if schedule not in _PRESETS:
+    schedules = [name for name in _SCHEDULES if name != "custom"]
+    if schedule not in schedules:
         raise ValueError(
-            f"default_train_config: schedule must be one of {sorted(_PRESETS)}, got {schedule!r}"
+            f"default_train_config: schedule must be one of {sorted(schedules)}, got {schedule!r}"
         )
-    if task not in _PRESETS[schedule]:
+    world = get_world(task)
+    if schedule not in world.schedules:
+        having = sorted(name for name in world_names() if schedule in get_world(name).schedules)
         raise ValueError(
-            f"default_train_config: schedule {schedule!r} is defined for "
-            f"{sorted(_PRESETS[schedule])} only, got task {task!r}"
+            f"default_train_config: schedule {schedule!r} is defined for {having} only, got "
+            f"task {task!r}"
         )
     if model_type not in MODEL_TYPES:
         raise ValueError(
@@ -285,16 +255,18 @@ def default_train_config(
     unknown = sorted(set(overrides) - {f.name for f in fields(TrainConfig)})
     if unknown:
         raise ValueError(f"default_train_config: unknown TrainConfig fields {unknown}")
-    values: dict[str, Any] = dict(_TASK_DEFAULTS[task])
-    values["lr"] = _LR_OVERRIDES.get((task, model_type), values["lr"])
-    values.update(_DATASET_DEFAULTS.get((task, dataset), {}))
-    values.update(_PRESETS[schedule][task])
-    if schedule == "short":
-        values.update(_SHORT_BY_DATASET.get((task, dataset), {}))
+    values: dict[str, Any] = dict(world.training)
+    values.update(world.training_by_model.get(model_type, {}))
+    values.update(world.training_by_dataset.get(dataset, {}))
+    values.update(world.schedules[schedule])
+    values.update(world.schedules_by_dataset.get(schedule, {}).get(dataset, {}))
+    ss_epochs = values.pop("ss_epochs", None)
+    if ss_epochs is not None:  # p reaches p_min at epoch ss_epochs, whatever the length
+        values["ss_decay"] = values["p_min"] ** (1.0 / ss_epochs)
     values["schedule"] = schedule
     if regime == "teacher":
         values.update(p_min=1.0, ss_decay=1.0)
-        values["lr"] = _TEACHER_LR.get((task, model_type), _TEACHER_LR.get(task, values["lr"]))
+        values["lr"] = world.teacher_lr.get(model_type, world.teacher_lr.get("*", values["lr"]))
     values.update(overrides)
     if schedule == "short" and "ss_decay" not in overrides and values["p_min"] < 1:
         decay_epochs = max(1.0, _SHORT_SS_FRACTION * values["epochs"])
