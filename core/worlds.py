@@ -218,7 +218,9 @@ def resolve(path: str) -> Any:
 
 # --- the worlds of the paper ---------------------------------------------------------------
 # Sizes: supplement B.2-B.5. Training: B.1 and Table 1. Schedules: "paper" as the supplement
-# (RRC 5k epochs; Shepherd 10k); "short" fits a 2-core machine (docs/world-models.md).
+# (RRC 5k epochs, B.3, Tables 2/3 report 5k-10k; Shepherd 10k, B.4); "short" fits a 2-core
+# machine, every model type with the same epochs so that runs compare epoch for epoch
+# (docs/world-models.md).
 
 register_world(World(
     name="rrc",
@@ -242,6 +244,7 @@ register_world(World(
     schedules={
         "paper": dict(epochs=5000, eval_every=50),
         "short": dict(epochs=300, eval_every=5),
+        # the paper's settings cut short: the cheapest run found to show the generalisation gap
         "gap": dict(epochs=3000, eval_every=50),
     },
     planning=True,
@@ -304,8 +307,14 @@ register_world(World(
     generator="jobs.generation:generate_fetch",
     event="grasped",
     event_window=(2, 2),  # the fingers close over several steps
+    # f_post stays linear: the supplement's "a linear mapping two-layered MLP f_post" is
+    # ambiguous, the authors' released Fetch settings use one read-out layer
     model=dict(latent_dim=16, init_layers=(32,), init_steps=1, pre_layers=(64, 32, 16)),
-    model_by_dataset={"diverse": dict(num_layers=3)},  # B.5: 3-layer cells on D.8
+    # B.5, B.1: one-layer cells on the filtered grasp sets (D.7), 3-layer g/r networks and 3
+    # stacked baseline cells on the diverse set (D.8)
+    model_by_dataset={"diverse": dict(num_layers=3)},
+    # B.5: lambda 1e-4 (D.7 and the authors' settings), p_min 0.05; Table 1: lr 0.005 on the
+    # filtered grasp sets
     training=dict(lr=0.005, gate_lambda=1e-4, p_min=0.05, balance_key=None),
     training_by_dataset={"diverse": dict(lr=0.001)},  # Table 1, full data
     schedules={
@@ -332,8 +341,12 @@ register_world(World(
     generator="environments.billiard_data:generate_billiard",
     event="collision",
     event_window=(0, 1),  # a model may change its latent at the bounce or one input later
+    # f_init on the first two inputs as Shepherd's; B.1: the 3-layer versions (GateL0RD's g/r
+    # networks, 3 stacked baseline cells) predict Billiard best
     model=dict(latent_dim=8, init_layers=(64, 32, 16), init_steps=2, pre_layers=(64, 32, 16),
                num_layers=3),
+    # B.2: scheduled sampling annealed to p = 0, Table 1's lr 0.0005 for every model; lambda
+    # 1e-3 as the Billiard GateL0RD of C.1 and C.3
     training=dict(lr=0.0005, gate_lambda=1e-3, p_min=0.0, balance_key=None),
     schedules={
         "paper": dict(epochs=5000, eval_every=50),

@@ -430,6 +430,28 @@ def test_dataset_is_deterministic_for_a_seed(tmp_path):
         assert not np.array_equal(a[split]["obs"], c[split]["obs"])
 
 
+def test_registry_generator_writes_what_generate_billiard_dataset_writes(tmp_path):
+    calls = []
+    out = bd.generate_billiard(tmp_path / "a", dataset=None, sizes=(8, 4, 4), seed=2,
+                               progress=lambda *a: calls.append(a), threads=1)  # fmt: skip
+    bd.generate_billiard_dataset(bd.BilliardDataConfig(sizes=(8, 4, 4), seed=2, threads=1),
+                                 tmp_path / "b")  # fmt: skip
+    a, b = _arrays(out), _arrays(tmp_path / "b")
+    for split in b:
+        assert a[split].keys() == b[split].keys()
+        for key in b[split]:
+            np.testing.assert_array_equal(a[split][key], b[split][key], err_msg=f"{split}.{key}")
+    meta = json.loads((out / "meta.json").read_text())
+    ref = json.loads((tmp_path / "b" / "meta.json").read_text())
+    meta.pop("generation_seconds"), ref.pop("generation_seconds")
+    assert meta == ref and meta["dataset"] == "billiard" and calls[-1] == (16, 16)
+    with pytest.raises(ValueError, match="unknown dataset kind 'diverse'"):
+        bd.generate_billiard(tmp_path / "c", dataset="diverse", sizes=None, seed=0)
+    with pytest.raises(ValueError, match=r"unknown options \['policy'\]"):
+        bd.generate_billiard(tmp_path / "c", dataset="billiard", sizes=None, seed=0, policy=1)
+    assert not (tmp_path / "c").exists()
+
+
 def test_generation_fails_when_no_shot_can_be_pocketed(tmp_path, monkeypatch):
     # a scene whose pockets never take the ball would fill no bin's quota: an error, no hang
     simulate = bb.simulate

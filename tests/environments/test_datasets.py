@@ -11,6 +11,8 @@ from environments.datasets import (
     GenerateConfig,
     ReleasedPolicy,
     generate_dataset,
+    generate_rrc,
+    generate_shepherd,
     generate_split,
     load_dataset,
     load_split,
@@ -300,3 +302,37 @@ def test_action_beta_is_checked_and_off_by_default():
     b = generate_split(GenerateConfig(task="shepherd", sizes=(80, 8, 8), action_beta=3.0), 80, 4)
     assert b["cage_carried"].mean() > a["cage_carried"].mean()
     assert b["gate_open"][:, -1].mean() == 0.75 and b["cage_carried"][:, 0].all()
+
+
+@pytest.mark.parametrize(
+    ("generate", "config", "kwargs"),
+    [
+        (generate_rrc, dict(task="rrc", policy="random"), dict(dataset="random")),
+        (generate_rrc, dict(task="rrc", policy="time"), dict(dataset=None)),
+        (generate_shepherd, dict(task="shepherd", policy="released", steps=20, action_beta=3.0),
+         dict(dataset=None, steps=20, action_beta=3.0)),
+    ],
+)
+def test_registry_generators_write_what_generate_dataset_writes(tmp_path, generate, config,
+                                                                 kwargs):
+    calls = []
+    out = generate(tmp_path / "a", sizes=(8, 4, 4), seed=2, progress=lambda *a: calls.append(a),
+                   **kwargs)  # fmt: skip
+    ref = generate_dataset(GenerateConfig(sizes=(8, 4, 4), seed=2, **config), tmp_path / "b")
+    (meta, splits), (ref_meta, ref_splits) = load_dataset(out), load_dataset(ref)
+    assert out == tmp_path / "a" and meta == ref_meta and calls[-1] == (16, 16)
+    for split, arrays in ref_splits.items():
+        assert splits[split].keys() == arrays.keys()
+        for key, value in arrays.items():
+            np.testing.assert_array_equal(splits[split][key], value, err_msg=f"{split}.{key}")
+
+
+def test_registry_generator_defaults_and_unknown_options(tmp_path):
+    out = generate_rrc(tmp_path / "d", dataset=None, sizes=(4, 4, 4), seed=0, steps=20)
+    meta = json.loads((out / "meta.json").read_text())
+    assert (meta["policy"], meta["steps"], meta["events"]) == ("time", 20, ["controlled"])
+    with pytest.raises(ValueError, match=r"unknown options \['speed'\]"):
+        generate_shepherd(tmp_path / "e", dataset=None, sizes=(4, 4, 4), seed=0, speed=1)
+    with pytest.raises(ValueError, match="'released', 'random'.*got 'time'"):
+        generate_shepherd(tmp_path / "e", dataset="time", sizes=(4, 4, 4), seed=0)
+    assert not (tmp_path / "e").exists()

@@ -1,7 +1,8 @@
 import pytest
 import torch
 
-from tasks import get_task, task_names
+from core.worlds import get_world, planning_world_names
+from tasks import get_task, register_task, task_names
 
 
 def test_registry_lists_valid_choices():
@@ -9,6 +10,17 @@ def test_registry_lists_valid_choices():
     expected = "unknown task 'chess'; choose one of fetch, rrc, shepherd"
     with pytest.raises(ValueError, match=expected):
         get_task("chess")
+
+
+def test_planning_tasks_are_the_planning_worlds_of_the_world_registry():
+    assert sorted(planning_world_names()) == list(task_names())
+    for name in task_names():
+        task, world = get_task(name), get_world(name)
+        assert (task.name, task.env_id) == (world.name, world.env_id)
+        assert (task.obs_dim, task.act_dim) == (world.obs_dim, world.act_dim)
+    with pytest.raises(ValueError, match="'billiard' is not a planning world"):
+        register_task("billiard", lambda: get_task("rrc"))
+    assert "billiard" not in task_names()
 
 
 def test_rrc_cost_is_summed_robot_goal_distance():
