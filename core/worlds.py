@@ -85,7 +85,8 @@ class World:
         schedules_by_dataset: schedule -> dataset kind -> fields that differ on it.
         teacher_lr: model type (``"*"`` for any) -> learning rate under teacher forcing; empty:
             the scheduled-sampling rate.
-        planning: whether :mod:`tasks` has a planning task of this name.
+        planning: whether :mod:`tasks` has a planning task of this name
+            (``tasks.register_task`` refuses a world without it).
     """
 
     name: str

@@ -18,7 +18,14 @@ import pytest
 from gymnasium import spaces
 from gymnasium.envs.registration import registry
 
+import environments
 from core.worlds import DatasetKind, World, get_world, register_world, unregister_world
+from environments.datasets import load_meta, load_split
+from world_models.config import default_model_config
+from world_models.data import SequenceData
+from world_models.evaluate import evaluate_model
+from world_models.model import build_model
+from world_models.train import default_train_config, train
 
 NAME, ENV_ID = "toy", "ToySwitch-v0"
 OBS_DIM, ACT_DIM = 1, 1
@@ -101,6 +108,7 @@ TOY = World(
                                     description="i.i.d. uniform pushes")},
     generator=f"{__name__}:generate_toy",
     event="switch",
+    event_window=(0, 1),
     model=dict(latent_dim=4, init_layers=(8,), init_steps=1, pre_layers=(8,)),
     training=dict(lr=0.005, gate_lambda=1e-3, p_min=0.05, balance_key="switch"),
     schedules={"short": dict(epochs=1, eval_every=1), "paper": dict(epochs=100, eval_every=10)},
@@ -110,8 +118,6 @@ TOY = World(
 @pytest.fixture
 def toy_world():
     """The toy world in the registry and its Gymnasium id, removed again afterwards."""
-    import environments
-
     register_world(TOY)
     try:
         environments.register_envs()  # what importing environments does for the built-in worlds
@@ -122,13 +128,8 @@ def toy_world():
 
 
 def test_toy_world_generate_train_evaluate(toy_world, tmp_path):
-    from environments.datasets import load_meta, load_split
-    from world_models.config import default_model_config
-    from world_models.data import SequenceData
-    from world_models.evaluate import evaluate_model
-    from world_models.model import build_model
-    from world_models.train import default_train_config, train
-
+    # the toolkit's modules were imported (above) before the toy world was registered: they
+    # read the registry when called, not tables made at import
     env = gym.make(toy_world.env_id)  # the env the registry names, with its time limit
     obs, _ = env.reset(seed=0)
     assert obs.shape == (toy_world.obs_dim,) and env.spec.max_episode_steps == 20
@@ -155,13 +156,11 @@ def test_toy_world_generate_train_evaluate(toy_world, tmp_path):
     scores = evaluate_model(model.eval(), {"test": splits["test"]}, event=toy_world.event,
                             task=NAME, checkpoint=result.checkpoint)  # fmt: skip
     test = scores["splits"]["test"]
-    assert scores["event"] == "switch" and (scores["lead"], scores["window"]) == (0, 0)
+    assert scores["event"] == "switch" and (scores["lead"], scores["window"]) == (0, 1)
     assert np.isfinite(test["mse"]) and test["gates"]["table"] is not None
 
 
 def test_the_toy_world_is_gone_afterwards():
-    from world_models.config import default_model_config
-
     assert ENV_ID not in registry
     with pytest.raises(ValueError, match="unknown world 'toy'"):
         get_world(NAME)

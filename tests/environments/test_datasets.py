@@ -309,8 +309,8 @@ def test_action_beta_is_checked_and_off_by_default():
     [
         (generate_rrc, dict(task="rrc", policy="random"), dict(dataset="random")),
         (generate_rrc, dict(task="rrc", policy="time"), dict(dataset=None)),
-        (generate_shepherd, dict(task="shepherd", policy="released", steps=20, action_beta=3.0),
-         dict(dataset=None, steps=20, action_beta=3.0)),
+        (generate_shepherd, dict(task="shepherd", policy="released", chunk=1024, action_beta=3.0),
+         dict(dataset=None, chunk=1024, action_beta=3.0)),
     ],
 )
 def test_registry_generators_write_what_generate_dataset_writes(tmp_path, generate, config,
