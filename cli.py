@@ -1,8 +1,11 @@
-"""The ``gatelord`` command: generate | train | evaluate | plan | diagnose | refine | table.
+"""The ``gatelord`` command: generate | train | evaluate | plan | diagnose | refine | table | sweep.
 
-Each subcommand parses flags, builds a config, seeds, and calls one library function; all of
-them can be called in-process as ``main([...])``. Exit codes: 0 success, 1 runtime failure,
-2 bad input (shown as one line; ``--debug`` shows the traceback).
+Each subcommand has a ``_add_<verb>_parser`` beside its ``cmd_<verb>``, which turns the flags
+into the verb's job config and calls one job function of :mod:`jobs` (``jobs.generation``,
+``jobs.training``, ``jobs.evaluation``, ``jobs.planning``, ...), then prints its results. The
+choices (worlds, model types, planners) come from the registries. Every subcommand can be
+called in-process as ``main([...])``. Exit codes: 0 success, 1 runtime failure, 2 bad input
+(shown as one line; ``--debug`` shows the traceback).
 """
 
 from __future__ import annotations
@@ -13,17 +16,17 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
+from core.worlds import get_world, planning_world_names, world_names
 from jobs.argtypes import count as _count
 from jobs.argtypes import names as _names
 from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
 
-TASK_CHOICES = ("rrc", "shepherd", "fetch")  # tasks with planning
-MODEL_TASK_CHOICES = (*TASK_CHOICES, "billiard")  # tasks with data and world models
-DEFAULT_FETCH_POLICY = Path("checkpoints/fetch-policy.pt")  # relative to the working directory
-MODEL_CHOICES = ("gatelord", "lstm", "gru", "elman", "crnn")
+SCHEDULE_CHOICES = ("short", "paper", "gap", "plan")  # world_models.train's schedules
+REFINE_TASKS = ("rrc", "shepherd")  # the planning tasks with a torch simulator (jobs.refine)
 
 
 class UserError(Exception):
@@ -31,11 +34,23 @@ class UserError(Exception):
 
 
 # --- helpers --------------------------------------------------------------------------------
-def _progress_bar(total: int, desc: str, unit: str = "it"):
+def _progress_bar(total: int | None, desc: str, unit: str = "it"):
     """A tqdm bar on stderr when it is a terminal, else a no-op object with the same methods."""
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit=unit, disable=not sys.stderr.isatty(), leave=True)
+
+
+def _model_types() -> tuple[str, ...]:
+    from world_models.config import MODEL_TYPES
+
+    return MODEL_TYPES
+
+
+def _planners() -> list[str]:
+    from planner import OPTIMIZERS
+
+    return sorted(OPTIMIZERS)
 
 
 def _sizes(text: str) -> tuple[int, int, int]:
@@ -101,521 +116,7 @@ def _set_threads(n: int) -> None:
 
 
 # --- generate -------------------------------------------------------------------------------
-def cmd_generate(args: argparse.Namespace) -> int:
-    """Generate a balanced dataset folder (train/val/test .npz + meta.json)."""
-    from environments.datasets import DEFAULT_POLICY, POLICIES, GenerateConfig, generate_dataset
-
-    if args.task == "fetch":
-        return _generate_fetch(args)
-    fetch_only = [
-        flag
-        for flag, value in (
-            ("--policy", args.policy),
-            ("--rebuild-policy", args.rebuild_policy),
-            ("--grasp-criterion", args.grasp_criterion),
-            ("--workers", args.workers),
-            ("--address", args.address),
-            ("--backend", args.backend),
-            ("--max-episodes", args.max_episodes),
-            ("--shard-episodes", args.shard_episodes),
-            ("--noise-scales", args.noise_scales),
-            ("--format", args.format),
-            ("--keep-shards", args.keep_shards),
-            ("--expert-share", args.expert_share is not None),
-        )
-        if value
-    ]
-    if fetch_only:
-        raise UserError(f"{', '.join(fetch_only)}: only for --task fetch")
-    if args.task == "billiard":
-        return _generate_billiard(args)
-    if args.dataset is not None and args.dataset not in POLICIES[args.task]:
-        raise UserError(
-            f"--dataset for {args.task} must be one of {POLICIES[args.task]}, got {args.dataset!r}"
-        )
-    policy = args.dataset or DEFAULT_POLICY[args.task]
-    try:
-        config = GenerateConfig(
-            task=args.task,
-            policy=policy,
-            sizes=args.sizes,
-            seed=args.seed,
-            steps=args.steps,
-            constant_speed=args.constant_speed,
-            action_beta=args.action_beta,
-        )
-    except ValueError as err:
-        raise UserError(str(err)) from None
-    _set_threads(args.threads)
-    logger.info("generating %s/%s sizes=%s into %s", config.task, policy, config.sizes, args.out)
-    bar = _progress_bar(sum(config.sizes), f"generate {config.task}/{policy}", "seq")
-
-    def progress(done: int, total: int) -> None:
-        bar.update(done - bar.n)
-
-    import time
-
-    start = time.perf_counter()
-    with bar:
-        out = generate_dataset(config, args.out, progress=progress)
-    from environments.datasets import load_meta
-
-    stats = load_meta(out)["statistics"]
-    logger.info("wrote %s in %.1f s; statistics %s", out, time.perf_counter() - start, stats)
-    print(f"dataset {out} ({config.task}/{policy}, sizes {config.sizes}): {stats}")
-    return 0
-
-
-def _fetch_policy_path(args: argparse.Namespace) -> Path:
-    """The data policy checkpoint: ``--policy``, else the default; rebuilt if asked."""
-    path = args.policy if args.policy is not None else DEFAULT_FETCH_POLICY
-    if args.rebuild_policy:
-        from environments.fetch_policy import build_policy
-
-        logger.info("building the data policy %s (environments/fetch_policy.py)", path)
-        build_policy(path, seed=args.seed, progress=sys.stderr.isatty())
-    elif not path.is_file():
-        if args.policy is not None:
-            raise UserError(f"--policy {path} does not exist")
-        raise UserError(
-            f"no data policy at {path}: pass --policy PATH, or --rebuild-policy to build it "
-            "(distilled from the APEX-style expert, environments/fetch_policy.py; takes hours)"
-        )
-    return path
-
-
-def _generate_fetch(args: argparse.Namespace) -> int:
-    """``generate --task fetch``: sharded, resumable generation with the data policy."""
-    import time
-
-    from environments import fetch_data as fd
-
-    dataset = args.dataset or "diverse"
-    if dataset not in fd.DATASETS:
-        raise UserError(f"--dataset for fetch must be one of {fd.DATASETS}, got {dataset!r}")
-    if args.steps is not None:
-        raise UserError(f"--steps: Fetch episodes have {fd.EPISODE_STEPS} steps (fixed)")
-    if args.constant_speed or args.action_beta:
-        raise UserError("--constant-speed and --action-beta are Shepherd options")
-    workers = args.workers or 1
-    backend = args.backend or ("ray" if workers > 1 or args.address else "local")
-    if backend == "local" and (workers > 1 or args.address):
-        raise UserError("--workers > 1 and --address need --backend ray")
-    share = fd.EXPERT_SHARE[dataset] if args.expert_share is None else args.expert_share
-    try:
-        config = fd.FetchDataConfig(
-            dataset=dataset,
-            sources=fd.policy_sources(_fetch_policy_path(args), expert_share=share),
-            sizes=args.sizes,
-            seed=args.seed,
-            grasp_criterion=args.grasp_criterion or "contact",
-            noise_scales=args.noise_scales,
-            shard_episodes=args.shard_episodes or fd.SHARD_EPISODES,
-            max_episodes=args.max_episodes,
-        )
-    except fd.FetchDataError as err:
-        raise UserError(str(err)) from None
-    _set_threads(args.threads)
-    logger.info(
-        "generating fetch/%s sizes=%s into %s (%s backend, %d worker(s))",
-        dataset, config.sizes, args.out, backend, workers,
-    )  # fmt: skip
-    bar = _progress_bar(sum(config.sizes), f"generate fetch/{dataset}", "seq")
-
-    def progress(p: dict) -> None:
-        bar.update(p["sequences"] - bar.n)
-        quota = {split: f"{have}/{want}" for split, (have, want) in p["quota"].items()}
-        bar.set_postfix(episodes=p["episodes"], **quota)
-
-    start = time.perf_counter()
-    try:
-        with bar:
-            result = fd.generate_fetch_dataset(
-                config,
-                args.out,
-                backend=backend,
-                workers=workers,
-                address=args.address,
-                progress=progress,
-                keep_shards=args.keep_shards,
-                minari=args.format == "minari",
-            )
-    except fd.FetchDataError as err:
-        raise UserError(str(err)) from None
-    from environments.datasets import load_meta
-
-    meta = load_meta(result.path)
-    summary = {
-        split: {k: s[k] for k in ("sequences", "episodes_simulated", "yield")}
-        | s["simulated_episodes"]
-        for split, s in meta["statistics"].items()
-    }
-    logger.info("wrote %s in %.1f s", result.path, time.perf_counter() - start)
-    state = f"{result.shards_generated} shards simulated, {result.shards_reused} reused"
-    state = "up to date" if result.up_to_date else state
-    print(f"dataset {result.path} (fetch/{dataset}, sizes {config.sizes}; {state}): {summary}")
-    if args.format == "minari":
-        print(f"Minari export: MINARI_DATASETS_PATH={result.path / 'minari'}, ids "
-              f"gatelord/fetch-{dataset}/{{train,val,test}}-v0")  # fmt: skip
-    return 0
-
-
-def _generate_billiard(args: argparse.Namespace) -> int:
-    """``generate --task billiard``: shots rolled out with ``mujoco.rollout``."""
-    import time
-
-    from environments import billiard_data as bd
-    from environments.datasets import load_meta
-
-    if args.dataset is not None or args.constant_speed or args.action_beta:
-        raise UserError("--dataset, --constant-speed and --action-beta do not apply to billiard")
-    try:
-        config = bd.BilliardDataConfig(
-            sizes=args.sizes or bd.DEFAULT_SIZES, seed=args.seed,
-            steps=args.steps or bd.bb.STEPS, threads=args.sim_threads,
-        )  # fmt: skip
-    except ValueError as err:
-        raise UserError(str(err)) from None
-    logger.info("generating billiard sizes=%s into %s", config.sizes, args.out)
-    bar = _progress_bar(sum(config.sizes), "generate billiard", "seq")
-    start = time.perf_counter()
-    with bar:
-        out = bd.generate_billiard_dataset(
-            config, args.out, progress=lambda done, _total: bar.update(done - bar.n)
-        )
-    stats = load_meta(out)["statistics"]
-    logger.info("wrote %s in %.1f s", out, time.perf_counter() - start)
-    print(f"dataset {out} (billiard, sizes {config.sizes}): {stats}")
-    return 0
-
-
-# --- train --------------------------------------------------------------------------------
-def _load_sequences(folder: Path, split: str, task: str):
-    """One split of a dataset folder as ``SequenceData``, checking the dataset's task."""
-    from environments.datasets import load_meta, load_split
-    from world_models.data import SequenceData
-
-    meta = load_meta(folder)
-    if meta["task"] != task:
-        raise UserError(f"dataset {folder} is for task {meta['task']!r}, not {task!r}")
-    return SequenceData.from_arrays(load_split(folder, split, meta)), meta
-
-
-def cmd_train(args: argparse.Namespace) -> int:
-    """Train a world model with scheduled sampling; keep the best checkpoint atomically."""
-    import dataclasses
-
-    from world_models.config import default_model_config
-    from world_models.model import build_model
-    from world_models.train import default_train_config, train
-
-    _set_threads(args.threads)
-    train_data, meta = _load_sequences(args.data, "train", args.task)
-    val_data, _ = _load_sequences(args.data, "val", args.task)
-    gen_data = _load_sequences(args.gen_data, "val", args.task)[0] if args.gen_data else None
-    if args.train_size:
-        train_data = train_data.subset(slice(0, args.train_size))
-    if args.val_size:
-        val_data = val_data.subset(slice(0, args.val_size))
-        gen_data = gen_data.subset(slice(0, args.val_size)) if gen_data is not None else None
-    overrides = {"impl": args.impl} if args.impl else {}
-    if args.no_init:
-        overrides["use_init"] = False
-    if args.gate:
-        overrides["gate"] = args.gate
-    if args.layers:
-        overrides["num_layers"] = args.layers
-    dataset = meta.get("dataset")
-    model_config = default_model_config(args.task, args.model, dataset, **overrides)
-    train_overrides = {
-        k: v
-        for k, v in (
-            ("epochs", args.epochs),
-            ("lr", args.lr),
-            ("gate_lambda", args.gate_lambda),
-            ("ss_decay", args.ss_decay),
-            ("snapshots", args.snapshots),
-        )
-        if v is not None
-    }
-    config = default_train_config(
-        args.task, args.model, args.schedule, dataset, args.regime, seed=args.seed,
-        **train_overrides
-    )
-    import torch
-
-    torch.manual_seed(args.seed)
-    model = build_model(model_config)
-    logger.info(
-        "training %s on %s (%s) -> %s; %s",
-        args.model,
-        args.data,
-        meta.get("policy", meta.get("dataset")),
-        args.out,
-        dataclasses.asdict(config),
-    )
-    bar = _progress_bar(config.epochs, f"train {args.task}/{args.model}", "epoch")
-
-    def progress(p: dict) -> None:
-        bar.update(p["epoch"] - bar.n)
-
-        def fmt(v):
-            return "-" if v is None else f"{v:.2e}"
-
-        bar.set_postfix(
-            loss=fmt(p["loss"]),
-            val=fmt(p["val_mse"]),
-            gen=fmt(p.get("gen_mse")),
-            gate=fmt(p.get("gate_open_rate")),
-            p=f"{p['teacher_prob']:.3f}",
-        )
-
-    with bar:
-        result = train(
-            model,
-            train_data,
-            val_data,
-            config,
-            out=args.out,
-            task=args.task,
-            resume=args.resume,
-            progress=progress,
-            gen_data=gen_data,
-        )
-    print(
-        f"best checkpoint {result.checkpoint}: epoch {result.best_epoch}, val MSE "
-        f"{result.best_val_mse:.3e}, {result.seconds_per_epoch:.2f} s/epoch"
-    )
-    return 0
-
-
-# --- evaluate -------------------------------------------------------------------------------
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Score a checkpoint: autoregressive MSE per split, gate statistics, latent plots."""
-    from environments.datasets import load_meta
-    from world_models.checkpoint import load_checkpoint
-    from world_models.evaluate import DEFAULT_EVENTS, evaluate_model
-
-    _set_threads(args.threads)
-    task = load_meta(args.data)["task"]
-    model, ckpt = load_checkpoint(args.model, task=task)
-    model.eval()
-    splits = {"test": _load_sequences(args.data, "test", task)[0]}
-    if args.gen_data:
-        splits["generalization"] = _load_sequences(args.gen_data, "test", task)[0]
-    if args.size:
-        splits = {k: v.subset(slice(0, args.size)) for k, v in splits.items()}
-    event = DEFAULT_EVENTS[task]
-    result = evaluate_model(model, splits, event=event, task=task, checkpoint=Path(args.model),
-                            window=args.window, lead=args.lead)
-    for name, scores in result["splits"].items():
-        line = f"{task} {model.config.model_type} {name}: MSE {scores['mse']:.3e}"
-        gates = scores.get("gates")
-        if gates and gates.get("table"):
-            t = gates["table"]
-            line += (
-                f"; gates vs {event} onset: hits {t['hits']:.3f}, misses {t['misses']:.3f}, "
-                f"false alarms {t['false_alarms']:.3f}, correct rejections "
-                f"{t['correct_rejections']:.3f}"
-            )
-        if scores.get("latent"):
-            line += f"; latent dims changed {scores['latent'].get('dims_changed')}"
-        print(line)
-    if args.json:
-        from jobs.planning import write_json
-
-        write_json(result, args.json)
-        logger.info("wrote %s", args.json)
-    from world_models.plots import example_sequences
-
-    data = splits.get("generalization", splits["test"])
-    examples = example_sequences(task, data, event)
-    if args.plots:
-        from world_models.plots import plot_latents, plot_training_curves, plot_trajectory
-
-        args.plots.mkdir(parents=True, exist_ok=True)
-        path = plot_latents(model, data, examples[:3], args.plots / "latents.png", event=event)
-        logger.info("wrote %s", path)
-        if model.config.obs_dim == 2:
-            path = plot_trajectory({model.config.model_type: model}, data, examples[0],
-                                   args.plots / "trajectory.png")
-            logger.info("wrote %s", path)
-        history = ckpt.get("summary", {}).get("history")
-        if history:
-            logger.info("wrote %s", plot_training_curves(history, args.plots / "training.png"))
-    if args.rerun:
-        if model.config.obs_dim != 2:
-            raise UserError(f"--rerun draws 2D observations (Billiard Ball); task {task!r} has "
-                            f"{model.config.obs_dim}")
-        from jobs.prediction_view import record_predictions
-
-        path = record_predictions(model, data, examples, args.rerun)
-        logger.info("wrote %s (open it with: rerun %s)", path, path)
-    return 0
-
-
-# --- plan -----------------------------------------------------------------------------------
-def cmd_plan(args: argparse.Namespace) -> int:
-    """Plan episodes with iCEM (or a baseline) and a model; print and write the results."""
-    from jobs.planning import plan_task, write_json
-
-    _set_threads(args.threads)
-    bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
-    wins = [0, 0]
-
-    def on_episode(record) -> None:
-        wins[0] += int(record.success)
-        wins[1] += 1
-        bar.update(1)
-        bar.set_postfix(success=f"{wins[0]}/{wins[1]} ({wins[0] / wins[1]:.0%})")
-
-    with bar:
-        results = plan_task(
-            args.task,
-            args.model,
-            planner=args.planner,
-            episodes=args.episodes,
-            seed=args.seed,
-            population=args.population,
-            horizon=args.horizon,
-            iterations=args.iterations,
-            elites=args.elites,
-            rerun=args.rerun,
-            on_episode=on_episode,
-            label=args.label,
-        )
-    lo, hi = results["success_ci95"]
-    print(
-        f"{results['task']} {results['model']} ({results['planner']}): success rate "
-        f"{results['success_rate']:.2f} ({results['num_successes']}/{results['num_episodes']}), "
-        f"95% CI [{lo:.2f}, {hi:.2f}], {results['ms_per_step']:.1f} ms per planning step"
-    )
-    if args.json:
-        logger.info("results written to %s", write_json(results, args.json))
-    if args.rerun:
-        logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
-    return 0
-
-
-# --- diagnose -------------------------------------------------------------------------------
-def cmd_diagnose(args: argparse.Namespace) -> int:
-    """Plan episodes, replay every best plan on the ground truth, give per-episode verdicts."""
-    from jobs.diagnose import diagnose_task, summary_line, verdict_table
-    from jobs.planning import write_json
-
-    _set_threads(args.threads)
-    bar = _progress_bar(args.episodes, f"diagnose {args.task} {Path(args.model).stem}", "ep")
-    counts: dict[str, int] = {}
-
-    def on_episode(episode: dict) -> None:
-        counts[episode["verdict"]] = counts.get(episode["verdict"], 0) + 1
-        bar.update(1)
-        bar.set_postfix({name: n for name, n in sorted(counts.items())})
-
-    with bar:
-        results = diagnose_task(
-            args.task,
-            args.model,
-            planner=args.planner,
-            episodes=args.episodes,
-            seed=args.seed,
-            population=args.population,
-            horizon=args.horizon,
-            iterations=args.iterations,
-            elites=args.elites,
-            threshold=args.threshold,
-            rerun=args.rerun,
-            on_episode=on_episode,
-        )
-    print(summary_line(results))
-    print(verdict_table(results), end="")
-    if args.json:
-        logger.info("diagnosis written to %s", write_json(results, args.json))
-    if args.rerun:
-        logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
-    return 0
-
-
-# --- refine ---------------------------------------------------------------------------------
-def cmd_refine(args: argparse.Namespace) -> int:
-    """Collect planning episodes, replay the plans on the ground truth, fine-tune; repeat."""
-    from jobs.refine import RefineConfig, refine
-
-    _set_threads(args.threads)
-    config = RefineConfig(rounds=args.rounds, episodes=args.episodes, epochs=args.epochs,
-                          elites=args.elites, seed=args.seed)  # fmt: skip
-    bar = _progress_bar(config.rounds * (config.episodes + config.epochs),
-                        f"refine {args.task} {args.model.stem}", "it")  # fmt: skip
-    wins: dict[int, list[int]] = {}
-
-    def on_episode(r: int, _i: int, success: bool) -> None:
-        won = wins.setdefault(r, [0, 0])
-        won[0] += int(success)
-        won[1] += 1
-        bar.update(1)
-        bar.set_postfix(round=r, collected=f"{won[0]}/{won[1]}")
-
-    def on_epoch(r: int, p: dict) -> None:
-        bar.update(1)
-        val = "-" if p["val_mse"] is None else f"{p['val_mse']:.2e}"
-        bar.set_postfix(round=r, loss=f"{p['loss']:.2e}", val=val)
-
-    with bar:
-        summary = refine(args.task, args.model, args.data, args.out, config, work=args.work,
-                         population=args.population, iterations=args.iterations,
-                         on_episode=on_episode, on_epoch=on_epoch)  # fmt: skip
-    for r in summary["rounds"]:
-        print(f"round {r['round']}: collection {r['successes']}/{r['episodes']} succeeded, "
-              f"{r['sequences']} sequences; fine-tuned val MSE {r['val_mse']:.3e} "
-              f"(epoch {r['best_epoch']}), {r['seconds']:.0f} s")  # fmt: skip
-    print(f"refined checkpoint {summary['out']}")
-    return 0
-
-
-# --- table ----------------------------------------------------------------------------------
-def cmd_fetch_policy(args: argparse.Namespace) -> int:
-    """Build the Fetch data policy and print its report."""
-    from environments.fetch_policy import build_policy
-
-    _set_threads(1)
-    report = build_policy(args.out, seed=args.seed, progress=sys.stderr.isatty())
-    print(json.dumps(report.get("summary", report), indent=2, default=str))
-    logger.info("wrote %s", args.out)
-    return 0
-
-
-def cmd_table(args: argparse.Namespace) -> int:
-    """Aggregate plan results (or a sweep folder) into Markdown/CSV (and PNG) tables."""
-    from jobs.aggregate import is_sweep_folder, table_command
-    from jobs.tables import write_tables
-
-    if len(args.results) == 1 and is_sweep_folder(args.results[0]):
-        out = None if args.out == Path("results/planning") else args.out  # default OUT/tables
-        return table_command(args.results[0], out, reference=args.reference, tasks=args.tasks)
-    if args.tasks:
-        raise UserError(f"--tasks {','.join(args.tasks)}: only for a `gatelord sweep` folder, "
-                        f"not for plan JSON files ({args.results[0]}, ...)")
-
-    written = write_tables(args.results, args.out, with_plot=args.plot, reference=args.reference)
-    print(written["md"].read_text(), end="")
-    for kind, path in written.items():
-        logger.info("wrote %s table %s", kind, path)
-    return 0
-
-
-# --- parser ---------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser of every subcommand."""
-    parser = argparse.ArgumentParser(
-        prog="gatelord",
-        description="GateL0RD toolkit: generate partially observable datasets, train world "
-        "models, evaluate them, plan with iCEM and tabulate success rates.",
-    )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks for user errors")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_generate_parser(sub: Any) -> None:
     p = sub.add_parser(
         "generate",
         help="generate a dataset",
@@ -631,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         "optionally on Ray. Billiard (B.2): 50-step shots on the MuJoCo table, equal counts per "
         "initial-speed bin, at least 15% pocketed per bin, 12800,3200,3200.",
     )
-    p.add_argument("--task", required=True, choices=MODEL_TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=world_names())
     p.add_argument(
         "--dataset",
         default=None,
@@ -671,7 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="Billiard: mujoco.rollout threads (default: one per CPU)",
     )
-    fetch = p.add_argument_group("Fetch")
+    _add_fetch_generate_options(p.add_argument_group("Fetch"))
+    p.set_defaults(func=cmd_generate)
+
+
+def _add_fetch_generate_options(fetch: Any) -> None:
+    """The options of ``generate --task fetch`` (:func:`jobs.generation.generate_fetch`)."""
+    from jobs.generation import DEFAULT_FETCH_POLICY
+
     fetch.add_argument(
         "--policy",
         type=Path,
@@ -739,8 +247,88 @@ def build_parser() -> argparse.ArgumentParser:
         "~64 expert episodes, ~43 CPU-minutes for 25.6k episodes), 0 for the grasp sets (their "
         "windows are filtered from many episodes; the policy's grasps fill them)",
     )
-    p.set_defaults(func=cmd_generate)
 
+
+_FETCH_FLAGS = (  # (flag, dest): the options of ``generate --task fetch`` only
+    ("--policy", "policy"),
+    ("--rebuild-policy", "rebuild_policy"),
+    ("--grasp-criterion", "grasp_criterion"),
+    ("--workers", "workers"),
+    ("--address", "address"),
+    ("--backend", "backend"),
+    ("--max-episodes", "max_episodes"),
+    ("--shard-episodes", "shard_episodes"),
+    ("--noise-scales", "noise_scales"),
+    ("--format", "format"),
+    ("--keep-shards", "keep_shards"),
+    ("--expert-share", "expert_share"),
+)
+
+
+def _generate_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The world's own generator options from the flags; flags of other worlds are errors."""
+    world = get_world(args.task)
+    if args.task == "fetch":
+        if args.steps is not None:
+            from environments.fetch_data import EPISODE_STEPS
+
+            raise UserError(f"--steps: Fetch episodes have {EPISODE_STEPS} steps (fixed)")
+        if args.constant_speed or args.action_beta:
+            raise UserError("--constant-speed and --action-beta are Shepherd options")
+        options = {dest: getattr(args, dest) for _, dest in _FETCH_FLAGS}
+        options["minari"] = options.pop("format") == "minari"
+        return {key: value for key, value in options.items() if value is not None}
+    values = {flag: getattr(args, dest) for flag, dest in _FETCH_FLAGS}
+    given = [flag for flag, value in values.items() if value is not None and value is not False]
+    if given:
+        raise UserError(f"{', '.join(given)}: only for --task fetch")
+    if args.task == "billiard":
+        if args.dataset is not None or args.constant_speed or args.action_beta:
+            raise UserError(
+                "--dataset, --constant-speed and --action-beta do not apply to billiard"
+            )
+        options = {"steps": args.steps, "threads": args.sim_threads}
+        return {key: value for key, value in options.items() if value is not None}
+    if args.dataset is not None and args.dataset not in world.datasets:
+        raise UserError(f"--dataset for {args.task} must be one of {tuple(world.datasets)}, "
+                        f"got {args.dataset!r}")  # fmt: skip
+    options = {"steps": args.steps}
+    if args.constant_speed:
+        options["constant_speed"] = True
+    if args.action_beta:
+        options["action_beta"] = args.action_beta
+    return {key: value for key, value in options.items() if value is not None}
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    """Generate a dataset folder (train/val/test .npz + meta.json) with the world's generator."""
+    from jobs.generation import GenerateJob, generate
+
+    job = GenerateJob(world=args.task, out=args.out, dataset=args.dataset, sizes=args.sizes,
+                      seed=args.seed, options=_generate_options(args))  # fmt: skip
+    _set_threads(args.threads)
+    bar = _progress_bar(None, f"generate {job.label}", "seq")
+
+    def progress(done: int, total: int, **info: Any) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+        if "quota" in info:
+            quota = {split: f"{have}/{want}" for split, (have, want) in info["quota"].items()}
+            bar.set_postfix(episodes=info.get("episodes"), **quota)
+
+    with bar:
+        result = generate(job, progress=progress)
+    state = f"; {result['state']}" if result.get("state") else ""
+    print(f"dataset {result['path']} ({result['label']}, sizes {result['sizes']}{state}): "
+          f"{result['summary']}")  # fmt: skip
+    if result.get("minari"):
+        print(f"Minari export: MINARI_DATASETS_PATH={result['minari']}, ids "
+              f"gatelord/fetch-{result['dataset']}/{{train,val,test}}-v0")  # fmt: skip
+    return 0
+
+
+# --- train ----------------------------------------------------------------------------------
+def _add_train_parser(sub: Any) -> None:
     p = sub.add_parser(
         "train",
         help="train a world model",
@@ -750,8 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
         "'short' schedule fits this 2-core machine; 'paper' uses the supplement's epochs. "
         "--regime teacher trains with teacher forcing throughout (Sec. 6.1).",
     )
-    p.add_argument("--task", required=True, choices=MODEL_TASK_CHOICES)
-    p.add_argument("--model", required=True, choices=MODEL_CHOICES, help="model type")
+    p.add_argument("--task", required=True, choices=world_names())
+    p.add_argument("--model", required=True, choices=_model_types(), help="model type")
     p.add_argument("--data", required=True, type=Path, help="dataset folder (train/val)")
     p.add_argument(
         "--gen-data",
@@ -763,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="checkpoint .pt to write")
     p.add_argument(
         "--schedule",
-        choices=("short", "paper", "gap", "plan"),
+        choices=SCHEDULE_CHOICES,
         default="short",
         help="short: fits this machine (RRC 300 epochs, Shepherd 80, Fetch 1000 on the grasp "
         "sets and 300 on the diverse set, Billiard 300; default); paper: the supplement's epochs "
@@ -812,6 +400,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_train)
 
+
+def _train_job(args: argparse.Namespace):
+    """The :class:`~jobs.training.TrainJob` of ``gatelord train``'s flags."""
+    from jobs.training import TrainJob
+
+    model_overrides: dict[str, Any] = {"impl": args.impl} if args.impl else {}
+    if args.no_init:
+        model_overrides["use_init"] = False
+    if args.gate:
+        model_overrides["gate"] = args.gate
+    if args.layers:
+        model_overrides["num_layers"] = args.layers
+    train_overrides = {
+        key: getattr(args, key)
+        for key in ("epochs", "lr", "gate_lambda", "ss_decay", "snapshots")
+        if getattr(args, key) is not None
+    }
+    return TrainJob(
+        world=args.task, model=args.model, data=args.data, gen_data=args.gen_data, out=args.out,
+        schedule=args.schedule, regime=args.regime, seed=args.seed,
+        model_overrides=model_overrides, train_overrides=train_overrides,
+        train_size=args.train_size, val_size=args.val_size, resume=args.resume,
+    )  # fmt: skip
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a world model with scheduled sampling; keep the best checkpoint atomically."""
+    from jobs.training import train
+
+    _set_threads(args.threads)
+    job = _train_job(args)
+    bar = _progress_bar(None, f"train {args.task}/{args.model}", "epoch")
+
+    def fmt(value: float | None) -> str:
+        return "-" if value is None else f"{value:.2e}"
+
+    def progress(p: dict) -> None:
+        bar.total = p["epochs"]
+        bar.update(p["epoch"] - bar.n)
+        bar.set_postfix(
+            loss=fmt(p["loss"]), val=fmt(p["val_mse"]), gen=fmt(p.get("gen_mse")),
+            gate=fmt(p.get("gate_open_rate")), p=f"{p['teacher_prob']:.3f}",
+        )  # fmt: skip
+
+    with bar:
+        result = train(job, progress=progress)
+    print(
+        f"best checkpoint {result['checkpoint']}: epoch {result['best_epoch']}, val MSE "
+        f"{result['val_mse']:.3e}, {result['seconds_per_epoch']:.2f} s/epoch"
+    )
+    return 0
+
+
+# --- evaluate -------------------------------------------------------------------------------
+def _add_evaluate_parser(sub: Any) -> None:
     p = sub.add_parser(
         "evaluate",
         help="evaluate a checkpoint",
@@ -856,8 +499,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_evaluate)
 
-    from planner import OPTIMIZERS
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Score a checkpoint: autoregressive MSE per split, gate statistics, latent plots."""
+    from jobs.evaluation import EvaluateJob, evaluate
+
+    _set_threads(args.threads)
+    result = evaluate(EvaluateJob(
+        checkpoint=args.model, data=args.data, gen_data=args.gen_data, size=args.size,
+        window=args.window, lead=args.lead, json=args.json, plots=args.plots, rerun=args.rerun,
+    ))  # fmt: skip
+    for name, scores in result["splits"].items():
+        line = f"{result['task']} {result['model_type']} {name}: MSE {scores['mse']:.3e}"
+        gates = scores.get("gates")
+        if gates and gates.get("table"):
+            t = gates["table"]
+            line += (
+                f"; gates vs {result['event']} onset: hits {t['hits']:.3f}, misses "
+                f"{t['misses']:.3f}, false alarms {t['false_alarms']:.3f}, correct rejections "
+                f"{t['correct_rejections']:.3f}"
+            )
+        if scores.get("latent"):
+            line += f"; latent dims changed {scores['latent'].get('dims_changed')}"
+        print(line)
+    return 0
+
+
+# --- plan -----------------------------------------------------------------------------------
+def _add_plan_parser(sub: Any) -> None:
     p = sub.add_parser(
         "plan",
         help="plan episodes with iCEM and a world model",
@@ -865,13 +534,13 @@ def build_parser() -> argparse.ArgumentParser:
         "iCEM optimises action sequences on the model's predictions, and the env executes the "
         "first action. Prints the success rate with a 95% interval and ms per planning step.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=planning_world_names())
     p.add_argument(
         "--model",
         required=True,
         help="'oracle' (ground-truth simulator), 'random' (random actions) or a checkpoint .pt",
     )
-    _add_episode_options(p, episodes=20, planners=sorted(OPTIMIZERS), planner_help="optimizer")
+    _add_episode_options(p, episodes=20, planners=_planners(), planner_help="optimizer")
     p.add_argument("--json", type=Path, default=None, help="write results JSON here")
     p.add_argument("--rerun", type=Path, default=None, help="write a Rerun recording (.rrd)")
     p.add_argument(
@@ -883,6 +552,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_plan)
 
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    """Plan episodes with iCEM (or a baseline) and a model; print and write the results."""
+    from jobs.planning import PlanJob, plan
+
+    _set_threads(args.threads)
+    job = PlanJob(
+        task=args.task, model=args.model, planner=args.planner, episodes=args.episodes,
+        seed=args.seed, population=args.population, horizon=args.horizon,
+        iterations=args.iterations, elites=args.elites, label=args.label, json=args.json,
+        rerun=args.rerun,
+    )  # fmt: skip
+    bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
+    wins = [0, 0]
+
+    def on_episode(record) -> None:
+        wins[0] += int(record.success)
+        wins[1] += 1
+        bar.update(1)
+        bar.set_postfix(success=f"{wins[0]}/{wins[1]} ({wins[0] / wins[1]:.0%})")
+
+    with bar:
+        results = plan(job, on_episode=on_episode)
+    lo, hi = results["success_ci95"]
+    print(
+        f"{results['task']} {results['model']} ({results['planner']}): success rate "
+        f"{results['success_rate']:.2f} ({results['num_successes']}/{results['num_episodes']}), "
+        f"95% CI [{lo:.2f}, {hi:.2f}], {results['ms_per_step']:.1f} ms per planning step"
+    )
+    if args.rerun:
+        logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
+    return 0
+
+
+# --- diagnose -------------------------------------------------------------------------------
+def _add_diagnose_parser(sub: Any) -> None:
     p = sub.add_parser(
         "diagnose",
         help="tell model errors from planner errors in planning episodes",
@@ -897,12 +602,12 @@ def build_parser() -> argparse.ArgumentParser:
         "own best, which did not look like success), 'both' or 'unclear'. Prints a summary "
         "line and a Markdown table.",
     )
-    p.add_argument("--task", required=True, choices=TASK_CHOICES)
+    p.add_argument("--task", required=True, choices=planning_world_names())
     p.add_argument("--model", required=True, help="'oracle' or a checkpoint .pt")
     _add_episode_options(
         p,
         episodes=5,
-        planners=sorted(name for name in OPTIMIZERS if name != "random"),
+        planners=[name for name in _planners() if name != "random"],
         planner_help="optimizer (default icem)",
     )
     p.add_argument(
@@ -922,6 +627,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_diagnose)
 
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    """Plan episodes, replay every best plan on the ground truth, give per-episode verdicts."""
+    from jobs.diagnose import diagnose_task, summary_line, verdict_table
+    from jobs.planning import write_json
+
+    _set_threads(args.threads)
+    bar = _progress_bar(args.episodes, f"diagnose {args.task} {Path(args.model).stem}", "ep")
+    counts: dict[str, int] = {}
+
+    def on_episode(episode: dict) -> None:
+        counts[episode["verdict"]] = counts.get(episode["verdict"], 0) + 1
+        bar.update(1)
+        bar.set_postfix({name: n for name, n in sorted(counts.items())})
+
+    with bar:
+        results = diagnose_task(
+            args.task,
+            args.model,
+            planner=args.planner,
+            episodes=args.episodes,
+            seed=args.seed,
+            population=args.population,
+            horizon=args.horizon,
+            iterations=args.iterations,
+            elites=args.elites,
+            threshold=args.threshold,
+            rerun=args.rerun,
+            on_episode=on_episode,
+        )
+    print(summary_line(results))
+    print(verdict_table(results), end="")
+    if args.json:
+        logger.info("diagnosis written to %s", write_json(results, args.json))
+    if args.rerun:
+        logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
+    return 0
+
+
+# --- refine ---------------------------------------------------------------------------------
+def _add_refine_parser(sub: Any) -> None:
     p = sub.add_parser(
         "refine",
         help="fine-tune a world model on the situations its planner visits",
@@ -932,7 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
         "training split plus all replayed sequences so far (p at p_min). The rounds' data and "
         "models go to --work; a rerun skips finished rounds. RRC and Shepherd.",
     )
-    p.add_argument("--task", required=True, choices=("rrc", "shepherd"))
+    p.add_argument("--task", required=True, choices=REFINE_TASKS)
     p.add_argument("--model", required=True, type=Path, help="checkpoint .pt to start from")
     p.add_argument("--data", required=True, type=Path,
                    help="dataset folder the model was trained on (train and val splits)")
@@ -956,6 +702,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_refine)
 
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    """Collect planning episodes, replay the plans on the ground truth, fine-tune; repeat."""
+    from jobs.refine import RefineConfig, refine
+
+    _set_threads(args.threads)
+    config = RefineConfig(rounds=args.rounds, episodes=args.episodes, epochs=args.epochs,
+                          elites=args.elites, seed=args.seed)  # fmt: skip
+    bar = _progress_bar(config.rounds * (config.episodes + config.epochs),
+                        f"refine {args.task} {args.model.stem}", "it")  # fmt: skip
+    wins: dict[int, list[int]] = {}
+
+    def on_episode(r: int, _i: int, success: bool) -> None:
+        won = wins.setdefault(r, [0, 0])
+        won[0] += int(success)
+        won[1] += 1
+        bar.update(1)
+        bar.set_postfix(round=r, collected=f"{won[0]}/{won[1]}")
+
+    def on_epoch(r: int, p: dict) -> None:
+        bar.update(1)
+        val = "-" if p["val_mse"] is None else f"{p['val_mse']:.2e}"
+        bar.set_postfix(round=r, loss=f"{p['loss']:.2e}", val=val)
+
+    with bar:
+        summary = refine(args.task, args.model, args.data, args.out, config, work=args.work,
+                         population=args.population, iterations=args.iterations,
+                         on_episode=on_episode, on_epoch=on_epoch)  # fmt: skip
+    for r in summary["rounds"]:
+        print(f"round {r['round']}: collection {r['successes']}/{r['episodes']} succeeded, "
+              f"{r['sequences']} sequences; fine-tuned val MSE {r['val_mse']:.3e} "
+              f"(epoch {r['best_epoch']}), {r['seconds']:.0f} s")  # fmt: skip
+    print(f"refined checkpoint {summary['out']}")
+    return 0
+
+
+# --- table ----------------------------------------------------------------------------------
+def _add_table_parser(sub: Any) -> None:
     p = sub.add_parser(
         "table",
         help="success-rate tables from plan results",
@@ -1006,9 +790,240 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_table)
 
-    from jobs.sweep import add_sweep_parser
 
-    add_sweep_parser(sub)
+def cmd_table(args: argparse.Namespace) -> int:
+    """Aggregate plan results (or a sweep folder) into Markdown/CSV (and PNG) tables."""
+    from jobs.aggregate import is_sweep_folder, table_command
+    from jobs.tables import write_tables
+
+    if len(args.results) == 1 and is_sweep_folder(args.results[0]):
+        out = None if args.out == Path("results/planning") else args.out  # default OUT/tables
+        return table_command(args.results[0], out, reference=args.reference, tasks=args.tasks)
+    if args.tasks:
+        raise UserError(f"--tasks {','.join(args.tasks)}: only for a `gatelord sweep` folder, "
+                        f"not for plan JSON files ({args.results[0]}, ...)")
+
+    written = write_tables(args.results, args.out, with_plot=args.plot, reference=args.reference)
+    print(written["md"].read_text(), end="")
+    for kind, path in written.items():
+        logger.info("wrote %s table %s", kind, path)
+    return 0
+
+
+# --- sweep ----------------------------------------------------------------------------------
+_SWEEP_DESCRIPTION = """\
+Run a grid of tasks x model types x seeds x named variants. Every cell trains a
+world model, evaluates it and (with --plan-episodes) plans with it, into
+OUT/TASK-MODEL-VARIANT-sSEED/ (log: OUT/logs/NAME.log). A rerun skips finished
+cells, redoes cells whose settings changed (only the stages that changed) or
+whose files are partial, and resumes an interrupted training (such cells run
+first); Ctrl-C or SIGTERM stops cleanly. Cells run as Ray tasks (one CPU each; a cell whose
+worker dies is retried) or one after another in this process. At the end the
+evaluation and planning tables are written to OUT/tables (again: `gatelord table
+OUT`)."""
+
+_SWEEP_EPILOG = """\
+examples:
+  gatelord sweep --tasks rrc --models gatelord,gru --seeds 0,1 --data data/rrc-time \\
+      --gen-data data/rrc-random --out runs/sweeps/demo --epochs 20 --plan-episodes 5
+  gatelord sweep --config sweeps/smoke.toml --backend local
+  gatelord sweep --config sweeps/smoke.toml --dry-run    # cells and their state
+
+on a Ray cluster (project installed and data + OUT at the same paths on every machine):
+  ray start --head --port 6379 --num-cpus 16 --disable-usage-stats   # head machine
+  ray start --address HEAD_IP:6379 --num-cpus 16                      # every other one
+  gatelord sweep --config sweeps/smoke.toml --address HEAD_IP:6379
+
+TOML file (--config; the command line overrides it):
+  [grid]      tasks = ["rrc"], models = ["gatelord", "gru"], seeds = "0-4", out = "DIR"
+  [data]      rrc = "data/rrc-time"        (dataset per task; [gen_data] likewise)
+  [settings]  every cell: epochs = 300, plan_episodes = 5, lr = 0.005, ...
+  [variants.NAME]  settings of one named variant, e.g. gate = "sigmoid"; optional
+              models = [...] / tasks = [...] restrict it to part of the grid
+  [run]       backend, workers, address, retries
+
+setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
+gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
+lr, gate_lambda, p_min, ss_decay, batch_size, eval_every, ...), schedule, no_init,
+no_output_gate, gate_noise, data, gen_data, train_size, val_size, eval_size,
+plan_episodes, plan_seed, planner, population, horizon, iterations, elites.
+The full description: jobs/sweep.py (module docstring)."""
+
+
+def _add_sweep_parser(sub: Any) -> None:
+    """The ``sweep`` subcommand: its grid, settings and run options."""
+    p = sub.add_parser(
+        "sweep",
+        help="run a grid of train -> evaluate -> plan cells (locally or on Ray)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=_SWEEP_DESCRIPTION,
+        epilog=_SWEEP_EPILOG,
+    )
+    _add_sweep_grid_options(p.add_argument_group("grid"))
+    settings = p.add_argument_group("settings (override the file's, variants included)")
+    settings.add_argument("--epochs", type=_positive_int, default=None, help="training epochs")
+    settings.add_argument(
+        "--schedule",
+        choices=SCHEDULE_CHOICES,
+        default=None,
+        help="training schedule (see `gatelord train --help`)",
+    )
+    settings.add_argument(
+        "--plan-episodes",
+        type=_count,
+        default=None,
+        metavar="K",
+        help="plan K episodes with every trained model (default 0: no planning)",
+    )
+    settings.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any setting key (e.g. lr=0.001, gate=sigmoid, no_init=true, eval_size=500)",
+    )
+    _add_sweep_run_options(p.add_argument_group("run"))
+    p.set_defaults(func=cmd_sweep)
+
+
+def _add_sweep_grid_options(grid: Any) -> None:
+    grid.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="grid file (sweeps/*.toml); the options below override it",
+    )
+    grid.add_argument(
+        "--tasks", type=_names, default=None,
+        help=f"comma-separated worlds: {','.join(world_names())}",
+    )  # fmt: skip
+    grid.add_argument(
+        "--models",
+        type=_names,
+        default=None,
+        help=f"comma-separated model types: {','.join(_model_types())}",
+    )
+    grid.add_argument("--seeds", default=None, help="seeds: 0,1,2 or 0-19")
+    grid.add_argument(
+        "--variants",
+        type=_names,
+        default=None,
+        help="run only these variants of the --config file (comma-separated)",
+    )
+    grid.add_argument(
+        "--data",
+        action="append",
+        default=[],
+        metavar="[TASK=]DIR",
+        help="dataset folder (train/val/test); TASK=DIR for one task of several; repeatable",
+    )
+    grid.add_argument(
+        "--gen-data",
+        action="append",
+        default=[],
+        metavar="[TASK=]DIR",
+        help="generalisation dataset (val: gen MSE in training; test: evaluated)",
+    )
+    grid.add_argument("--out", type=Path, default=None, help="sweep folder")
+
+
+def _add_sweep_run_options(run: Any) -> None:
+    run.add_argument(
+        "--backend",
+        choices=("ray", "local"),
+        default=None,
+        help="ray (default when installed) or local (one cell after another)",
+    )
+    run.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="CPUs of the local Ray cluster = cells at once (default: all cores)",
+    )
+    run.add_argument(
+        "--address",
+        default=None,
+        help="join a running Ray cluster (`ray start --head`), e.g. HOST:6379",
+    )
+    run.add_argument(
+        "--retries",
+        type=_count,
+        default=None,
+        help="Ray retries of a cell whose worker died (default 2)",
+    )
+    # (cross-sweep reuse options of the run go here)
+    run.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the cells and their state (done/stale/partial/new); run nothing",
+    )
+    run.add_argument("--no-tables", action="store_true", help="do not write OUT/tables at the end")
+
+
+def _sweep_spec(args: argparse.Namespace):
+    """The :class:`~jobs.grid.SweepSpec` of ``--config`` (if any) with the flags on top."""
+    import dataclasses
+
+    from jobs.grid import (
+        SweepError,
+        SweepSpec,
+        load_sweep_file,
+        parse_path_map,
+        parse_seeds,
+        parse_setting,
+    )
+
+    overrides: dict[str, Any] = dict(parse_setting(text) for text in args.set)
+    for key in ("epochs", "schedule", "plan_episodes"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    cli = SweepSpec(
+        tasks=args.tasks,
+        models=args.models,
+        seeds=parse_seeds(args.seeds) if args.seeds is not None else None,
+        data=parse_path_map(args.data, "--data"),
+        gen_data=parse_path_map(args.gen_data, "--gen-data"),
+        overrides=overrides,
+        out=str(args.out) if args.out is not None else None,
+        run={
+            "backend": args.backend,
+            "workers": args.workers,
+            "address": args.address,
+            "retries": args.retries,
+        },
+    )
+    spec = load_sweep_file(args.config).merged(cli) if args.config else cli
+    if args.variants:
+        if not spec.variants:
+            raise SweepError("--variants needs a --config file that defines [variants.NAME]")
+        unknown = [v for v in args.variants if v not in spec.variants]
+        if unknown:
+            raise SweepError(
+                f"--variants: unknown {', '.join(map(repr, unknown))}; the file defines "
+                f"{', '.join(spec.variants)}"
+            )
+        spec = dataclasses.replace(spec, variants={v: spec.variants[v] for v in args.variants})
+    return spec
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``gatelord sweep``: 0 all done, 1 some failed, 130 after Ctrl-C, 143 after SIGTERM."""
+    import dataclasses
+
+    from jobs.sweep import default_backend, sweep_command
+
+    spec = _sweep_spec(args)
+    backend = spec.run.get("backend") or default_backend()
+    if backend == "local" and args.workers is None and args.address is None:
+        # the file's Ray options do not apply to a local run
+        spec = dataclasses.replace(spec, run={**spec.run, "workers": None, "address": None})
+    return sweep_command(spec, dry_run=args.dry_run, tables=not args.no_tables)
+
+
+# --- fetch-policy -----------------------------------------------------------------------------
+def _add_fetch_policy_parser(sub: Any) -> None:
+    from jobs.generation import DEFAULT_FETCH_POLICY
 
     p = sub.add_parser(
         "fetch-policy",
@@ -1022,6 +1037,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the training episodes (0-7)")
     p.set_defaults(func=cmd_fetch_policy)
 
+
+def cmd_fetch_policy(args: argparse.Namespace) -> int:
+    """Build the Fetch data policy and print its report."""
+    from jobs.generation import build_fetch_policy
+
+    _set_threads(1)
+    report = build_fetch_policy(args.out, seed=args.seed)
+    print(json.dumps(report.get("summary", report), indent=2, default=str))
+    logger.info("wrote %s", args.out)
+    return 0
+
+
+# --- parser ---------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="gatelord",
+        description="GateL0RD toolkit: generate partially observable datasets, train world "
+        "models, evaluate them, plan with iCEM and tabulate success rates.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks for user errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (
+        _add_generate_parser, _add_train_parser, _add_evaluate_parser, _add_plan_parser,
+        _add_diagnose_parser, _add_refine_parser, _add_table_parser, _add_sweep_parser,
+        _add_fetch_policy_parser,
+    ):  # fmt: skip
+        add(sub)
     return parser
 
 

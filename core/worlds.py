@@ -190,7 +190,7 @@ register_world(World(
         "random": DatasetKind(sizes=(6400, 6400, 6400), steps=50, events=("controlled",),
                               description="D_random: i.i.d. uniform actions"),
     },
-    generator="environments.datasets:generate_world",
+    generator="environments.datasets:generate_rrc",
     event="controlled",
     model=dict(latent_dim=8, init_layers=(16,), init_steps=1, pre_layers=(32, 16, 8)),
     training=dict(lr=0.005, gate_lambda=1e-3, p_min=0.02, balance_key="controlled"),
@@ -221,7 +221,7 @@ register_world(World(
             events=("gate_open", "cage_carried", "caught", "visible"),
             description="i.i.d. random actions"),
     },
-    generator="environments.datasets:generate_world",
+    generator="environments.datasets:generate_shepherd",
     event="gate_open",
     # f_init as the three hidden layers 64 -> 32 -> 16 (B.4), then the output layer to the latent
     model=dict(latent_dim=8, init_layers=(64, 32, 16), init_steps=2, pre_layers=(64, 32, 16)),
@@ -285,7 +285,7 @@ register_world(World(
                                 events=("collision", "pocketed"),
                                 description="B.2: one shot per sequence, no actions"),
     },
-    generator="environments.billiard_data:generate_world",
+    generator="environments.billiard_data:generate_billiard",
     event="collision",
     event_window=(0, 1),  # a model may change its latent at the bounce or one input later
     model=dict(latent_dim=8, init_layers=(64, 32, 16), init_steps=2, pre_layers=(64, 32, 16),

@@ -199,3 +199,18 @@ def physics() -> dict:
         "timestep": bb.TIMESTEP, "substeps": bb.SUBSTEPS, "speed_range": list(bb.SPEED_RANGE),
         "start_margin": bb.START_MARGIN,
     }  # fmt: skip
+
+
+def generate_billiard(out: str | Path, *, dataset: str | None,
+                      sizes: tuple[int, int, int] | None, seed: int,
+                      progress: Progress | None = None, **options) -> Path:
+    """Billiard's generator in the registry: :func:`generate_billiard_dataset` as configured.
+
+    ``dataset``: None or ``"billiard"``; ``options``: other :class:`BilliardDataConfig` fields
+    (``steps``, ``threads``, ...).
+    """
+    if dataset not in (None, "billiard"):
+        raise ValueError(f"billiard has one dataset kind, 'billiard'; got {dataset!r}")
+    config = BilliardDataConfig(sizes=DEFAULT_SIZES if sizes is None else sizes, seed=seed,
+                                **options)  # fmt: skip
+    return generate_billiard_dataset(config, out, progress)

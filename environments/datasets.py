@@ -721,3 +721,25 @@ def load_dataset(
     """
     meta = load_meta(folder)
     return meta, {split: load_split(folder, split, meta) for split in splits}
+
+
+# --- the registry's generators (core.worlds) -----------------------------------------------
+def generate_rrc(out: str | Path, *, dataset: str | None, sizes: tuple[int, int, int] | None,
+                 seed: int, progress: Progress | None = None, **options: Any) -> Path:
+    """Robot Remote Control's generator: :func:`generate_dataset` with ``policy=dataset``.
+
+    ``options``: other :class:`GenerateConfig` fields (``steps``, ``constant_speed``, ...).
+    """
+    config = GenerateConfig(task="rrc", policy=dataset, sizes=sizes, seed=seed, **options)
+    return generate_dataset(config, out, progress)
+
+
+def generate_shepherd(out: str | Path, *, dataset: str | None,
+                      sizes: tuple[int, int, int] | None, seed: int,
+                      progress: Progress | None = None, **options: Any) -> Path:
+    """Shepherd's generator: :func:`generate_dataset` with ``policy=dataset``.
+
+    ``options``: other :class:`GenerateConfig` fields (``steps``, ``action_beta``, ...).
+    """
+    config = GenerateConfig(task="shepherd", policy=dataset, sizes=sizes, seed=seed, **options)
+    return generate_dataset(config, out, progress)

@@ -5,6 +5,11 @@
 ``cli``). A reader finds "what a task is" in :mod:`tasks` and "how an experiment runs" here.
 Modules:
 
+    :mod:`jobs.generation` ``gatelord generate``: a world + a dataset kind -> a dataset folder.
+    :mod:`jobs.training`   ``gatelord train``: a world + a model type + data -> a checkpoint.
+    :mod:`jobs.evaluation` ``gatelord evaluate``: a checkpoint + data -> prediction and gate
+                           scores (JSON, plots).
+    :mod:`jobs.data`       the dataset splits those jobs read, checked against the world.
     :mod:`jobs.planning`   ``gatelord plan``: a task + a model (oracle, random or a checkpoint)
                            + an optimizer -> the planning results JSON.
     :mod:`jobs.recording`  Rerun recordings of planning episodes (``--rerun OUT.rrd``).
@@ -36,9 +41,16 @@ _EXPORTS = {
     "cell_status": "jobs.cell",
     "run_cell": "jobs.cell",
     "SweepResult": "jobs.sweep",
-    "add_sweep_parser": "jobs.sweep",
-    "cmd_sweep": "jobs.sweep",
     "run_sweep": "jobs.sweep",
+    "sweep_command": "jobs.sweep",
+    "GenerateJob": "jobs.generation",
+    "generate": "jobs.generation",
+    "TrainJob": "jobs.training",
+    "train": "jobs.training",
+    "EvaluateJob": "jobs.evaluation",
+    "evaluate": "jobs.evaluation",
+    "PlanJob": "jobs.planning",
+    "plan": "jobs.planning",
     "is_sweep_folder": "jobs.aggregate",
     "sweep_tables": "jobs.aggregate",
     "table_command": "jobs.aggregate",

@@ -405,95 +405,35 @@ def _publish(work: Path, final: Path) -> None:
 
 
 # --- stages -------------------------------------------------------------------------------
-def _load(folder: str, split: str, task: str):
-    from environments.datasets import load_meta, load_split
-    from world_models.data import SequenceData
-
-    meta = load_meta(folder)
-    if meta["task"] != task:
-        raise ValueError(f"dataset {folder} is for task {meta['task']!r}, not {task!r}")
-    return SequenceData.from_arrays(load_split(folder, split, meta))
-
-
-def _first(data, size: int | None):
-    return data if not size or data is None else data.subset(slice(0, size))
-
-
 def _train(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
-    """``gatelord train`` on the cell's data and settings, resuming an interrupted run."""
-    import torch
-
-    from world_models.model import build_model
-    from world_models.train import resume_path, train
-
-    s = cell.settings
-    train_data = _first(_load(cell.data, "train", cell.task), s.get("train_size"))
-    val_data = _first(_load(cell.data, "val", cell.task), s.get("val_size"))
-    gen_data = None
-    if cell.gen_data:
-        gen_data = _first(_load(cell.gen_data, "val", cell.task), s.get("val_size"))
-    config = cell.train_config()
-    out = work / "model.pt"
-    epochs_run = [0]
+    """:func:`jobs.training.train` on the cell's data and settings, resuming an interrupted run."""
+    from jobs.training import TrainJob, train
 
     def progress(p: dict[str, Any]) -> None:
-        epochs_run[0] += 1
         if on_progress is not None:
             on_progress("train", p)
 
-    def fit(resume: bool):
-        torch.manual_seed(cell.seed)
-        model = build_model(cell.model_config())
-        return train(
-            model,
-            train_data,
-            val_data,
-            config,
-            out=out,
-            task=cell.task,
-            resume=resume,
-            progress=progress,
-            gen_data=gen_data,
-        )
-
-    resume = resume_path(out).is_file()
-    try:
-        result = fit(resume)
-    except Exception:
-        if not resume or epochs_run[0]:
-            raise
-        logger.warning("cannot resume from %s; training from the start", resume_path(out))
-        logger.debug("resume error:\n%s", traceback.format_exc())
-        resume_path(out).unlink(missing_ok=True)
-        result = fit(False)
-    os.chmod(out, 0o644)
-    return {
-        "best_epoch": result.best_epoch,
-        "val_mse": result.best_val_mse,
-        "epochs": result.epochs_completed,
-        "seconds_per_epoch": result.seconds_per_epoch,
-        "resumed": resume,
-    }
+    job = TrainJob(
+        world=cell.task, model=cell.model, data=cell.data, gen_data=cell.gen_data,
+        out=work / "model.pt", seed=cell.seed, model_config=cell.model_config(),
+        train_config=cell.train_config(), train_size=cell.settings.get("train_size"),
+        val_size=cell.settings.get("val_size"), resume="auto",
+    )  # fmt: skip
+    result = train(job, progress=progress)
+    os.chmod(job.out, 0o644)
+    keys = ("best_epoch", "val_mse", "epochs", "seconds_per_epoch", "resumed")
+    return {key: result[key] for key in keys}
 
 
 def _evaluate(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
-    """``gatelord evaluate --json`` of the cell's checkpoint (test and generalization)."""
-    from world_models.checkpoint import load_checkpoint
-    from world_models.evaluate import DEFAULT_EVENTS, evaluate_model
+    """:func:`jobs.evaluation.evaluate` of the cell's checkpoint (test and generalization)."""
+    from jobs.evaluation import EvaluateJob, evaluate
 
-    size = cell.settings.get("eval_size")
-    model, _ = load_checkpoint(work / "model.pt", task=cell.task)
-    model.eval()
-    splits = {"test": _first(_load(cell.data, "test", cell.task), size)}
-    if cell.gen_data:
-        splits["generalization"] = _first(_load(cell.gen_data, "test", cell.task), size)
-    result = evaluate_model(
-        model,
-        splits,
-        event=DEFAULT_EVENTS[cell.task],
-        task=cell.task,
-        checkpoint=work / "model.pt",
-    )
+    job = EvaluateJob(
+        checkpoint=work / "model.pt", data=cell.data, gen_data=cell.gen_data or None,
+        world=cell.task, size=cell.settings.get("eval_size"),
+    )  # fmt: skip
+    result = evaluate(job)
     result["checkpoint"]["path"] = str(final / "model.pt")
     result["sweep_cell"] = {"name": cell.name, "variant": cell.variant, "label": cell.label}
     write_json_atomic(work / "eval.json", result)
@@ -502,11 +442,10 @@ def _evaluate(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any
 
 
 def _plan(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
-    """``gatelord plan --json`` with the cell's checkpoint."""
-    from jobs.planning import plan_task
+    """:func:`jobs.planning.plan` with the cell's checkpoint."""
+    from jobs.planning import PlanJob, plan
 
-    options = dict(cell.plan_options() or {})
-    results = plan_task(cell.task, str(work / "model.pt"), **options)
+    results = plan(PlanJob(task=cell.task, model=work / "model.pt", **cell.plan_options()))
     results["checkpoint"] = str(final / "model.pt")
     results["sweep_cell"] = {"name": cell.name, "variant": cell.variant, "label": cell.label}
     write_json_atomic(work / "plan.json", results)

@@ -13,6 +13,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -205,3 +206,53 @@ def write_json(results: dict[str, Any], path: str | Path) -> Path:
         json.dump(results, f, indent=2)
     os.replace(tmp, path)
     return path
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanJob:
+    """What to plan: the arguments of :func:`plan_task`, and where to write the results.
+
+    Attributes:
+        task: the planning task (``rrc``, ``shepherd``, ``fetch``).
+        model: ``oracle``, ``random`` (random actions) or a checkpoint path.
+        planner: optimizer name (``icem``, ``cem``, ``random_shooting``, ``random``).
+        episodes: number of episodes; episode ``i`` uses env seed ``seed * 1000 + i``.
+        seed: base seed.
+        population: candidates per iteration (None: the task's, 256 or Fetch's 40).
+        horizon: planning horizon (None: the task's).
+        iterations: optimizer iterations (None: 3).
+        elites: number of elites (None: 10).
+        label: name of the model in tables (None: its model type or keyword).
+        json: write the results JSON here.
+        rerun: write a Rerun recording of every episode to this ``.rrd`` file.
+    """
+
+    task: str
+    model: str | Path
+    planner: str = "icem"
+    episodes: int = 20
+    seed: int = 0
+    population: int | None = None
+    horizon: int | None = None
+    iterations: int | None = None
+    elites: int | None = None
+    label: str | None = None
+    json: str | Path | None = None
+    rerun: str | Path | None = None
+
+
+def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[str, Any]:
+    """Runs :func:`plan_task` for the job and writes ``job.json``; returns the results dict.
+
+    Args:
+        job: what to plan.
+        on_episode: called with each ``EpisodeRecord`` (``success``, ``steps``, ...).
+    """
+    results = plan_task(
+        job.task, str(job.model), planner=job.planner, episodes=job.episodes, seed=job.seed,
+        population=job.population, horizon=job.horizon, iterations=job.iterations,
+        elites=job.elites, rerun=job.rerun, on_episode=on_episode, label=job.label,
+    )  # fmt: skip
+    if job.json:
+        logger.info("results written to %s", write_json(results, job.json))
+    return results

@@ -84,9 +84,7 @@ built-in defaults < ``[settings]`` < the variant < ``--epochs``/``--schedule``/
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import dataclasses
 import importlib.util
 import logging
 import os
@@ -99,28 +97,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from jobs.argtypes import count, names, positive_int
 from jobs.grid import (
     Cell,
     SweepError,
     SweepSpec,
     expand_grid,
-    load_sweep_file,
-    parse_path_map,
-    parse_seeds,
-    parse_setting,
 )
 
 logger = logging.getLogger("gatelord.sweep")
 
 __all__ = [
     "SweepResult",
-    "add_sweep_parser",
-    "cmd_sweep",
     "default_backend",
     "format_summary",
     "run_sweep",
-    "spec_from_args",
+    "sweep_command",
 ]
 
 Runner = Callable[[Cell, Path], dict[str, Any]]
@@ -497,192 +488,27 @@ def format_summary(result: SweepResult, out: str | Path) -> str:
     return "\n".join(lines)
 
 
-# --- command line ---------------------------------------------------------------------------
-_HELP_DESCRIPTION = """\
-Run a grid of tasks x model types x seeds x named variants. Every cell trains a
-world model, evaluates it and (with --plan-episodes) plans with it, into
-OUT/TASK-MODEL-VARIANT-sSEED/ (log: OUT/logs/NAME.log). A rerun skips finished
-cells, redoes cells whose settings changed (only the stages that changed) or
-whose files are partial, and resumes an interrupted training (such cells run
-first); Ctrl-C or SIGTERM stops cleanly. Cells run as Ray tasks (one CPU each; a cell whose
-worker dies is retried) or one after another in this process. At the end the
-evaluation and planning tables are written to OUT/tables (again: `gatelord table
-OUT`)."""
+# --- the command ---------------------------------------------------------------------------
+def sweep_command(spec: SweepSpec, *, dry_run: bool = False, tables: bool = True) -> int:
+    """``gatelord sweep`` on a grid: runs it and prints the summary (and the tables).
 
-_HELP_EPILOG = """\
-examples:
-  gatelord sweep --tasks rrc --models gatelord,gru --seeds 0,1 --data data/rrc-time \\
-      --gen-data data/rrc-random --out runs/sweeps/demo --epochs 20 --plan-episodes 5
-  gatelord sweep --config sweeps/smoke.toml --backend local
-  gatelord sweep --config sweeps/smoke.toml --dry-run    # cells and their state
+    Args:
+        spec: the grid and its run options (``spec.run``: backend, workers, address, retries).
+        dry_run: only list the cells and their state (done/stale/partial/new).
+        tables: write and print ``OUT/tables`` at the end (unless interrupted).
 
-on a Ray cluster (project installed and data + OUT at the same paths on every machine):
-  ray start --head --port 6379 --num-cpus 16 --disable-usage-stats   # head machine
-  ray start --address HEAD_IP:6379 --num-cpus 16                      # every other one
-  gatelord sweep --config sweeps/smoke.toml --address HEAD_IP:6379
+    Returns:
+        The exit code: 0 all done, 1 some failed, 130 after Ctrl-C, 143 after SIGTERM.
 
-TOML file (--config; the command line overrides it):
-  [grid]      tasks = ["rrc"], models = ["gatelord", "gru"], seeds = "0-4", out = "DIR"
-  [data]      rrc = "data/rrc-time"        (dataset per task; [gen_data] likewise)
-  [settings]  every cell: epochs = 300, plan_episodes = 5, lr = 0.005, ...
-  [variants.NAME]  settings of one named variant, e.g. gate = "sigmoid"; optional
-              models = [...] / tasks = [...] restrict it to part of the grid
-  [run]       backend, workers, address, retries
-
-setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
-gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
-lr, gate_lambda, p_min, ss_decay, batch_size, eval_every, ...), schedule, no_init,
-no_output_gate, gate_noise, data, gen_data, train_size, val_size, eval_size,
-plan_episodes, plan_seed, planner, population, horizon, iterations, elites.
-The full description: jobs/sweep.py (module docstring)."""
-
-
-def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Adds the ``sweep`` subcommand to ``parser.add_subparsers()`` (func: :func:`cmd_sweep`)."""
-    p = subparsers.add_parser(
-        "sweep",
-        help="run a grid of train -> evaluate -> plan cells (locally or on Ray)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=_HELP_DESCRIPTION,
-        epilog=_HELP_EPILOG,
-    )
-    grid = p.add_argument_group("grid")
-    grid.add_argument(
-        "--config",
-        type=Path,
-        default=None,
-        metavar="FILE.toml",
-        help="grid file (sweeps/*.toml); the options below override it",
-    )
-    grid.add_argument("--tasks", type=names, default=None, help="comma-separated: rrc,shepherd")
-    grid.add_argument(
-        "--models",
-        type=names,
-        default=None,
-        help="comma-separated model types: gatelord,lstm,gru,elman,crnn",
-    )
-    grid.add_argument("--seeds", default=None, help="seeds: 0,1,2 or 0-19")
-    grid.add_argument(
-        "--variants",
-        type=names,
-        default=None,
-        help="run only these variants of the --config file (comma-separated)",
-    )
-    grid.add_argument(
-        "--data",
-        action="append",
-        default=[],
-        metavar="[TASK=]DIR",
-        help="dataset folder (train/val/test); TASK=DIR for one task of several; repeatable",
-    )
-    grid.add_argument(
-        "--gen-data",
-        action="append",
-        default=[],
-        metavar="[TASK=]DIR",
-        help="generalisation dataset (val: gen MSE in training; test: evaluated)",
-    )
-    grid.add_argument("--out", type=Path, default=None, help="sweep folder")
-    settings = p.add_argument_group("settings (override the file's, variants included)")
-    settings.add_argument("--epochs", type=positive_int, default=None, help="training epochs")
-    settings.add_argument(
-        "--schedule",
-        choices=("short", "paper", "gap", "plan"),
-        default=None,
-        help="training schedule (see `gatelord train --help`)",
-    )
-    settings.add_argument(
-        "--plan-episodes",
-        type=count,
-        default=None,
-        metavar="K",
-        help="plan K episodes with every trained model (default 0: no planning)",
-    )
-    settings.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any setting key (e.g. lr=0.001, gate=sigmoid, no_init=true, eval_size=500)",
-    )
-    run = p.add_argument_group("run")
-    run.add_argument(
-        "--backend",
-        choices=("ray", "local"),
-        default=None,
-        help="ray (default when installed) or local (one cell after another)",
-    )
-    run.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="CPUs of the local Ray cluster = cells at once (default: all cores)",
-    )
-    run.add_argument(
-        "--address",
-        default=None,
-        help="join a running Ray cluster (`ray start --head`), e.g. HOST:6379",
-    )
-    run.add_argument(
-        "--retries",
-        type=count,
-        default=None,
-        help="Ray retries of a cell whose worker died (default 2)",
-    )
-    run.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="list the cells and their state (done/stale/partial/new); run nothing",
-    )
-    run.add_argument("--no-tables", action="store_true", help="do not write OUT/tables at the end")
-    p.set_defaults(func=cmd_sweep)
-    return p
-
-
-def spec_from_args(args: argparse.Namespace) -> SweepSpec:
-    """The grid of ``--config`` (if any) with the command-line options on top."""
-    overrides: dict[str, Any] = dict(parse_setting(text) for text in args.set)
-    for key in ("epochs", "schedule", "plan_episodes"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
-    cli = SweepSpec(
-        tasks=args.tasks,
-        models=args.models,
-        seeds=parse_seeds(args.seeds) if args.seeds is not None else None,
-        data=parse_path_map(args.data, "--data"),
-        gen_data=parse_path_map(args.gen_data, "--gen-data"),
-        overrides=overrides,
-        out=str(args.out) if args.out is not None else None,
-        run={
-            "backend": args.backend,
-            "workers": args.workers,
-            "address": args.address,
-            "retries": args.retries,
-        },
-    )
-    spec = load_sweep_file(args.config).merged(cli) if args.config else cli
-    if args.variants:
-        if not spec.variants:
-            raise SweepError("--variants needs a --config file that defines [variants.NAME]")
-        unknown = [v for v in args.variants if v not in spec.variants]
-        if unknown:
-            raise SweepError(
-                f"--variants: unknown {', '.join(map(repr, unknown))}; the file defines "
-                f"{', '.join(spec.variants)}"
-            )
-        spec = dataclasses.replace(spec, variants={v: spec.variants[v] for v in args.variants})
-    return spec
-
-
-def cmd_sweep(args: argparse.Namespace) -> int:
-    """``gatelord sweep``: 0 all done, 1 some failed, 130 after Ctrl-C, 143 after SIGTERM."""
-    spec = spec_from_args(args)
+    Raises:
+        SweepError: no sweep folder, or a bad grid or backend option.
+    """
     if not spec.out:
         raise SweepError("no sweep folder: pass --out DIR (or [grid] out = ... in the TOML file)")
     cells = expand_grid(spec)
     out = Path(spec.out)
     run = spec.run
-    if args.dry_run:
+    if dry_run:
         from jobs.cell import cell_status
 
         states = [(cell, cell_status(cell, out)) for cell in cells]
@@ -693,8 +519,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     backend = run.get("backend") or default_backend()
     workers, address = run.get("workers"), run.get("address")
-    if backend == "local" and args.workers is None and args.address is None:
-        workers = address = None  # the file's Ray options do not apply to a local run
     result = run_sweep(
         cells,
         out,
@@ -705,16 +529,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         source=spec.source,
     )
     print(format_summary(result, out))
-    if not args.no_tables and not result.interrupted:
+    if tables and not result.interrupted:
         from jobs.aggregate import sweep_tables
 
         try:
-            tables = sweep_tables(out)
+            written = sweep_tables(out)
         except SweepError as err:
             logger.warning("no tables: %s", err)
         else:
-            print(tables.markdown, end="")
-            for path in tables.written.values():
+            print(written.markdown, end="")
+            for path in written.written.values():
                 logger.info("wrote %s", path)
     if result.interrupted:
         return 143 if result.stopped_by == "SIGTERM" else 130

@@ -4,9 +4,9 @@ import argparse
 import os
 from pathlib import Path
 
+from cli import _add_sweep_parser, _sweep_spec
 from jobs.cell import run_cell
 from jobs.grid import SweepSpec, expand_grid
-from jobs.sweep import add_sweep_parser, spec_from_args
 
 # cells of a few seconds: 1 epoch on 64 sequences, a tiny planner
 FAST = {"epochs": 1, "population": 16, "horizon": 5, "iterations": 1, "elites": 4}
@@ -16,12 +16,12 @@ def parse(argv):
     """``gatelord sweep ARGV`` parsed as cli.py would (a sub-parser of a main parser)."""
     parser = argparse.ArgumentParser(prog="gatelord")
     sub = parser.add_subparsers(dest="command", required=True)
-    add_sweep_parser(sub)
+    _add_sweep_parser(sub)
     return parser.parse_args(["sweep", *argv])
 
 
 def spec_of(argv):
-    return spec_from_args(parse(argv))
+    return _sweep_spec(parse(argv))
 
 
 def make_cells(data, models=("gatelord",), seeds=(0,), **settings):
