@@ -268,7 +268,14 @@ _FETCH_FLAGS = (  # (flag, dest): the options of ``generate --task fetch`` only
 def _generate_options(args: argparse.Namespace) -> dict[str, Any]:
     """The world's own generator options from the flags; flags of other worlds are errors."""
     world = get_world(args.task)
+
+    def check_dataset() -> None:
+        if args.dataset is not None and args.dataset not in world.datasets:
+            raise UserError(f"--dataset for {args.task} must be one of {tuple(world.datasets)}, "
+                            f"got {args.dataset!r}")  # fmt: skip
+
     if args.task == "fetch":
+        check_dataset()
         if args.steps is not None:
             from environments.fetch_data import EPISODE_STEPS
 
@@ -289,9 +296,7 @@ def _generate_options(args: argparse.Namespace) -> dict[str, Any]:
             )
         options = {"steps": args.steps, "threads": args.sim_threads}
         return {key: value for key, value in options.items() if value is not None}
-    if args.dataset is not None and args.dataset not in world.datasets:
-        raise UserError(f"--dataset for {args.task} must be one of {tuple(world.datasets)}, "
-                        f"got {args.dataset!r}")  # fmt: skip
+    check_dataset()
     options = {"steps": args.steps}
     if args.constant_speed:
         options["constant_speed"] = True
@@ -671,7 +676,7 @@ def _add_refine_parser(sub: Any) -> None:
     p = sub.add_parser(
         "refine",
         help="fine-tune a world model on the situations its planner visits",
-        description="Beyond the paper (issue 9; jobs/refine.py): per round, plan --episodes "
+        description="Beyond the paper (jobs/refine.py): per round, plan --episodes "
         "episodes with the current model, replay at every step the executed actions followed "
         "by the best plan and --elites elites on the ground truth from the episode's start "
         "(the data's thresholds), and fine-tune the model for --epochs epochs on the base "

@@ -100,9 +100,9 @@ def generate(job: GenerateJob, progress: Progress | None = None) -> dict[str, An
     from environments.datasets import SPLITS, load_meta
 
     world = get_world(job.world)
-    world.dataset(job.dataset)  # names the kinds for an unknown one
+    kind = world.dataset(job.dataset)  # names the kinds for an unknown one
     dataset, label = job.dataset or world.default_dataset, job.label
-    logger.info("generating %s sizes=%s into %s", label, job.sizes, job.out)
+    logger.info("generating %s sizes=%s into %s", label, job.sizes or kind.sizes, job.out)
     start = time.perf_counter()
     made = _load(world.generator)(
         job.out, dataset=job.dataset, sizes=job.sizes, seed=job.seed, progress=progress,

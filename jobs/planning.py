@@ -1,8 +1,9 @@
 """Planning jobs: a task + a model (oracle, random or a checkpoint) + an optimizer -> results.
 
-:func:`plan_task` is what ``gatelord plan`` runs; it returns the results dict of DESIGN.md 3.3
-(schema version, task, model, checkpoint hash, seeds, per-episode records, success rate with a
-95% Wilson interval, ms per planning step) that ``gatelord table`` aggregates.
+:func:`plan` (a :class:`PlanJob`) is what ``gatelord plan`` and a sweep cell's plan stage run:
+:func:`plan_task` and, if asked, the results written as JSON. The results dict (schema version,
+task, model, checkpoint hash, seeds, per-episode records, success rate with a 95% Wilson
+interval, ms per planning step) is what ``gatelord table`` aggregates.
 """
 
 from __future__ import annotations
