@@ -334,6 +334,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 # --- train ----------------------------------------------------------------------------------
 def _add_train_parser(sub: Any) -> None:
+    from world_models.config import GATE_TYPES
+
     p = sub.add_parser(
         "train",
         help="train a world model",
@@ -389,7 +391,7 @@ def _add_train_parser(sub: Any) -> None:
         default=None,
         help="fused (default) or the per-step reference path",
     )
-    p.add_argument("--gate", choices=("retanh", "sigmoid", "heaviside"), default=None)
+    p.add_argument("--gate", choices=GATE_TYPES, default=None)
     p.add_argument(
         "--layers",
         type=int,
