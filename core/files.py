@@ -24,6 +24,7 @@ __all__ = [
     "read_json",
     "settings_hash",
     "write_json",
+    "write_npz",
 ]
 
 TMP_MARK = ".tmp-"
@@ -62,6 +63,17 @@ def write_json(path: str | Path, value: Any, *, indent: int | None = 2) -> Path:
     """Writes ``value`` as JSON atomically (see :func:`atomic_write`)."""
     text = json.dumps(value, indent=indent)
     return atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def write_npz(path: str | Path, arrays: dict[str, Any]) -> Path:
+    """Writes ``arrays`` as an uncompressed ``.npz`` atomically (see :func:`atomic_write`)."""
+    import numpy as np
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:  # a handle: np.savez would append ".npz" to a name
+            np.savez(handle, **arrays)
+
+    return atomic_write(path, write)
 
 
 def read_json(path: str | Path) -> dict[str, Any] | None:

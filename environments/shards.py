@@ -9,9 +9,9 @@ result holds ``seconds`` (compute time, a 0-d array) next to the data.
 
 Resume rules (:class:`ShardStore`, folder ``FOLDER`` with ``manifest.json``):
 
-- Every file is written atomically: into ``.<name>.tmp-<pid>`` beside it, flushed and fsynced,
-  then ``os.replace``-d. A killed run leaves at most such temp files; opening the store removes
-  them (with a warning).
+- Every file is written atomically (:func:`core.files.atomic_write`): into
+  ``.<name>.tmp-<random>`` beside it, flushed and fsynced, then ``os.replace``-d. A killed run
+  leaves at most such temp files; opening the store removes them (with a warning).
 - A shard's manifest entry (settings hash, first seed, count, sha256, seconds) is dropped before
   its file is rewritten and added after the file is complete, so an entry never vouches for a
   file that is not whole.
@@ -40,16 +40,17 @@ Symbols: E = episodes of a shard.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+
+from core.cluster import start_ray
+from core.files import atomic_write, file_sha256, write_json, write_npz
 
 logger = logging.getLogger(__name__)
 
@@ -83,41 +84,8 @@ class ShardKey(Protocol):
 
 
 # --- files ---------------------------------------------------------------------------------
-def sha256(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write ``path`` through ``write(tmp)`` into a temp file beside it, then ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` as an uncompressed ``.npz`` atomically (fsynced before the replace)."""
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-
-    atomic_write(path, write)
-
-
-def write_json(path: Path, value: dict) -> None:
-    """Write ``value`` as indented JSON atomically."""
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(value, indent=2)))
+sha256 = file_sha256
+"""Hex sha256 of a file's bytes (:func:`core.files.file_sha256`)."""
 
 
 class ShardStore:
@@ -261,22 +229,10 @@ class RayExecutor:
     """
 
     def __init__(self, work: Work, workers: int, address: str | None):
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        self.started = start_ray(workers, address)
         import ray
 
         self.ray, self.work = ray, work
-        self.started = not ray.is_initialized()
-        if self.started:
-            env_vars = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-            env_vars |= {"RAY_USAGE_STATS_ENABLED": "0", "MUJOCO_GL": "egl"}
-            kwargs = {"address": address} if address else {"num_cpus": workers}
-            ray.init(
-                include_dashboard=False,
-                log_to_driver=False,
-                logging_level=logging.WARNING,
-                runtime_env={"env_vars": env_vars},
-                **kwargs,
-            )
         cpus = int(ray.cluster_resources().get("CPU", workers))
         self.capacity = 2 * max(1, cpus if address else workers)
         self.task = ray.remote(num_cpus=1, max_retries=1)(_single_threaded)

@@ -126,7 +126,6 @@ __all__ = [
 Runner = Callable[[Cell, Path], dict[str, Any]]
 _SWEEP_FILE = "sweep.json"
 _FAILURES_FILE = "failures.json"
-_PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the folder that holds `jobs/`
 
 
 def default_backend() -> str:
@@ -204,35 +203,15 @@ class _RayBackend:
     """Runs the cells as Ray core tasks (one CPU each) on a local or a joined cluster."""
 
     def __init__(self, runner: Runner, out: Path, workers: int, address: str | None, retries: int):
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        from core.cluster import start_ray
+
+        try:
+            self.started = start_ray(workers, address)
+        except ConnectionError as err:
+            raise SweepError(f"--address {address}: cannot join the Ray cluster ({err})") from None
         import ray
 
         self.ray, self.runner, self.out = ray, runner, str(out)
-        self.started = not ray.is_initialized()
-        if self.started:
-            path = os.pathsep.join(
-                p for p in (str(_PROJECT_ROOT), os.environ.get("PYTHONPATH")) if p
-            )
-            env_vars = {
-                "OMP_NUM_THREADS": "1",
-                "MKL_NUM_THREADS": "1",
-                "RAY_USAGE_STATS_ENABLED": "0",
-                "RERUN_DISABLE_ANALYTICS": "1",
-                "PYTHONPATH": path,
-            }
-            kwargs: dict[str, Any] = {"address": address} if address else {"num_cpus": workers}
-            try:
-                ray.init(
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    logging_level=logging.WARNING,
-                    runtime_env={"env_vars": env_vars},
-                    **kwargs,
-                )
-            except ConnectionError as err:
-                raise SweepError(
-                    f"--address {address}: cannot join the Ray cluster ({err})"
-                ) from None
         self.capacity = max(1, int(ray.cluster_resources().get("CPU", workers)))
         self.task = ray.remote(num_cpus=1, max_retries=retries)(_ray_entry)
         self.refs: dict[Any, Cell] = {}
