@@ -27,10 +27,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import colorednoise
 import numpy as np
 import torch
 
+from core.noise import powerlaw_series
 from environments import robot_remote_control as rrc
 from environments import shepherd as shp
 from environments._geometry import clip_box_torch
@@ -359,8 +359,7 @@ class ReleasedPolicy:
 def _colored_actions(beta: float, c: int, steps: int, g: torch.Generator) -> torch.Tensor:
     """``[C, T, 3]`` colored noise (1 / f**beta over time), std SHEPHERD_COLORED_STD, clipped."""
     rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=g)))
-    with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
-        noise = colorednoise.powerlaw_psd_gaussian(beta, size=(c, 3, steps), random_state=rng)
+    noise = powerlaw_series(beta, (c, 3, steps), rng)
     noise = torch.from_numpy(np.ascontiguousarray(noise.transpose(0, 2, 1))).float()
     return (SHEPHERD_COLORED_STD * noise).clamp(-1.0, 1.0)
 

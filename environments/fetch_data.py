@@ -69,9 +69,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import colorednoise
 import numpy as np
 
+from core.noise import powerlaw_series
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
 from environments.fetch_minari import export_minari
@@ -342,9 +342,7 @@ class FastFetchStep:
 
 def colored_noise(rng: np.random.Generator, steps: int = EPISODE_STEPS) -> np.ndarray:
     """``[T, 4]`` unit-variance colored noise, power 1 / f**NOISE_BETA along time."""
-    with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
-        noise = colorednoise.powerlaw_psd_gaussian(NOISE_BETA, (ACT_DIM, steps), random_state=rng)
-    return np.ascontiguousarray(noise.T)
+    return np.ascontiguousarray(powerlaw_series(NOISE_BETA, (ACT_DIM, steps), rng).T)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from planner.noise import NOISE_BACKENDS, colored_noise
+from core.noise import NOISE_BACKENDS, colored_noise
 
 
 def _gen(seed=0):
@@ -86,3 +86,43 @@ def test_validation(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         colored_noise(**args)
+
+
+def _library(beta, size, rng):
+    import colorednoise
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return colorednoise.powerlaw_psd_gaussian(beta, size=size, random_state=rng)
+
+
+def test_powerlaw_series_is_the_library_draw_bit_for_bit():
+    from core.noise import powerlaw_series
+
+    mine, ref = np.random.default_rng(11), np.random.default_rng(11)
+    got = powerlaw_series(3.0, (4, 3, 50), mine)
+    np.testing.assert_array_equal(got, _library(3.0, (4, 3, 50), ref))
+    assert mine.integers(1 << 62) == ref.integers(1 << 62)  # the same state afterwards
+
+
+def test_data_generators_keep_their_draws():
+    """Shepherd's colored actions and Fetch's exploration noise: the library's numbers."""
+    from environments import datasets as dsets
+    from environments import fetch_data as fd
+
+    rng = np.random.default_rng(3)
+    expected = np.ascontiguousarray(_library(fd.NOISE_BETA, (fd.ACT_DIM, 50), rng).T)
+    np.testing.assert_array_equal(fd.colored_noise(np.random.default_rng(3), 50), expected)
+
+    g = torch.Generator().manual_seed(4)
+    seed = int(torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(4)))
+    series = _library(2.5, (6, 3, 40), np.random.default_rng(seed))
+    series = torch.from_numpy(np.ascontiguousarray(series.transpose(0, 2, 1))).float()
+    expected = (dsets.SHEPHERD_COLORED_STD * series).clamp(-1.0, 1.0)
+    assert torch.equal(dsets._colored_actions(2.5, 6, 40, g), expected)
+
+
+def test_planner_re_exports_the_core_sampler():
+    import planner
+    import planner.noise
+
+    assert planner.noise.colored_noise is colored_noise is planner.colored_noise
