@@ -85,23 +85,29 @@ def read_json(path: str | Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
-def publish_folder(work: str | Path, final: str | Path) -> None:
+def publish_folder(work: str | Path, final: str | Path, *, trash: str | Path | None = None) -> None:
     """Moves the finished folder ``work`` to ``final`` (same file system), replacing it.
 
     An existing ``final`` is renamed aside first and removed after the move, so ``final`` is
     always either the old folder or the new one.
+
+    Args:
+        work: the complete folder.
+        final: where it goes.
+        trash: where the old ``final`` is put until it is removed (a crash in between leaves
+            it there); default ``.<name>.old-<pid>`` beside ``final``.
     """
     import shutil
 
     work, final = Path(work), Path(final)
-    trash = None
+    old = None
     if final.exists():
-        trash = final.with_name(f".{final.name}.old-{os.getpid()}")
-        shutil.rmtree(trash, ignore_errors=True)
-        os.replace(final, trash)
+        old = Path(trash) if trash else final.with_name(f".{final.name}.old-{os.getpid()}")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
     os.replace(work, final)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def file_sha256(path: str | Path) -> str:

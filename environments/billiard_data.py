@@ -162,7 +162,7 @@ def generate_billiard_dataset(config: BilliardDataConfig, out: str | Path,
         The dataset folder.
     """
     start = time.perf_counter()
-    with dsets.staged_folder(out) as tmp:
+    with dsets.staged_folder(out, "gatelord generate --task billiard") as tmp:
         stats = dsets.write_splits(
             tmp, config.sizes, config.seed,
             lambda size, seed, on: generate_split(config, size, seed, on),

@@ -16,7 +16,6 @@ Symbols: S = sequences, T = steps per sequence, C = candidates per chunk.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import math
@@ -30,6 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from core.files import publish_folder, settings_hash
+from core.locks import FolderLock
 from core.noise import powerlaw_series
 from environments import robot_remote_control as rrc
 from environments import shepherd as shp
@@ -152,7 +153,7 @@ def spec_hash(config: GenerateConfig) -> str:
                 released=[SHEPHERD_PARTS, SHEPHERD_CAGE_OFFSET, SHEPHERD_GRASP_FLIP_PROB,
                           SHEPHERD_BIAS_ON_PROB, SHEPHERD_OPEN_WINDOW, SHEPHERD_START_X,
                           SHEPHERD_START_Y])  # fmt: skip
-    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return settings_hash(spec, compact=False)
 
 
 # --- policies ---------------------------------------------------------------------------
@@ -495,34 +496,36 @@ def check_output(out: Path) -> None:
 
 
 @contextlib.contextmanager
-def staged_folder(out: str | Path) -> Iterator[Path]:
-    """Write a dataset folder atomically.
+def staged_folder(out: str | Path, purpose: str = "dataset generation") -> Iterator[Path]:
+    """Write a dataset folder atomically, one writer at a time.
 
-    Yields a hidden sibling to fill, then moves it to ``out`` (replacing an existing dataset
-    there) only if the block finishes; on any error or interrupt the partial folder is removed
-    and ``out`` is left as it was.
+    Locks ``out`` (:class:`~core.locks.FolderLock`, the sibling ``.NAME.lock``), yields a
+    hidden sibling to fill, then moves it to ``out`` (replacing an existing dataset there) only
+    if the block finishes; on any error or interrupt the partial folder is removed and ``out``
+    is left as it was. Partial folders that killed runs left are removed first.
+
+    Args:
+        out: the dataset folder.
+        purpose: what the lock says is writing the folder (shown to a refused writer).
 
     Raises:
         DatasetError: ``out`` is a file, a non-empty folder without a dataset, or not writable.
+        FolderLocked: another process is writing ``out``.
     """
     out = Path(out)
-    check_output(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        yield tmp
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
+    with FolderLock(out, purpose, sibling=True):
+        check_output(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        for old in out.parent.glob(f".{out.name}.partial-*"):  # killed runs' (we hold the lock)
             shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+        tmp.mkdir()
+        try:
+            yield tmp
+            publish_folder(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
 
 
 def write_splits(
@@ -575,7 +578,7 @@ def generate_dataset(
     Returns:
         The dataset folder.
     """
-    with staged_folder(out) as tmp:
+    with staged_folder(out, f"gatelord generate --task {config.task}") as tmp:
         stats = write_splits(
             tmp, config.sizes, config.seed,
             lambda size, seed, on: generate_split(config, size, seed, on),

@@ -58,8 +58,6 @@ Symbols: E = episodes, S = sequences, T = steps per sequence (50 or 25), B = bat
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import os
@@ -71,6 +69,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.files import settings_hash, write_json, write_npz
+from core.locks import FolderLock
 from core.noise import powerlaw_series
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
@@ -95,8 +95,6 @@ from environments.shards import (
     ShardStore,
     SplitQuota,
     fill_quotas,
-    write_json,
-    write_npz,
 )
 
 logger = logging.getLogger(__name__)
@@ -470,8 +468,7 @@ def _shard_settings(config: FetchDataConfig) -> tuple[str, dict]:
         "sources": source_fingerprints(config.sources),
         "versions": _versions(),
     }
-    text = json.dumps(spec, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16], spec
+    return settings_hash(spec, compact=False), spec
 
 
 @dataclass(frozen=True)
@@ -557,12 +554,21 @@ def generate_fetch_dataset(
     Raises:
         FetchDataError: bad output folder, a quota that ``max_episodes`` cannot fill, or a
             broken policy.
+        FolderLocked: another process is writing ``out`` (the lock is the sibling
+            ``.NAME.lock``, held for the whole run).
     """
     if backend not in ("local", "ray"):
         raise FetchDataError(f"backend must be 'local' or 'ray', got {backend!r}")
     if workers < 1:
         raise FetchDataError(f"workers must be >= 1, got {workers}")
     out = Path(out)
+    with FolderLock(out, "gatelord generate --task fetch", sibling=True):
+        return _generate_locked(config, out, backend, workers, address, progress, keep_shards,
+                                minari)  # fmt: skip
+
+
+def _generate_locked(config, out, backend, workers, address, progress, keep_shards, minari):
+    """:func:`generate_fetch_dataset` once ``out`` is locked."""
     _check_folder(out)
     for tmp in out.glob(".*.tmp-*"):
         tmp.unlink()
@@ -712,7 +718,7 @@ def _dataset_hash(config: FetchDataConfig, settings: str) -> str:
         "thresholds": list(_THRESHOLDS.values()),
         "window": [WINDOW_STEPS, GRASP_STEP.get(config.dataset)],
     }
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+    return settings_hash(spec, compact=False)
 
 
 def _check_folder(out: Path) -> None:

@@ -36,13 +36,10 @@ One sweep at a time per output folder: two drivers on one folder would share par
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import logging
 import os
 import shutil
 import socket
-import tempfile
 import time
 import traceback
 import uuid
@@ -50,6 +47,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from core.files import file_sha256, publish_folder, read_json, write_json
 from jobs.grid import Cell
 
 logger = logging.getLogger(__name__)
@@ -91,35 +89,8 @@ def log_path(out: str | Path, cell: Cell) -> Path:
     return Path(out) / "logs" / f"{cell.name}.log"
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def write_json_atomic(path: Path, value: Any) -> None:
-    """Writes JSON atomically: temp file in the folder, fsync, rename."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(value, handle, indent=2)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are shared (cluster, other users)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return value if isinstance(value, dict) else None
+write_json_atomic = write_json
+"""JSON written atomically, readable by all (:func:`core.files.write_json`)."""
 
 
 def read_record(folder: str | Path) -> dict[str, Any] | None:
@@ -136,7 +107,8 @@ def _stage_ok(folder: Path, stage: dict[str, Any] | None, expected: str | None) 
         return False
     files = stage.get("files") or {}
     return bool(files) and all(
-        (folder / name).is_file() and _sha256(folder / name) == sha for name, sha in files.items()
+        (folder / name).is_file() and file_sha256(folder / name) == sha
+        for name, sha in files.items()
     )
 
 
@@ -307,7 +279,7 @@ def _prepare(cell: Cell, out: Path, hashes: dict[str, str | None]) -> tuple[Path
     if state is None:
         state = {"train_hash": hashes["train"], "attempts": 0, "stages": {}}
     state["attempts"] = int(state.get("attempts", 0)) + 1
-    write_json_atomic(work / _STAGES_FILE, state)
+    write_json(work / _STAGES_FILE, state)
     return work, state["attempts"]
 
 
@@ -335,7 +307,7 @@ def _run_stages(
 
     def save() -> None:
         state["stages"] = stages
-        write_json_atomic(work / _STAGES_FILE, state)
+        write_json(work / _STAGES_FILE, state)
 
     save()
     runners = {"train": _train, "evaluate": _evaluate, "plan": _plan}
@@ -357,7 +329,7 @@ def _run_stages(
         t0 = time.perf_counter()
         logger.info("stage %s: starting", name)
         info = run(cell, work, final, on_progress)
-        files = {file: _sha256(work / file) for file in STAGE_FILES[name]}
+        files = {file: file_sha256(work / file) for file in STAGE_FILES[name]}
         seconds = time.perf_counter() - t0
         stages[name] = {"hash": hashes[name], "files": files, "seconds": seconds, **info}
         save()
@@ -382,7 +354,7 @@ def _run_stages(
         "attempts": state.get("attempts"),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    write_json_atomic(work / CELL_FILE, record)  # the done-record, last
+    write_json(work / CELL_FILE, record)  # the done-record, last
     (work / _STAGES_FILE).unlink(missing_ok=True)
     return record
 
@@ -395,13 +367,7 @@ def _summary(stages: dict[str, Any]) -> dict[str, Any]:
 
 def _publish(work: Path, final: Path) -> None:
     """Moves the complete partial folder to ``final`` (an older ``final`` is moved away)."""
-    trash = None
-    if final.exists():
-        trash = work.parent / f"{final.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(final, trash)
-    os.replace(work, final)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    publish_folder(work, final, trash=work.parent / f"{final.name}.old-{uuid.uuid4().hex[:8]}")
 
 
 # --- stages -------------------------------------------------------------------------------
@@ -509,5 +475,5 @@ def _plan(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
     results = plan_task(cell.task, str(work / "model.pt"), **options)
     results["checkpoint"] = str(final / "model.pt")
     results["sweep_cell"] = {"name": cell.name, "variant": cell.variant, "label": cell.label}
-    write_json_atomic(work / "plan.json", results)
+    write_json(work / "plan.json", results)
     return {"success_rate": results["success_rate"], "ms_per_step": results.get("ms_per_step")}

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import hashlib
-import json
 import re
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -28,6 +26,8 @@ from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Any
+
+from core.files import settings_hash
 
 __all__ = [
     "DEFAULT_VARIANT",
@@ -367,12 +367,6 @@ def _variant(name: str, table: Mapping[str, Any], where: str) -> dict[str, Any]:
         {k: v for k, v in table.items() if k not in _VARIANT_GRID_KEYS}, where
     )
     return {**settings, **{k: tuple(v) for k, v in restrict.items()}}
-
-
-def settings_hash(value: Any) -> str:
-    """Short SHA-256 of a JSON-able value (keys sorted): the identity of a cell's settings."""
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _dataset_identity(folder: str, task: str, where: str) -> dict[str, Any]:

@@ -7,10 +7,7 @@
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,10 +15,11 @@ from typing import Any
 
 import torch
 
+from core import files
+from core.files import file_sha256
 from environments.oracle import make_oracle
 from planner import OPTIMIZERS, make_optimizer, run_episode, summarize
 from tasks.base import Task, get_task
-from world_models.evaluate import file_sha256
 
 logger = logging.getLogger(__name__)
 
@@ -197,11 +195,5 @@ def plan_task(
 
 
 def write_json(results: dict[str, Any], path: str | Path) -> Path:
-    """Write results JSON atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(results, f, indent=2)
-    os.replace(tmp, path)
-    return path
+    """Write results JSON atomically (:func:`core.files.write_json`)."""
+    return files.write_json(path, results)

@@ -49,14 +49,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from core.files import atomic_write, file_sha256, write_npz
 from environments.datasets import TASKS, load_dataset, replay
-from environments.shards import atomic_write, write_npz
 from jobs.planning import build_optimizer, planner_overrides, write_json
 from planner import run_episode
 from tasks.base import get_task
 from world_models.checkpoint import load_checkpoint
 from world_models.data import SequenceData
-from world_models.evaluate import file_sha256
 from world_models.train import TrainConfig, default_train_config, is_complete, resume_path, train
 
 logger = logging.getLogger(__name__)

@@ -298,7 +298,7 @@ def _sigterm_stops_cleanly():
 
 def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
     """``OUT/sweep.json``: every cell ever run here with its current settings hash."""
-    from jobs.cell import read_json, write_json_atomic
+    from core.files import read_json, write_json
 
     path = out / _SWEEP_FILE
     record = read_json(path) or {}
@@ -313,7 +313,7 @@ def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
         "variants": list(dict.fromkeys([*record.get("variants", []), *(c.variant for c in cells)])),
         "cells": known,
     }
-    write_json_atomic(path, record)
+    write_json(path, record)
 
 
 def run_sweep(
@@ -352,7 +352,8 @@ def run_sweep(
     """
     from tqdm import tqdm
 
-    from jobs.cell import cell_status, log_path, run_cell, write_json_atomic
+    from core.files import write_json
+    from jobs.cell import cell_status, log_path, run_cell
 
     if backend not in ("local", "ray"):
         raise SweepError(f"--backend must be 'local' or 'ray', got {backend!r}")
@@ -439,7 +440,7 @@ def run_sweep(
         (out / ".partial").rmdir()  # only when empty
     failures = out / _FAILURES_FILE
     if result.failed:
-        write_json_atomic(failures, {"failed": result.failed})
+        write_json(failures, {"failed": result.failed})
     else:
         failures.unlink(missing_ok=True)
     return result

@@ -3,7 +3,8 @@
 The dict holds ``format_version``, ``model_type``, ``config`` (JSON-able values of
 :class:`~world_models.config.ModelConfig`), ``task``, ``obs_dim``, ``act_dim``, ``state_dict``,
 ``summary`` (training summary: epochs, seed, final MSEs, ...) and ``extra``. It is written
-atomically (temporary file in the same folder, fsync, ``os.replace``) and read only with
+atomically (:func:`core.files.atomic_write`: temporary file in the same folder, fsync,
+``os.replace``) and read only with
 ``torch.load(..., weights_only=True)``, so no code in a file ever runs; a file that would need
 pickled code is refused. Every failure raises :class:`CheckpointError` with a one-line message
 that names the file.
@@ -14,12 +15,12 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from core.files import atomic_write
 from world_models.config import ModelConfig
 from world_models.model import WorldModel, build_model
 
@@ -53,7 +54,7 @@ def save_checkpoint(path: str | os.PathLike, model: WorldModel, *, task: str, su
     """Writes ``model`` and its metadata to ``path`` atomically.
 
     Args:
-        path: destination ``.pt`` file; its folder must exist.
+        path: destination ``.pt`` file; its folder is created if missing.
         model: the trained :class:`~world_models.model.WorldModel`.
         task: the task the model was trained for ("rrc", "shepherd", ...).
         summary: JSON-able training summary (epochs, seed, final val/test MSE, ...).
@@ -80,20 +81,14 @@ def save_checkpoint(path: str | os.PathLike, model: WorldModel, *, task: str, su
         "summary": _json_able("summary", dict(summary)),
         "extra": _json_able("extra", dict(extra or {})),
     }
-    tmp_name = None
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:  # a handle: a file name would become the zip's prefix
+            torch.save(payload, handle)
+
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-        tmp_name = None
+        atomic_write(path, write)
     except OSError as error:
         raise CheckpointError(f"save_checkpoint: cannot write {path}: {_one_line(error)}") from None
-    finally:
-        if tmp_name is not None and os.path.exists(tmp_name):
-            os.unlink(tmp_name)
     return path
 
 

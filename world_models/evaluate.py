@@ -13,7 +13,6 @@ D = obs_dim, L = latent_dim. Input t is (o_t, a_t); its prediction is o_{t+1}.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -21,6 +20,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
+from core.files import file_sha256
 from world_models.data import SequenceData
 
 __all__ = [
@@ -32,6 +32,7 @@ __all__ = [
     "autoregressive_scores",
     "error_by_event_offset",
     "evaluate_model",
+    "file_sha256",
     "gate_event_table",
     "predict",
     "relative_latents",
@@ -332,15 +333,6 @@ def _latent_stats(latent: Tensor, latent0: Tensor | None) -> dict[str, Any]:
         "dims_changed_per_sequence": (per_seq > _LATENT_CHANGE_TOL).sum(dim=1).double().mean()
         .item(),
     }
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 hex digest of a file (recorded next to results)."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def evaluate_model(

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from environments.shards import atomic_write
+from core.files import atomic_write
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
 from world_models.data import SequenceData, iter_batches

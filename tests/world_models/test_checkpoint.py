@@ -162,3 +162,15 @@ def test_summary_must_be_json_able(tmp_path):
     with pytest.raises(CheckpointError, match="summary must hold only JSON-able values"):
         save_checkpoint(tmp_path / "m.pt", _model(), task="rrc", summary={"t": torch.zeros(1)})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_saved_bytes_do_not_depend_on_the_temporary_name(tmp_path, saved):
+    """Written through a handle: the zip's record prefix is torch's "archive", not a file name."""
+    import zipfile
+
+    path, model = saved
+    assert all(name.startswith("archive/") for name in zipfile.ZipFile(path).namelist())
+    again = save_checkpoint(tmp_path / "other.pt", model, task="rrc", summary=SUMMARY,
+                            extra={"dataset": "rrc-time"})  # fmt: skip
+    assert again.read_bytes() == path.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt", "other.pt"]
