@@ -513,9 +513,8 @@ def staged_folder(out: str | Path, purpose: str = "dataset generation") -> Itera
         FolderLocked: another process is writing ``out``.
     """
     out = Path(out)
+    check_output(out)
     with FolderLock(out, purpose, sibling=True):
-        check_output(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
         for old in out.parent.glob(f".{out.name}.partial-*"):  # killed runs' (we hold the lock)
             shutil.rmtree(old, ignore_errors=True)
         tmp = out.parent / f".{out.name}.partial-{os.getpid()}"

@@ -562,14 +562,14 @@ def generate_fetch_dataset(
     if workers < 1:
         raise FetchDataError(f"workers must be >= 1, got {workers}")
     out = Path(out)
+    _check_folder(out)
     with FolderLock(out, "gatelord generate --task fetch", sibling=True):
         return _generate_locked(config, out, backend, workers, address, progress, keep_shards,
                                 minari)  # fmt: skip
 
 
 def _generate_locked(config, out, backend, workers, address, progress, keep_shards, minari):
-    """:func:`generate_fetch_dataset` once ``out`` is locked."""
-    _check_folder(out)
+    """:func:`generate_fetch_dataset` once ``out`` is checked and locked."""
     for tmp in out.glob(".*.tmp-*"):
         tmp.unlink()
     settings, settings_spec = _shard_settings(config)
