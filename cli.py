@@ -14,6 +14,7 @@ import os
 import sys
 from pathlib import Path
 
+from core.locks import FolderLocked
 from jobs.argtypes import count as _count
 from jobs.argtypes import names as _names
 from jobs.argtypes import positive_int as _positive_int
@@ -1038,11 +1039,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (UserError, ValueError, FileNotFoundError, PermissionError) as err:
+    except (UserError, ValueError, FileNotFoundError, PermissionError, FolderLocked) as err:
         if args.debug:
             raise
         print(f"gatelord {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        return getattr(err, "exit_code", 2)
 
 
 if __name__ == "__main__":

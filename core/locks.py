@@ -70,7 +70,7 @@ class FolderLocked(RuntimeError):
 
 def lock_path(folder: str | Path, *, sibling: bool = False) -> Path:
     """The lock file of ``folder``: ``FOLDER/.lock``, or ``.NAME.lock`` beside it."""
-    folder = Path(folder).expanduser().absolute()
+    folder = Path(folder).expanduser().resolve()
     return folder.parent / f".{folder.name}.lock" if sibling else folder / LOCK_NAME
 
 
@@ -113,7 +113,7 @@ class FolderLock:
     """
 
     def __init__(self, folder: str | Path, purpose: str, *, sibling: bool = False):
-        self.folder = Path(folder).expanduser().absolute()
+        self.folder = Path(folder).expanduser().resolve()
         self.purpose = purpose
         self.path = lock_path(self.folder, sibling=sibling)
 

@@ -30,7 +30,9 @@ Rules:
 * A folder ``OUT/NAME`` without ``cell.json``, or with a file missing or changed, is redone
   the same way.
 
-One sweep at a time per output folder: two drivers on one folder would share partial folders.
+One sweep at a time per output folder (two drivers would share partial folders): the sweep
+holds the folder's lock, :class:`core.locks.FolderLock`. :func:`reuse_cell` copies a cell that
+is done in another sweep folder (same hashes) in as a done cell.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ __all__ = [
     "log_path",
     "partial_dir",
     "read_record",
+    "reusable",
+    "reuse_cell",
     "run_cell",
 ]
 
@@ -141,6 +145,46 @@ def cell_status(cell: Cell, out: str | Path) -> str:
     if final.exists() or partial_dir(out, cell).exists():
         return "partial"
     return "new"
+
+
+def reusable(cell: Cell, sources: list[Path]) -> Path | None:
+    """The first of the sweep folders ``sources`` where ``cell`` is done, None if none is."""
+    hashes = cell.hashes()
+    return next((s for s in sources if _is_done(cell_dir(s, cell), hashes)), None)
+
+
+def reuse_cell(cell: Cell, out: str | Path, source: str | Path) -> bool:
+    """Copies ``cell``, done in the sweep folder ``source``, into ``out`` as a done cell.
+
+    The copy is made in ``OUT/.partial``, checked (settings hash, every file's SHA-256) and
+    published by a rename like a cell that ran here; an older ``OUT/NAME`` and an earlier
+    attempt's partial folder are replaced. Only finished cells are copied, never a partial one.
+
+    Returns:
+        Whether the cell was copied (False: not done in ``source``, or it changed while copied).
+    """
+    out, hashes = Path(out), cell.hashes()
+    src = cell_dir(source, cell)
+    if not _is_done(src, hashes):
+        return False
+    stage = out / ".partial" / f"{cell.name}.reuse-{uuid.uuid4().hex[:8]}"
+    stage.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        shutil.copytree(src, stage)
+        if not _is_done(stage, hashes):
+            logger.warning("cell %s changed in %s while it was copied; not reused", cell.name,
+                           source)  # fmt: skip
+            return False
+        trash = stage.parent / f"{cell.name}.old-{uuid.uuid4().hex[:8]}"
+        publish_folder(stage, cell_dir(out, cell), trash=trash)
+    except OSError as err:
+        logger.warning("cell %s: cannot copy it from %s (%s); it runs here", cell.name, source,
+                       err)  # fmt: skip
+        return False
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    shutil.rmtree(partial_dir(out, cell), ignore_errors=True)  # an attempt it supersedes
+    return True
 
 
 @contextlib.contextmanager

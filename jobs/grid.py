@@ -75,7 +75,7 @@ _ALIASES = {
 _MODEL_FIXED = ("model_type", "obs_dim", "act_dim")
 _TRAIN_FIXED = ("seed", "num_threads")
 _GRID_KEYS = ("tasks", "models", "seeds", "out")
-_RUN_KEYS = ("backend", "workers", "address", "retries")
+_RUN_KEYS = ("backend", "workers", "address", "retries", "reuse")
 _TOP_KEYS = ("grid", "data", "gen_data", "settings", "variants", "run")
 _VARIANT_GRID_KEYS = ("tasks", "models")
 
@@ -325,6 +325,11 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     bad = [k for k in run if k not in _RUN_KEYS]
     if bad:
         raise _unknown("key", bad, _RUN_KEYS, f"{path} [run]")
+    reuse = run.get("reuse")
+    if reuse is not None and not (
+        isinstance(reuse, list) and all(isinstance(v, str) for v in reuse)
+    ):
+        raise SweepError(f"{path} [run] reuse: expected a list of sweep folders, got {reuse!r}")
     tasks, models = grid.get("tasks"), grid.get("models")
     for name, value in (("tasks", tasks), ("models", models)):
         if value is not None and not (

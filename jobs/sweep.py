@@ -24,6 +24,11 @@ its resume file. Ctrl-C cancels the Ray tasks (their workers are killed), shuts 
 started here and exits with code 130; SIGTERM (``kill``, a cluster scheduler's stop, the end
 of a batch job's time) does the same and exits with 143. Rerun the same command to continue.
 
+One sweep per folder: ``OUT`` is locked while a sweep runs (``OUT/.lock``,
+:class:`core.locks.FolderLock`); a second sweep on it is refused (exit code 2) with one line
+naming the first (pid, host, start time). ``--reuse DIR`` (or ``[run] reuse``) copies the cells
+that are done in another sweep folder with the same settings hashes before the run.
+
 Ray: ``--workers N`` starts a local Ray with N worker CPUs (default: all cores) - no dashboard,
 no usage statistics, ``OMP_NUM_THREADS=1`` in the workers. ``--address`` joins a running
 cluster instead::
@@ -66,6 +71,7 @@ working directory; every table is optional, the command line fills or overrides 
     workers = 2
     address = "HEAD_IP:6379"
     retries = 2
+    reuse = ["runs/sweeps/tables23"]    # copy cells done there with the same settings hashes
 
 Setting keys (``[settings]``, ``[variants.NAME]``, ``--set KEY=VALUE``): every field of
 :class:`~world_models.config.ModelConfig` but the sizes of the task (``gate``,
@@ -94,11 +100,12 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from core.locks import FolderLock
 from jobs.argtypes import count, names, positive_int
 from jobs.grid import (
     Cell,
@@ -149,6 +156,9 @@ class SweepResult:
     """Ctrl-C or SIGTERM stopped the run; the cells left resume on a rerun."""
     stopped_by: str = ""
     """What stopped an interrupted run: ``"Ctrl-C"`` or ``"SIGTERM"``."""
+    reused: dict[str, int] = field(default_factory=dict)
+    """Cells copied from other sweep folders (``reuse``) before the run, per folder; they
+    are among the ``skipped`` ones."""
     seconds: float = 0.0
     """Wall time of the run."""
 
@@ -327,8 +337,12 @@ def run_sweep(
     runner: Runner | None = None,
     show_progress: bool | None = None,
     source: str = "",
+    reuse: Sequence[str | Path] = (),
 ) -> SweepResult:
     """Runs every cell that is not done, skips the done ones; never raises for a cell.
+
+    The sweep folder is locked while this runs (:class:`~core.locks.FolderLock`, ``OUT/.lock``):
+    a second sweep on it is refused with :class:`~core.locks.FolderLocked`.
 
     Args:
         cells: the grid (:func:`jobs.grid.expand_grid`).
@@ -341,6 +355,8 @@ def run_sweep(
             importable by Ray workers (tests pass wrappers that kill their worker).
         show_progress: tqdm bar on stderr (default: when stderr is a terminal).
         source: where the grid came from, recorded in ``OUT/sweep.json``.
+        reuse: other sweep folders: a cell not done here but done there with the same
+            settings hashes is copied in first (:func:`jobs.cell.reuse_cell`) and skipped.
 
     Returns:
         The :class:`SweepResult`; ``interrupted`` after Ctrl-C or SIGTERM (``stopped_by``
@@ -348,13 +364,10 @@ def run_sweep(
         written to ``OUT/failures.json``.
 
     Raises:
-        SweepError: bad backend options, or a Ray cluster that cannot be joined.
+        SweepError: bad backend options, a missing reuse folder, or a Ray cluster that cannot
+            be joined.
+        FolderLocked: another sweep is running on ``out``.
     """
-    from tqdm import tqdm
-
-    from core.files import write_json
-    from jobs.cell import cell_status, log_path, run_cell
-
     if backend not in ("local", "ray"):
         raise SweepError(f"--backend must be 'local' or 'ray', got {backend!r}")
     if backend == "local" and (address or (workers or 1) > 1):
@@ -365,10 +378,56 @@ def run_sweep(
     if len(set(cell_names)) != len(cell_names):
         raise SweepError("the grid holds a cell twice (variants with the same name?)")
     out = Path(out).expanduser().resolve()
+    sources = [Path(s).expanduser().resolve() for s in reuse]
+    for folder in sources:
+        if not folder.is_dir():
+            raise SweepError(f"--reuse {folder}: no such sweep folder")
     out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out, "gatelord sweep"):
+        return _run_locked(
+            cells, out, backend=backend, workers=workers, address=address, retries=retries,
+            runner=runner, show_progress=show_progress, source=source,
+            sources=[s for s in sources if s != out],
+        )  # fmt: skip
+
+
+def _reuse(cells: list[Cell], out: Path, sources: list[Path], result: SweepResult) -> None:
+    """Copies the cells done in one of ``sources`` but not in ``out`` (``result.reused``)."""
+    from jobs.cell import cell_status, reusable, reuse_cell
+
+    for cell in cells:
+        if not sources or cell_status(cell, out) == "done":
+            continue
+        source = reusable(cell, sources)
+        if source is not None and reuse_cell(cell, out, source):
+            result.reused[str(source)] = result.reused.get(str(source), 0) + 1
+    for source, n in result.reused.items():
+        logger.info("%d cells reused from %s", n, source)
+
+
+def _run_locked(
+    cells: list[Cell],
+    out: Path,
+    *,
+    backend: str,
+    workers: int | None,
+    address: str | None,
+    retries: int,
+    runner: Runner | None,
+    show_progress: bool | None,
+    source: str,
+    sources: list[Path],
+) -> SweepResult:
+    """:func:`run_sweep` once ``out`` is locked."""
+    from tqdm import tqdm
+
+    from core.files import write_json
+    from jobs.cell import cell_status, log_path, run_cell
+
     runner = runner or run_cell
     start = time.perf_counter()
     result = SweepResult(total=len(cells))
+    _reuse(cells, out, sources, result)
     todo, resumed = [], []
     for cell in cells:
         status = cell_status(cell, out)
@@ -459,6 +518,7 @@ def format_summary(result: SweepResult, out: str | Path) -> str:
         f"sweep {out}: {result.total} cells, {len(result.skipped)} done before, "
         f"{len(result.done)} finished now, {len(result.failed)} failed in {result.seconds:.1f} s"
     ]
+    lines.extend(f"{n} cells reused from {source}" for source, n in result.reused.items())
     retried = [o for o in result.done if (o.get("attempt") or 1) > 1]
     if retried:
         lines.append(
@@ -507,7 +567,7 @@ TOML file (--config; the command line overrides it):
   [settings]  every cell: epochs = 300, plan_episodes = 5, lr = 0.005, ...
   [variants.NAME]  settings of one named variant, e.g. gate = "sigmoid"; optional
               models = [...] / tasks = [...] restrict it to part of the grid
-  [run]       backend, workers, address, retries
+  [run]       backend, workers, address, retries, reuse = ["OTHER_SWEEP_DIR", ...]
 
 setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
 gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
@@ -610,6 +670,14 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="Ray retries of a cell whose worker died (default 2)",
     )
     run.add_argument(
+        "--reuse",
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="another sweep folder: cells done there with the same settings are copied in "
+        "instead of run (repeatable; replaces [run] reuse of the file)",
+    )
+    run.add_argument(
         "--dry-run",
         action="store_true",
         help="list the cells and their state (done/stale/partial/new); run nothing",
@@ -638,6 +706,7 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
             "workers": args.workers,
             "address": args.address,
             "retries": args.retries,
+            "reuse": args.reuse,
         },
     )
     spec = load_sweep_file(args.config).merged(cli) if args.config else cli
@@ -670,6 +739,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"{state:8s} {cell.name}")
         counts = {s: sum(st == s for _, st in states) for s in ("done", "stale", "partial", "new")}
         print(f"{len(cells)} cells: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+        if run.get("reuse"):
+            from jobs.cell import reusable
+
+            sources = [Path(s) for s in run["reuse"]]
+            n = sum(st != "done" and reusable(c, sources) is not None for c, st in states)
+            print(f"{n} of them would be reused from {', '.join(map(str, sources))}")
         return 0
     backend = run.get("backend") or default_backend()
     workers, address = run.get("workers"), run.get("address")
@@ -683,6 +758,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         address=address,
         retries=2 if run.get("retries") is None else int(run["retries"]),
         source=spec.source,
+        reuse=run.get("reuse") or (),
     )
     print(format_summary(result, out))
     if not args.no_tables and not result.interrupted:
