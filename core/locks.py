@@ -12,7 +12,8 @@ A lock file that is not locked was left by a process that ended without removing
 or on a machine that went down): it is taken over, with a warning that names the old holder
 and whether that process is gone. The lock file is removed on release; acquisition checks that
 the file it locked is still the one at the path, so a release racing with an acquisition never
-lets two writers in.
+lets two writers in. On a file system without ``flock`` the lock file is created with
+``O_EXCL`` instead and a holder's liveness is judged by its pid (same host only).
 
 Within one process the lock is re-entrant for the thread that holds it (a job that locks its
 folder may call another job that locks it too); another thread of the process is refused like
@@ -40,6 +41,7 @@ logger = logging.getLogger(__name__)
 LOCK_NAME = ".lock"
 """Name of the lock file inside a locked folder."""
 
+_NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
 _HELD: dict[Path, list[Any]] = {}  # lock file -> [fd, owning thread id, depth]
 _HELD_GUARD = threading.Lock()
 
@@ -163,6 +165,8 @@ class FolderLock:
                 os.close(fd)
                 if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise FolderLocked(self.folder, self._holder_when_refused()) from None
+                if err.errno in _NO_FLOCK:
+                    return self._exclusive_file()
                 raise
             try:
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
@@ -177,6 +181,32 @@ class FolderLock:
                 os.close(fd)
                 raise
             return fd
+
+    def _exclusive_file(self) -> int:
+        """Without ``flock`` (some network file systems): the lock file made with ``O_EXCL``.
+
+        An existing file is the holder's unless it names a process of this host that is gone
+        (then it is taken over); liveness of a holder on another host cannot be checked.
+        """
+        logger.warning("%s: the file system has no flock; locking by pid", self.path)
+        for _ in range(100):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                holder = self._holder_when_refused()
+                gone = holder.get("host") == socket.gethostname() and not _pid_alive(
+                    holder.get("pid")
+                )
+                if not holder or not gone:
+                    raise FolderLocked(self.folder, holder) from None
+                logger.warning("taking over the lock %s left by pid %s on %s (started %s), which "
+                               "is gone", self.path, holder.get("pid"), holder.get("host"),
+                               holder.get("started"))  # fmt: skip
+                self.path.unlink(missing_ok=True)
+                continue
+            self._take_over(fd)
+            return fd
+        raise FolderLocked(self.folder, _read_holder(self.path))
 
     def _holder_when_refused(self) -> dict[str, Any]:
         """The holder's record; it may be written just now, so a few short tries."""

@@ -129,3 +129,24 @@ def test_reentrant_in_the_holding_thread_only(tmp_path):
         assert len(errors) == 1 and f"pid {os.getpid()}" in str(errors[0])
         assert _try(tmp_path).returncode == 2
     assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_without_flock_the_pid_decides(tmp_path, monkeypatch, caplog):
+    import errno
+
+    import core.locks
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(core.locks.fcntl, "flock", no_flock)
+    alive = {"pid": os.getppid(), "host": socket.gethostname(), "started": "x", "purpose": "p"}
+    (tmp_path / LOCK_NAME).write_text(json.dumps(alive))
+    with pytest.raises(FolderLocked, match=f"pid {os.getppid()} "):
+        FolderLock(tmp_path, "me").acquire()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    (tmp_path / LOCK_NAME).write_text(json.dumps({**alive, "pid": int(dead.stdout)}))
+    with caplog.at_level(logging.WARNING, logger="core.locks"), FolderLock(tmp_path, "me"):
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+    assert "which is gone" in caplog.text and not (tmp_path / LOCK_NAME).exists()
