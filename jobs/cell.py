@@ -169,6 +169,8 @@ def reuse_cell(cell: Cell, out: str | Path, source: str | Path) -> bool:
         return False
     stage = out / ".partial" / f"{cell.name}.reuse-{uuid.uuid4().hex[:8]}"
     stage.parent.mkdir(parents=True, exist_ok=True)
+    for old in stage.parent.glob(f"{cell.name}.reuse-*"):  # a copy a killed run left
+        shutil.rmtree(old, ignore_errors=True)
     try:
         shutil.copytree(src, stage)
         if not _is_done(stage, hashes):
