@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from core.locks import FolderLocked
 from core.worlds import get_world, planning_world_names, world_names
 from jobs.argtypes import count as _count
 from jobs.argtypes import names as _names
@@ -847,7 +848,7 @@ TOML file (--config; the command line overrides it):
   [settings]  every cell: epochs = 300, plan_episodes = 5, lr = 0.005, ...
   [variants.NAME]  settings of one named variant, e.g. gate = "sigmoid"; optional
               models = [...] / tasks = [...] restrict it to part of the grid
-  [run]       backend, workers, address, retries
+  [run]       backend, workers, address, retries, reuse = ["OTHER_SWEEP_DIR", ...]
 
 setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
 gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
@@ -959,7 +960,14 @@ def _add_sweep_run_options(run: Any) -> None:
         default=None,
         help="Ray retries of a cell whose worker died (default 2)",
     )
-    # (cross-sweep reuse options of the run go here)
+    run.add_argument(
+        "--reuse",
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="another sweep folder: cells done there with the same settings are copied in "
+        "instead of run (repeatable; replaces [run] reuse of the file)",
+    )
     run.add_argument(
         "--dry-run",
         action="store_true",
@@ -998,6 +1006,7 @@ def _sweep_spec(args: argparse.Namespace):
             "workers": args.workers,
             "address": args.address,
             "retries": args.retries,
+            "reuse": args.reuse,
         },
     )
     spec = load_sweep_file(args.config).merged(cli) if args.config else cli
@@ -1091,11 +1100,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (UserError, ValueError, FileNotFoundError, PermissionError) as err:
+    except (UserError, ValueError, FileNotFoundError, PermissionError, FolderLocked) as err:
         if args.debug:
             raise
         print(f"gatelord {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        return getattr(err, "exit_code", 2)
 
 
 if __name__ == "__main__":

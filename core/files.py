@@ -24,6 +24,7 @@ __all__ = [
     "read_json",
     "settings_hash",
     "write_json",
+    "write_npz",
 ]
 
 TMP_MARK = ".tmp-"
@@ -64,6 +65,17 @@ def write_json(path: str | Path, value: Any, *, indent: int | None = 2) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
+def write_npz(path: str | Path, arrays: dict[str, Any]) -> Path:
+    """Writes ``arrays`` as an uncompressed ``.npz`` atomically (see :func:`atomic_write`)."""
+    import numpy as np
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:  # a handle: np.savez would append ".npz" to a name
+            np.savez(handle, **arrays)
+
+    return atomic_write(path, write)
+
+
 def read_json(path: str | Path) -> dict[str, Any] | None:
     """The JSON object in ``path``, or None if it is missing, unreadable or not an object."""
     try:
@@ -73,23 +85,29 @@ def read_json(path: str | Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
-def publish_folder(work: str | Path, final: str | Path) -> None:
+def publish_folder(work: str | Path, final: str | Path, *, trash: str | Path | None = None) -> None:
     """Moves the finished folder ``work`` to ``final`` (same file system), replacing it.
 
     An existing ``final`` is renamed aside first and removed after the move, so ``final`` is
     always either the old folder or the new one.
+
+    Args:
+        work: the complete folder.
+        final: where it goes.
+        trash: where the old ``final`` is put until it is removed (a crash in between leaves
+            it there); default ``.<name>.old-<pid>`` beside ``final``.
     """
     import shutil
 
     work, final = Path(work), Path(final)
-    trash = None
+    old = None
     if final.exists():
-        trash = final.with_name(f".{final.name}.old-{os.getpid()}")
-        shutil.rmtree(trash, ignore_errors=True)
-        os.replace(final, trash)
+        old = Path(trash) if trash else final.with_name(f".{final.name}.old-{os.getpid()}")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
     os.replace(work, final)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def file_sha256(path: str | Path) -> str:

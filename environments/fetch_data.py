@@ -59,8 +59,6 @@ Symbols: E = episodes, S = sequences, T = steps per sequence (50 or 25), B = bat
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import os
@@ -70,9 +68,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import colorednoise
 import numpy as np
 
+from core.files import settings_hash, write_json, write_npz
+from core.locks import FolderLock
+from core.noise import powerlaw_series
 from core.worlds import get_world
 from environments import datasets as dsets
 from environments.fetch import ACT_DIM, OBS_DIM, STATE_DIM
@@ -94,8 +94,6 @@ from environments.shards import (
     ShardStore,
     SplitQuota,
     fill_quotas,
-    write_json,
-    write_npz,
 )
 
 logger = logging.getLogger(__name__)
@@ -339,9 +337,7 @@ class FastFetchStep:
 
 def colored_noise(rng: np.random.Generator, steps: int = EPISODE_STEPS) -> np.ndarray:
     """``[T, 4]`` unit-variance colored noise, power 1 / f**NOISE_BETA along time."""
-    with np.errstate(divide="ignore", invalid="ignore"):  # the library's zero frequency
-        noise = colorednoise.powerlaw_psd_gaussian(NOISE_BETA, (ACT_DIM, steps), random_state=rng)
-    return np.ascontiguousarray(noise.T)
+    return np.ascontiguousarray(powerlaw_series(NOISE_BETA, (ACT_DIM, steps), rng).T)
 
 
 @dataclass(frozen=True)
@@ -469,8 +465,7 @@ def _shard_settings(config: FetchDataConfig) -> tuple[str, dict]:
         "sources": source_fingerprints(config.sources),
         "versions": _versions(),
     }
-    text = json.dumps(spec, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16], spec
+    return settings_hash(spec, compact=False), spec
 
 
 @dataclass(frozen=True)
@@ -556,6 +551,8 @@ def generate_fetch_dataset(
     Raises:
         FetchDataError: bad output folder, a quota that ``max_episodes`` cannot fill, or a
             broken policy.
+        FolderLocked: another process is writing ``out`` (the lock is the sibling
+            ``.NAME.lock``, held for the whole run).
     """
     if backend not in ("local", "ray"):
         raise FetchDataError(f"backend must be 'local' or 'ray', got {backend!r}")
@@ -563,6 +560,13 @@ def generate_fetch_dataset(
         raise FetchDataError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     _check_folder(out)
+    with FolderLock(out, "gatelord generate --task fetch", sibling=True):
+        return _generate_locked(config, out, backend, workers, address, progress, keep_shards,
+                                minari)  # fmt: skip
+
+
+def _generate_locked(config, out, backend, workers, address, progress, keep_shards, minari):
+    """:func:`generate_fetch_dataset` once ``out`` is checked and locked."""
     for tmp in out.glob(".*.tmp-*"):
         tmp.unlink()
     settings, settings_spec = _shard_settings(config)
@@ -711,7 +715,7 @@ def _dataset_hash(config: FetchDataConfig, settings: str) -> str:
         "thresholds": list(_THRESHOLDS.values()),
         "window": [WINDOW_STEPS, GRASP_STEP.get(config.dataset)],
     }
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+    return settings_hash(spec, compact=False)
 
 
 def _check_folder(out: Path) -> None:

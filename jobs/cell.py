@@ -30,19 +30,18 @@ Rules:
 * A folder ``OUT/NAME`` without ``cell.json``, or with a file missing or changed, is redone
   the same way.
 
-One sweep at a time per output folder: two drivers on one folder would share partial folders.
+One sweep at a time per output folder (two drivers would share partial folders): the sweep
+holds the folder's lock, :class:`core.locks.FolderLock`. :func:`reuse_cell` copies a cell that
+is done in another sweep folder (same hashes) in as a done cell.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import logging
 import os
 import shutil
 import socket
-import tempfile
 import time
 import traceback
 import uuid
@@ -50,6 +49,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from core.files import file_sha256, publish_folder, read_json, write_json
 from jobs.grid import Cell
 
 logger = logging.getLogger(__name__)
@@ -62,6 +62,8 @@ __all__ = [
     "log_path",
     "partial_dir",
     "read_record",
+    "reusable",
+    "reuse_cell",
     "run_cell",
 ]
 
@@ -91,35 +93,8 @@ def log_path(out: str | Path, cell: Cell) -> Path:
     return Path(out) / "logs" / f"{cell.name}.log"
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def write_json_atomic(path: Path, value: Any) -> None:
-    """Writes JSON atomically: temp file in the folder, fsync, rename."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(value, handle, indent=2)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are shared (cluster, other users)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return value if isinstance(value, dict) else None
+write_json_atomic = write_json
+"""JSON written atomically, readable by all (:func:`core.files.write_json`)."""
 
 
 def read_record(folder: str | Path) -> dict[str, Any] | None:
@@ -136,7 +111,8 @@ def _stage_ok(folder: Path, stage: dict[str, Any] | None, expected: str | None) 
         return False
     files = stage.get("files") or {}
     return bool(files) and all(
-        (folder / name).is_file() and _sha256(folder / name) == sha for name, sha in files.items()
+        (folder / name).is_file() and file_sha256(folder / name) == sha
+        for name, sha in files.items()
     )
 
 
@@ -169,6 +145,48 @@ def cell_status(cell: Cell, out: str | Path) -> str:
     if final.exists() or partial_dir(out, cell).exists():
         return "partial"
     return "new"
+
+
+def reusable(cell: Cell, sources: list[Path]) -> Path | None:
+    """The first of the sweep folders ``sources`` where ``cell`` is done, None if none is."""
+    hashes = cell.hashes()
+    return next((s for s in sources if _is_done(cell_dir(s, cell), hashes)), None)
+
+
+def reuse_cell(cell: Cell, out: str | Path, source: str | Path) -> bool:
+    """Copies ``cell``, done in the sweep folder ``source``, into ``out`` as a done cell.
+
+    The copy is made in ``OUT/.partial``, checked (settings hash, every file's SHA-256) and
+    published by a rename like a cell that ran here; an older ``OUT/NAME`` and an earlier
+    attempt's partial folder are replaced. Only finished cells are copied, never a partial one.
+
+    Returns:
+        Whether the cell was copied (False: not done in ``source``, or it changed while copied).
+    """
+    out, hashes = Path(out), cell.hashes()
+    src = cell_dir(source, cell)
+    if not _is_done(src, hashes):
+        return False
+    stage = out / ".partial" / f"{cell.name}.reuse-{uuid.uuid4().hex[:8]}"
+    stage.parent.mkdir(parents=True, exist_ok=True)
+    for old in stage.parent.glob(f"{cell.name}.reuse-*"):  # a copy a killed run left
+        shutil.rmtree(old, ignore_errors=True)
+    try:
+        shutil.copytree(src, stage)
+        if not _is_done(stage, hashes):
+            logger.warning("cell %s changed in %s while it was copied; not reused", cell.name,
+                           source)  # fmt: skip
+            return False
+        trash = stage.parent / f"{cell.name}.old-{uuid.uuid4().hex[:8]}"
+        publish_folder(stage, cell_dir(out, cell), trash=trash)
+    except OSError as err:
+        logger.warning("cell %s: cannot copy it from %s (%s); it runs here", cell.name, source,
+                       err)  # fmt: skip
+        return False
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    shutil.rmtree(partial_dir(out, cell), ignore_errors=True)  # an attempt it supersedes
+    return True
 
 
 @contextlib.contextmanager
@@ -307,7 +325,7 @@ def _prepare(cell: Cell, out: Path, hashes: dict[str, str | None]) -> tuple[Path
     if state is None:
         state = {"train_hash": hashes["train"], "attempts": 0, "stages": {}}
     state["attempts"] = int(state.get("attempts", 0)) + 1
-    write_json_atomic(work / _STAGES_FILE, state)
+    write_json(work / _STAGES_FILE, state)
     return work, state["attempts"]
 
 
@@ -335,7 +353,7 @@ def _run_stages(
 
     def save() -> None:
         state["stages"] = stages
-        write_json_atomic(work / _STAGES_FILE, state)
+        write_json(work / _STAGES_FILE, state)
 
     save()
     runners = {"train": _train, "evaluate": _evaluate, "plan": _plan}
@@ -357,7 +375,7 @@ def _run_stages(
         t0 = time.perf_counter()
         logger.info("stage %s: starting", name)
         info = run(cell, work, final, on_progress)
-        files = {file: _sha256(work / file) for file in STAGE_FILES[name]}
+        files = {file: file_sha256(work / file) for file in STAGE_FILES[name]}
         seconds = time.perf_counter() - t0
         stages[name] = {"hash": hashes[name], "files": files, "seconds": seconds, **info}
         save()
@@ -382,7 +400,7 @@ def _run_stages(
         "attempts": state.get("attempts"),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    write_json_atomic(work / CELL_FILE, record)  # the done-record, last
+    write_json(work / CELL_FILE, record)  # the done-record, last
     (work / _STAGES_FILE).unlink(missing_ok=True)
     return record
 
@@ -395,13 +413,7 @@ def _summary(stages: dict[str, Any]) -> dict[str, Any]:
 
 def _publish(work: Path, final: Path) -> None:
     """Moves the complete partial folder to ``final`` (an older ``final`` is moved away)."""
-    trash = None
-    if final.exists():
-        trash = work.parent / f"{final.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(final, trash)
-    os.replace(work, final)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    publish_folder(work, final, trash=work.parent / f"{final.name}.old-{uuid.uuid4().hex[:8]}")
 
 
 # --- stages -------------------------------------------------------------------------------
@@ -448,5 +460,5 @@ def _plan(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
     results = plan(PlanJob(task=cell.task, model=work / "model.pt", **cell.plan_options()))
     results["checkpoint"] = str(final / "model.pt")
     results["sweep_cell"] = {"name": cell.name, "variant": cell.variant, "label": cell.label}
-    write_json_atomic(work / "plan.json", results)
+    write_json(work / "plan.json", results)
     return {"success_rate": results["success_rate"], "ms_per_step": results.get("ms_per_step")}

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import hashlib
-import json
 import re
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -29,6 +27,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from core.files import settings_hash
 from core.worlds import get_world, world_names
 
 __all__ = [
@@ -74,7 +73,7 @@ _ALIASES = {
 _MODEL_FIXED = ("model_type", "obs_dim", "act_dim")
 _TRAIN_FIXED = ("seed", "num_threads")
 _GRID_KEYS = ("tasks", "models", "seeds", "out")
-_RUN_KEYS = ("backend", "workers", "address", "retries")
+_RUN_KEYS = ("backend", "workers", "address", "retries", "reuse")
 _TOP_KEYS = ("grid", "data", "gen_data", "settings", "variants", "run")
 _VARIANT_GRID_KEYS = ("tasks", "models")
 
@@ -328,6 +327,11 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     bad = [k for k in run if k not in _RUN_KEYS]
     if bad:
         raise _unknown("key", bad, _RUN_KEYS, f"{path} [run]")
+    reuse = run.get("reuse")
+    if reuse is not None and not (
+        isinstance(reuse, list) and all(isinstance(v, str) for v in reuse)
+    ):
+        raise SweepError(f"{path} [run] reuse: expected a list of sweep folders, got {reuse!r}")
     tasks, models = grid.get("tasks"), grid.get("models")
     for name, value in (("tasks", tasks), ("models", models)):
         if value is not None and not (
@@ -370,12 +374,6 @@ def _variant(name: str, table: Mapping[str, Any], where: str) -> dict[str, Any]:
         {k: v for k, v in table.items() if k not in _VARIANT_GRID_KEYS}, where
     )
     return {**settings, **{k: tuple(v) for k, v in restrict.items()}}
-
-
-def settings_hash(value: Any) -> str:
-    """Short SHA-256 of a JSON-able value (keys sorted): the identity of a cell's settings."""
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _dataset_identity(folder: str, task: str, where: str) -> dict[str, Any]:

@@ -24,6 +24,11 @@ its resume file. Ctrl-C cancels the Ray tasks (their workers are killed), shuts 
 started here and exits with code 130; SIGTERM (``kill``, a cluster scheduler's stop, the end
 of a batch job's time) does the same and exits with 143. Rerun the same command to continue.
 
+One sweep per folder: ``OUT`` is locked while a sweep runs (``OUT/.lock``,
+:class:`core.locks.FolderLock`); a second sweep on it is refused (exit code 2) with one line
+naming the first (pid, host, start time). ``--reuse DIR`` (or ``[run] reuse``) copies the cells
+that are done in another sweep folder with the same settings hashes before the run.
+
 Ray: ``--workers N`` starts a local Ray with N worker CPUs (default: all cores) - no dashboard,
 no usage statistics, ``OMP_NUM_THREADS=1`` in the workers. ``--address`` joins a running
 cluster instead::
@@ -66,6 +71,7 @@ working directory; every table is optional, the command line fills or overrides 
     workers = 2
     address = "HEAD_IP:6379"
     retries = 2
+    reuse = ["runs/sweeps/tables23"]    # copy cells done there with the same settings hashes
 
 Setting keys (``[settings]``, ``[variants.NAME]``, ``--set KEY=VALUE``): every field of
 :class:`~world_models.config.ModelConfig` but the sizes of the task (``gate``,
@@ -92,11 +98,12 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from core.locks import FolderLock
 from jobs.grid import (
     Cell,
     SweepError,
@@ -117,7 +124,6 @@ __all__ = [
 Runner = Callable[[Cell, Path], dict[str, Any]]
 _SWEEP_FILE = "sweep.json"
 _FAILURES_FILE = "failures.json"
-_PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the folder that holds `jobs/`
 
 
 def default_backend() -> str:
@@ -141,6 +147,9 @@ class SweepResult:
     """Ctrl-C or SIGTERM stopped the run; the cells left resume on a rerun."""
     stopped_by: str = ""
     """What stopped an interrupted run: ``"Ctrl-C"`` or ``"SIGTERM"``."""
+    reused: dict[str, int] = field(default_factory=dict)
+    """Cells copied from other sweep folders (``reuse``) before the run, per folder; they
+    are among the ``skipped`` ones."""
     seconds: float = 0.0
     """Wall time of the run."""
 
@@ -195,35 +204,15 @@ class _RayBackend:
     """Runs the cells as Ray core tasks (one CPU each) on a local or a joined cluster."""
 
     def __init__(self, runner: Runner, out: Path, workers: int, address: str | None, retries: int):
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        from core.cluster import start_ray
+
+        try:
+            self.started = start_ray(workers, address)
+        except ConnectionError as err:
+            raise SweepError(f"--address {address}: cannot join the Ray cluster ({err})") from None
         import ray
 
         self.ray, self.runner, self.out = ray, runner, str(out)
-        self.started = not ray.is_initialized()
-        if self.started:
-            path = os.pathsep.join(
-                p for p in (str(_PROJECT_ROOT), os.environ.get("PYTHONPATH")) if p
-            )
-            env_vars = {
-                "OMP_NUM_THREADS": "1",
-                "MKL_NUM_THREADS": "1",
-                "RAY_USAGE_STATS_ENABLED": "0",
-                "RERUN_DISABLE_ANALYTICS": "1",
-                "PYTHONPATH": path,
-            }
-            kwargs: dict[str, Any] = {"address": address} if address else {"num_cpus": workers}
-            try:
-                ray.init(
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    logging_level=logging.WARNING,
-                    runtime_env={"env_vars": env_vars},
-                    **kwargs,
-                )
-            except ConnectionError as err:
-                raise SweepError(
-                    f"--address {address}: cannot join the Ray cluster ({err})"
-                ) from None
         self.capacity = max(1, int(ray.cluster_resources().get("CPU", workers)))
         self.task = ray.remote(num_cpus=1, max_retries=retries)(_ray_entry)
         self.refs: dict[Any, Cell] = {}
@@ -310,7 +299,7 @@ def _sigterm_stops_cleanly():
 
 def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
     """``OUT/sweep.json``: every cell ever run here with its current settings hash."""
-    from jobs.cell import read_json, write_json_atomic
+    from core.files import read_json, write_json
 
     path = out / _SWEEP_FILE
     record = read_json(path) or {}
@@ -325,7 +314,7 @@ def _update_sweep_record(out: Path, cells: list[Cell], source: str) -> None:
         "variants": list(dict.fromkeys([*record.get("variants", []), *(c.variant for c in cells)])),
         "cells": known,
     }
-    write_json_atomic(path, record)
+    write_json(path, record)
 
 
 def run_sweep(
@@ -339,8 +328,12 @@ def run_sweep(
     runner: Runner | None = None,
     show_progress: bool | None = None,
     source: str = "",
+    reuse: Sequence[str | Path] = (),
 ) -> SweepResult:
     """Runs every cell that is not done, skips the done ones; never raises for a cell.
+
+    The sweep folder is locked while this runs (:class:`~core.locks.FolderLock`, ``OUT/.lock``):
+    a second sweep on it is refused with :class:`~core.locks.FolderLocked`.
 
     Args:
         cells: the grid (:func:`jobs.grid.expand_grid`).
@@ -353,6 +346,8 @@ def run_sweep(
             importable by Ray workers (tests pass wrappers that kill their worker).
         show_progress: tqdm bar on stderr (default: when stderr is a terminal).
         source: where the grid came from, recorded in ``OUT/sweep.json``.
+        reuse: other sweep folders: a cell not done here but done there with the same
+            settings hashes is copied in first (:func:`jobs.cell.reuse_cell`) and skipped.
 
     Returns:
         The :class:`SweepResult`; ``interrupted`` after Ctrl-C or SIGTERM (``stopped_by``
@@ -360,12 +355,10 @@ def run_sweep(
         written to ``OUT/failures.json``.
 
     Raises:
-        SweepError: bad backend options, or a Ray cluster that cannot be joined.
+        SweepError: bad backend options, a missing reuse folder, or a Ray cluster that cannot
+            be joined.
+        FolderLocked: another sweep is running on ``out``.
     """
-    from tqdm import tqdm
-
-    from jobs.cell import cell_status, log_path, run_cell, write_json_atomic
-
     if backend not in ("local", "ray"):
         raise SweepError(f"--backend must be 'local' or 'ray', got {backend!r}")
     if backend == "local" and (address or (workers or 1) > 1):
@@ -376,10 +369,56 @@ def run_sweep(
     if len(set(cell_names)) != len(cell_names):
         raise SweepError("the grid holds a cell twice (variants with the same name?)")
     out = Path(out).expanduser().resolve()
+    sources = [Path(s).expanduser().resolve() for s in reuse]
+    for folder in sources:
+        if not folder.is_dir():
+            raise SweepError(f"--reuse {folder}: no such sweep folder")
     out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out, "gatelord sweep"):
+        return _run_locked(
+            cells, out, backend=backend, workers=workers, address=address, retries=retries,
+            runner=runner, show_progress=show_progress, source=source,
+            sources=[s for s in sources if s != out],
+        )  # fmt: skip
+
+
+def _reuse(cells: list[Cell], out: Path, sources: list[Path], result: SweepResult) -> None:
+    """Copies the cells done in one of ``sources`` but not in ``out`` (``result.reused``)."""
+    from jobs.cell import cell_status, reusable, reuse_cell
+
+    for cell in cells:
+        if not sources or cell_status(cell, out) == "done":
+            continue
+        source = reusable(cell, sources)
+        if source is not None and reuse_cell(cell, out, source):
+            result.reused[str(source)] = result.reused.get(str(source), 0) + 1
+    for source, n in result.reused.items():
+        logger.info("%d cells reused from %s", n, source)
+
+
+def _run_locked(
+    cells: list[Cell],
+    out: Path,
+    *,
+    backend: str,
+    workers: int | None,
+    address: str | None,
+    retries: int,
+    runner: Runner | None,
+    show_progress: bool | None,
+    source: str,
+    sources: list[Path],
+) -> SweepResult:
+    """:func:`run_sweep` once ``out`` is locked."""
+    from tqdm import tqdm
+
+    from core.files import write_json
+    from jobs.cell import cell_status, log_path, run_cell
+
     runner = runner or run_cell
     start = time.perf_counter()
     result = SweepResult(total=len(cells))
+    _reuse(cells, out, sources, result)
     todo, resumed = [], []
     for cell in cells:
         status = cell_status(cell, out)
@@ -451,7 +490,7 @@ def run_sweep(
         (out / ".partial").rmdir()  # only when empty
     failures = out / _FAILURES_FILE
     if result.failed:
-        write_json_atomic(failures, {"failed": result.failed})
+        write_json(failures, {"failed": result.failed})
     else:
         failures.unlink(missing_ok=True)
     return result
@@ -470,6 +509,7 @@ def format_summary(result: SweepResult, out: str | Path) -> str:
         f"sweep {out}: {result.total} cells, {len(result.skipped)} done before, "
         f"{len(result.done)} finished now, {len(result.failed)} failed in {result.seconds:.1f} s"
     ]
+    lines.extend(f"{n} cells reused from {source}" for source, n in result.reused.items())
     retried = [o for o in result.done if (o.get("attempt") or 1) > 1]
     if retried:
         lines.append(
@@ -516,6 +556,12 @@ def sweep_command(spec: SweepSpec, *, dry_run: bool = False, tables: bool = True
             print(f"{state:8s} {cell.name}")
         counts = {s: sum(st == s for _, st in states) for s in ("done", "stale", "partial", "new")}
         print(f"{len(cells)} cells: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+        if run.get("reuse"):
+            from jobs.cell import reusable
+
+            sources = [Path(s) for s in run["reuse"]]
+            n = sum(st != "done" and reusable(c, sources) is not None for c, st in states)
+            print(f"{n} of them would be reused from {', '.join(map(str, sources))}")
         return 0
     backend = run.get("backend") or default_backend()
     workers, address = run.get("workers"), run.get("address")
@@ -527,6 +573,7 @@ def sweep_command(spec: SweepSpec, *, dry_run: bool = False, tables: bool = True
         address=address,
         retries=2 if run.get("retries") is None else int(run["retries"]),
         source=spec.source,
+        reuse=run.get("reuse") or (),
     )
     print(format_summary(result, out))
     if tables and not result.interrupted:
