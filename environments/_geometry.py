@@ -1,6 +1,6 @@
 """Geometry and input checks shared by the environments and their batched simulators.
 
-All positions are in *arena units* (the world coordinates of DESIGN.md section 4). The numpy
+All positions are in *arena units* (the world coordinates of docs/environments.md). The numpy
 environments and the torch simulators call the same helpers so that both compute every step
 with the same float32 operations in the same order.
 """

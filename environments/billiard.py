@@ -1,4 +1,4 @@
-"""Billiard Ball on MuJoCo (GateL0RD supplement B.2, Sec. 6.1; issue 13).
+"""Billiard Ball on MuJoCo (GateL0RD supplement B.2, Sec. 6.1).
 
 A ball is shot across a low-friction pool table and observed only by its position; there are no
 actions. Its velocity is hidden: a world model must infer it from the first observations, keep
@@ -24,10 +24,8 @@ ODE and did not release it, so this one is our own MuJoCo scene (:func:`scene_xm
   once the ball's centre is below the cloth by more than its radius.
 - One observation step is :data:`SUBSTEPS` = 20 MuJoCo steps of 2 ms (0.04 s), so a 50-step
   sequence lasts 2 s. Shots start at least 0.15 m inside the cushions in a uniform direction
-  with a speed in :data:`SPEED_RANGE` = [0.25, 2.0) m/s: 0.5-4 m of travel. Measured on the
-  12.8k training sequences of ``gatelord generate --task billiard``: 0 / 1 / 2 / 3 / 4 / more
-  cushion collisions in 13.7 / 37.5 / 27.1 / 16.6 / 4.9 / 0.2% of the sequences, the ball
-  pocketed in 27% (16% in the slowest speed bin, 35% in the fastest).
+  with a speed in :data:`SPEED_RANGE` = [0.25, 2.0) m/s: 0.5-4 m of travel (the dataset's
+  collision and pocket statistics: docs/billiard.md).
 
 ## Observation, events
 Observation: the ball position scaled into [-1, 1]^2 (x / 1.0, y / 0.5). ``info``: the

@@ -1,4 +1,4 @@
-"""Billiard Ball datasets (supplement B.2; issue 13).
+"""Billiard Ball datasets (supplement B.2).
 
 50-step sequences of ``BilliardBall-v0`` shots, 12.8k train / 3.2k val / 3.2k test, written in
 the layout of :mod:`environments.datasets` (``obs`` [S, 51, 2], ``actions`` [S, 50, 0]: there

@@ -1,4 +1,4 @@
-"""Dataset generation and the dataset file layout (DESIGN.md 3.3 and 5).
+"""Dataset generation and the dataset file layout (docs/datasets.md).
 
 A dataset is a folder with ``train.npz``, ``val.npz``, ``test.npz`` and ``meta.json``. Each split
 holds ``obs`` float32 [S, T+1, obs_dim], ``actions`` float32 [S, T, act_dim] and per-step bool
@@ -51,7 +51,7 @@ DEFAULT_SIZES = {task: get_world(task).dataset(None).sizes for task in TASKS}
 DEFAULT_STEPS = {task: get_world(task).dataset(None).steps for task in TASKS}
 EVENTS = {task: get_world(task).events for task in TASKS}
 OBS_DIMS = {task: (get_world(task).obs_dim, get_world(task).act_dim) for task in TASKS}
-# Shepherd policy "released" (the default; the authors' released generator, DESIGN.md 5): four
+# Shepherd policy "released" (the default; the authors' released generator): four
 # equal parts, every sequence starting with the cage carried.
 SHEPHERD_PARTS = ("closed-left", "open-left", "open-right", "caught-right")
 SHEPHERD_CAGE_OFFSET = 0.05  # the cage starts within +/- this of the agent (per axis)

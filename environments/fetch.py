@@ -1,4 +1,4 @@
-"""Fetch Pick&Place, partially observable (GateL0RD supplement B.5; DESIGN.md section 4).
+"""Fetch Pick&Place, partially observable (GateL0RD supplement B.5).
 
 A 7-DoF arm with a two-finger gripper must bring a cube to a goal, half of the goals on the
 table and half in the air. The world is gymnasium-robotics' ``FetchPickAndPlace-v4`` (MuJoCo);
@@ -304,7 +304,7 @@ class FetchSimulator:
 
 
 class FetchRollout(NamedTuple):
-    """Predicted future of N candidates (the rollout protocol, DESIGN.md 3.1).
+    """Predicted future of N candidates (the rollout protocol).
 
     Attributes:
         obs: ``[N, H, 11]`` float32 observations o_{t+1} .. o_{t+H}.

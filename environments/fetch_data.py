@@ -1,4 +1,4 @@
-"""Fetch Pick&Place datasets (supplement B.5, D.7, D.8; DESIGN.md 4 and 5).
+"""Fetch Pick&Place datasets (supplement B.5, D.7, D.8).
 
 Every sequence comes from a 50-step episode of ``FetchPickAndPlacePO-v0`` driven by a *data
 policy* (:mod:`environments.fetch_sources`: a callable ``policy(state [B, 25] float64, goal

@@ -1,6 +1,6 @@
 """The ground-truth world model: an environment's batched simulator behind the rollout protocol.
 
-``OracleModel`` implements DESIGN.md 3.1 like any learned model, so the planner (and every
+``OracleModel`` implements the rollout protocol like any learned model, so the planner (and every
 planner test) can run on the true dynamics. Its state is the environment's full hidden state,
 read from the live env in :meth:`OracleModel.observe` - the oracle knows what a learned model
 has to infer (whether the robot is controlled, where the occluded sheep waits).

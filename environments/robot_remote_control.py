@@ -1,4 +1,4 @@
-"""Robot Remote Control (GateL0RD supplement B.3; DESIGN.md section 4).
+"""Robot Remote Control (GateL0RD supplement B.3).
 
 An agent moves in its room; once it has touched the computer it also remote-controls a robot
 in the room next door. Whether the robot is controlled is *hidden*: the observation shows only

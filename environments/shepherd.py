@@ -1,4 +1,4 @@
-"""Shepherd (GateL0RD supplement B.4; DESIGN.md section 4).
+"""Shepherd (GateL0RD supplement B.4).
 
 An agent must catch a sheep with a portable cage. The sheep falls from the top of a stable;
 behind a wall of per-episode height it is occluded and waits at the closed gate. Touching the

@@ -1,6 +1,6 @@
 """Experiment jobs: how an experiment runs, on top of the task definitions in :mod:`tasks`.
 
-``jobs`` sits at the downstream end of the data flow (DESIGN.md 2): it imports
+``jobs`` sits at the downstream end of the data flow (docs/architecture.md): it imports
 ``environments``, ``world_models``, ``planner`` and ``tasks``; nothing there imports it (only
 ``cli``). A reader finds "what a task is" in :mod:`tasks` and "how an experiment runs" here.
 Modules:

@@ -53,9 +53,9 @@ Verdicts (:func:`verdict`), for an episode that did not succeed:
 * **planner error** - at a re-planned step the oracle's plan really succeeds while the model's
   imagined best plan at that step does not look like success either, and the model itself
   rates the oracle's plan at least as good as its own best (the optimizer, with the same
-  budget, missed a plan that its own objective prefers). Issue 9 defined this verdict without
-  the preference test; with it, a failure is blamed on the planner only where a better
-  optimizer of the same model would have found the real solution;
+  budget, missed a plan that its own objective prefers). With this preference test, a failure
+  is blamed on the planner only where a better optimizer of the same model would have found
+  the real solution;
 * **both** - both of the above hold (at different steps);
 * **unclear** - neither holds: the model never imagined a success that really failed, and the
   oracle did not find a succeeding plan at the checked steps (the failure may come from

@@ -104,7 +104,8 @@ def generate(job: GenerateJob, progress: Progress | None = None) -> dict[str, An
     path = Path(extra.pop("path"))
     meta = load_meta(path)
     seconds = time.perf_counter() - start
-    logger.info("wrote %s in %.1f s; statistics %s", path, seconds, meta["statistics"])
+    statistics = meta.get("statistics", {})  # optional for a world's own generator
+    logger.info("wrote %s in %.1f s; statistics %s", path, seconds, statistics)
     return {
         "world": world.name,
         "dataset": dataset,
@@ -112,8 +113,8 @@ def generate(job: GenerateJob, progress: Progress | None = None) -> dict[str, An
         "path": path,
         "sizes": tuple(int(meta["sizes"][split]) for split in SPLITS),
         "seed": job.seed,
-        "statistics": meta["statistics"],
-        "summary": extra.pop("summary", meta["statistics"]),
+        "statistics": statistics,
+        "summary": extra.pop("summary", statistics),
         "seconds": seconds,
         **extra,
     }

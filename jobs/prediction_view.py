@@ -1,6 +1,6 @@
 """Rerun recording of a world model's predictions against the real sequences.
 
-``gatelord evaluate --rerun OUT.rrd`` (issue 13: Billiard Ball, like supplement Fig. 16a).
+``gatelord evaluate --rerun OUT.rrd`` (Billiard Ball, like supplement Fig. 16a).
 
 Per sequence ``s`` the recording holds, under ``sequence_{s:04d}/``:
 

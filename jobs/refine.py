@@ -1,6 +1,6 @@
 """Refine a world model on the situations its planner visits (``gatelord refine``).
 
-Beyond the paper (issue 9). Supplement B.4 trains the Shepherd models once, on random-action
+Beyond the paper. Supplement B.4 trains the Shepherd models once, on random-action
 data, and plans with them. A planner, though, searches for the action sequences that its model
 scores best, and so finds the model's errors away from the data: a cage that follows the
 agent after it was dropped, a reappearing sheep that drifts towards the cage. The remedy of

@@ -1,91 +1,18 @@
 """``gatelord sweep``: a grid of train -> evaluate -> plan cells, locally or on Ray.
 
-A grid is tasks x model types x seeds x named variants; each cell trains a world model
-(``gatelord train``), scores it (``gatelord evaluate``) and, with ``plan_episodes`` > 0, plans
-with it (``gatelord plan``), into ``OUT/TASK-MODEL-VARIANT-sSEED/`` (layout and resume rules:
-:mod:`jobs.cell`). ``gatelord table OUT`` (:mod:`jobs.aggregate`) turns the folder into the
-evaluation and planning tables; ``gatelord sweep`` writes them too when it ends.
+A grid is tasks x model types x seeds x named variants (:mod:`jobs.grid`); each cell trains a
+world model, scores it and, with ``plan_episodes`` > 0, plans with it, into
+``OUT/TASK-MODEL-VARIANT-sSEED/`` (layout and resume rules: :mod:`jobs.cell`), calling the same
+jobs as the command line (:mod:`jobs.training`, :mod:`jobs.evaluation`, :mod:`jobs.planning`).
+:func:`run_sweep` runs the cells in-process one after another (``local``) or as Ray core tasks
+(``ray``: one CPU and one torch thread each, retried when a worker dies); errors a cell raises
+are logged, counted as failed and listed at the end, not retried. Ctrl-C and SIGTERM cancel the
+tasks and end the run with 130 / 143; a rerun of the same grid resumes it.
 
-Command line::
-
-    gatelord sweep --tasks rrc --models gatelord,gru --seeds 0,1 --data data/rrc-time
-        --gen-data data/rrc-random --out runs/sweeps/demo --epochs 20 --plan-episodes 5
-    gatelord sweep --config sweeps/smoke.toml              # the same grid from a file
-    gatelord sweep --config sweeps/smoke.toml --seeds 0-4  # the command line wins
-
-Cells run in-process (the project's functions, not the CLI in a subprocess): locally one after
-another (``--backend local``), or as Ray core tasks (``--backend ray``, the default when Ray
-is installed), one CPU and one torch thread each, ``max_retries`` = ``--retries`` (default 2)
-for workers that die (killed, out of memory, a lost node). Errors a cell raises are not
-retried: they are logged, counted as failed and listed at the end. Every cell works in
-``OUT/.partial/NAME`` and publishes its folder by a rename after writing ``cell.json``, so a
-killed worker leaves nothing that counts and its retry (or a rerun) resumes the training from
-its resume file. Ctrl-C cancels the Ray tasks (their workers are killed), shuts down a Ray
-started here and exits with code 130; SIGTERM (``kill``, a cluster scheduler's stop, the end
-of a batch job's time) does the same and exits with 143. Rerun the same command to continue.
-
-One sweep per folder: ``OUT`` is locked while a sweep runs (``OUT/.lock``,
-:class:`core.locks.FolderLock`); a second sweep on it is refused (exit code 2) with one line
-naming the first (pid, host, start time). ``--reuse DIR`` (or ``[run] reuse``) copies the cells
-that are done in another sweep folder with the same settings hashes before the run.
-
-Ray: ``--workers N`` starts a local Ray with N worker CPUs (default: all cores) - no dashboard,
-no usage statistics, ``OMP_NUM_THREADS=1`` in the workers. ``--address`` joins a running
-cluster instead::
-
-    ray start --head --port 6379 --num-cpus 16 --disable-usage-stats   # on the head machine
-    ray start --address HEAD_IP:6379 --num-cpus 16                      # on every other one
-    gatelord sweep --config sweeps/tables23.toml --address HEAD_IP:6379  # on the head
-
-Every machine needs the project installed at the same path (``make setup``) and the datasets
-and ``--out`` on a shared file system at the same paths (cells read and write there). A cell
-uses one CPU, so ``--num-cpus`` of ``ray start`` is the number of cells a machine runs at once.
-
-TOML format (``--config``; read with :mod:`tomllib`; relative paths are relative to the
-working directory; every table is optional, the command line fills or overrides it)::
-
-    [grid]
-    tasks = ["rrc"]                     # rrc, shepherd
-    models = ["gatelord", "gru"]        # gatelord, lstm, gru, elman, crnn
-    seeds = [0, 1]                      # or a string: "0-19", "0-2,7"
-    out = "runs/sweeps/smoke"           # the sweep folder
-
-    [data]                              # dataset per task: train/val for training, test for
-    rrc = "data/rrc-time"               # evaluation (or one string: data = "DIR")
-    [gen_data]                          # optional generalisation dataset per task
-    rrc = "data/rrc-random"
-
-    [settings]                          # every cell
-    schedule = "short"                  # short, paper, gap (RRC), plan (Shepherd)
-    epochs = 3
-    plan_episodes = 2
-
-    [variants.retanh]                   # named variants (none: one variant called "base")
-    [variants.sigmoid-l1]               # a variant's keys override [settings]
-    gate = "sigmoid"
-    gate_penalty = "l1"
-    models = ["gatelord"]               # optional: restrict the variant to part of the grid
-
-    [run]                               # optional defaults for the run options
-    backend = "ray"                     # ray, local
-    workers = 2
-    address = "HEAD_IP:6379"
-    retries = 2
-    reuse = ["runs/sweeps/tables23"]    # copy cells done there with the same settings hashes
-
-Setting keys (``[settings]``, ``[variants.NAME]``, ``--set KEY=VALUE``): every field of
-:class:`~world_models.config.ModelConfig` but the sizes of the task (``gate``,
-``gate_noise_std``, ``output_gate``, ``gate_penalty``, ``use_init``, ``num_layers``,
-``latent_dim``, ``impl``, ...) and of :class:`~world_models.train.TrainConfig` but seed and
-threads (``epochs``, ``lr``, ``gate_lambda``, ``p_min``, ``ss_decay``, ``batch_size``,
-``eval_every``, ``snapshots``, ...); ``schedule``; the aliases ``no_init``, ``no_output_gate``
-(true -> ``use_init`` / ``output_gate`` false) and ``gate_noise``; ``data``, ``gen_data``
-(a folder or a table per task; ``gen_data = ""`` drops it); ``train_size``, ``val_size``,
-``eval_size`` (use the first N sequences); ``plan_episodes``, ``plan_seed`` (default: the
-cell's seed), ``planner``, ``population``, ``horizon``, ``iterations``, ``elites``. An
-unknown key is an error that names it, its table and the nearest known key. Precedence:
-built-in defaults < ``[settings]`` < the variant < ``--epochs``/``--schedule``/
-``--plan-episodes``/``--set``.
+``OUT`` is locked while a sweep runs (:class:`core.locks.FolderLock`), so a second sweep on it
+is refused. ``reuse`` folders are searched for cells finished there with the same settings
+hashes, which are copied in before the run. The TOML format, the setting keys and cluster use
+are documented in docs/sweeps.md.
 """
 
 from __future__ import annotations
@@ -565,28 +492,34 @@ def sweep_command(spec: SweepSpec, *, dry_run: bool = False, tables: bool = True
         return 0
     backend = run.get("backend") or default_backend()
     workers, address = run.get("workers"), run.get("address")
-    result = run_sweep(
-        cells,
-        out,
-        backend=backend,
-        workers=workers,
-        address=address,
-        retries=2 if run.get("retries") is None else int(run["retries"]),
-        source=spec.source,
-        reuse=run.get("reuse") or (),
-    )
-    print(format_summary(result, out))
-    if tables and not result.interrupted:
-        from jobs.aggregate import sweep_tables
-
-        try:
-            written = sweep_tables(out)
-        except SweepError as err:
-            logger.warning("no tables: %s", err)
-        else:
-            print(written.markdown, end="")
-            for path in written.written.values():
-                logger.info("wrote %s", path)
+    with FolderLock(out, "gatelord sweep"):  # held until the tables are written too
+        result = run_sweep(
+            cells,
+            out,
+            backend=backend,
+            workers=workers,
+            address=address,
+            retries=2 if run.get("retries") is None else int(run["retries"]),
+            source=spec.source,
+            reuse=run.get("reuse") or (),
+        )
+        print(format_summary(result, out))
+        if tables and not result.interrupted:
+            _write_tables(out)
     if result.interrupted:
         return 143 if result.stopped_by == "SIGTERM" else 130
     return 1 if result.failed else 0
+
+
+def _write_tables(out: Path) -> None:
+    """Writes and prints ``OUT/tables`` (a warning if the folder has nothing to tabulate)."""
+    from jobs.aggregate import sweep_tables
+
+    try:
+        written = sweep_tables(out)
+    except SweepError as err:
+        logger.warning("no tables: %s", err)
+        return
+    print(written.markdown, end="")
+    for path in written.written.values():
+        logger.info("wrote %s", path)

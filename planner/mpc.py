@@ -4,8 +4,8 @@ Symbols: N = candidate sequences, H = horizon, T = steps taken so far, L = laten
 A = act_dim, k = recorded sequences (the best plus a few elites).
 
 The loop knows no model or task class by name; it relies only on the two protocols below
-(DESIGN.md 3.1 and 3.2), which learned world models, the ground-truth ``oracle`` and the tasks
-implement. At every environment step ``t`` it
+(docs/architecture.md, "Contracts"), which learned world models, the ground-truth ``oracle``
+and the tasks implement. At every environment step ``t`` it
 
 1. filters the real history: ``state = model.observe(obs_hist [T+1, obs_dim],
    act_hist [T, A])``. The oracle's ``observe`` reads the hidden state of the env it was built
@@ -62,7 +62,7 @@ class Prediction(Protocol):
 
 
 class DynamicsModel(Protocol):
-    """A model the planner can roll out (DESIGN.md 3.1)."""
+    """A model the planner can roll out (the rollout protocol)."""
 
     def observe(self, obs_hist: torch.Tensor, act_hist: torch.Tensor) -> Any:
         """Filter the real past ``obs_hist [T+1, obs_dim]``, ``act_hist [T, A]`` into a state."""
@@ -76,7 +76,7 @@ class DynamicsModel(Protocol):
 
 
 class PlanningTask(Protocol):
-    """A planning task (DESIGN.md 3.2); only these members are used by the loop."""
+    """A planning task (the planning-task protocol); only these members are used by the loop."""
 
     episode_steps: int
     """Maximum environment steps per episode."""

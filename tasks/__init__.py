@@ -10,7 +10,7 @@ observation parts and drawing hints. Modules:
     :mod:`tasks.fetch`     Fetch Pick&Place (supplement B.5).
 
 The jobs that use tasks - planning episodes, tables, recordings, diagnosis, sweeps - live in
-:mod:`jobs`, downstream of this package (DESIGN.md 2): nothing here imports ``jobs``.
+:mod:`jobs`, downstream of this package (docs/architecture.md): nothing here imports ``jobs``.
 
 >>> from tasks import get_task
 >>> get_task("shepherd").horizon

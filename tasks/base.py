@@ -1,4 +1,4 @@
-"""The planning-task protocol (DESIGN.md 3.2) and the registry of tasks.
+"""The planning-task protocol (docs/architecture.md) and the registry of tasks.
 
 A task glues an environment to what the planner optimises: a cost on *predicted observations*
 (so the same cost serves the oracle and every learned model), a success test on the env's

@@ -18,7 +18,7 @@ def test_the_bundled_set_is_complete():
     names = {p.stem for p in CHECKPOINTS}
     expected = {f"{t}-{m}" for t in ("rrc", "shepherd", "fetch") for m in MODELS}
     diverse = {"fetch-diverse-gatelord", "fetch-diverse-gru"}  # D.8 models, for planning Fetch
-    billiard = {"billiard-gatelord"}  # make billiard-checkpoint (issue 13)
+    billiard = {"billiard-gatelord"}  # make billiard-checkpoint
     assert expected | {"rrc-gatelord-paper"} | diverse | billiard == names
     assert FETCH_POLICY.is_file()
 

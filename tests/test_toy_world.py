@@ -1,8 +1,8 @@
 """A fifth world added by the recipe of docs/adding-a-world.md, end to end.
 
 The test registers a toy world (a registry entry, a Gymnasium env, a dataset generator), then
-generates a dataset through the registry's generator, trains one epoch with the registry's
-presets and evaluates the checkpoint - with no other table of the toolkit edited. The toy:
+runs the jobs a user runs - generate (through the registry's generator), train (one epoch of
+the registry's presets) and evaluate - with no other table of the toolkit edited. The toy:
 a point on a line that the action moves; a hidden switch at x > 0.5 turns on and from then on
 the point drifts right by itself, so the world is only partly observable from x alone.
 """
@@ -21,11 +21,12 @@ from gymnasium.envs.registration import registry
 import environments
 from core.worlds import DatasetKind, World, get_world, register_world, unregister_world
 from environments.datasets import load_meta, load_split
+from jobs.evaluation import EvaluateJob, evaluate
+from jobs.generation import GenerateJob, generate
+from jobs.training import TrainJob, train
+from world_models.checkpoint import load_checkpoint
 from world_models.config import default_model_config
 from world_models.data import SequenceData
-from world_models.evaluate import evaluate_model
-from world_models.model import build_model
-from world_models.train import default_train_config, train
 
 NAME, ENV_ID = "toy", "ToySwitch-v0"
 OBS_DIM, ACT_DIM = 1, 1
@@ -136,28 +137,29 @@ def test_toy_world_generate_train_evaluate(toy_world, tmp_path):
     env.close()
 
     # generate, through the registry's generator
-    folder = toy_world.load_generator()(tmp_path / "data", dataset=None, sizes=None, seed=3)
+    made = generate(GenerateJob(world=NAME, out=tmp_path / "data", seed=3))
+    folder = Path(made["path"])
+    assert made["world"] == NAME and tuple(made["sizes"]) == (64, 32, 32)
     meta = load_meta(folder)
-    splits = {s: SequenceData.from_arrays(load_split(folder, s, meta)) for s in SPLITS}
-    assert len(splits["train"]) == 64 and splits["train"].horizon == 20
-    assert splits["train"].event("switch").any() and not splits["train"].event("switch").all()
+    train_split = SequenceData.from_arrays(load_split(folder, "train", meta))
+    assert len(train_split) == 64 and train_split.horizon == 20
+    assert train_split.event("switch").any() and not train_split.event("switch").all()
 
     # train one epoch with the registry's presets
-    model_config = default_model_config(NAME, "gatelord", meta["dataset"])
-    assert (model_config.obs_dim, model_config.act_dim, model_config.latent_dim) == (1, 1, 4)
-    train_config = default_train_config(NAME, "gatelord", "short", meta["dataset"])
-    assert (train_config.epochs, train_config.balance_key) == (1, "switch")
-    model = build_model(model_config)
-    result = train(model, splits["train"], splits["val"], train_config,
-                   out=tmp_path / "run" / "model.pt", task=NAME)  # fmt: skip
-    assert result.epochs_completed == 1 and np.isfinite(result.best_val_mse)
+    trained = train(TrainJob(world=NAME, model="gatelord", data=folder,
+                             out=tmp_path / "run" / "model.pt"))  # fmt: skip
+    assert trained["epochs"] == 1 and np.isfinite(trained["val_mse"])
+    assert trained["train_config"]["balance_key"] == "switch"
+    model, checkpoint = load_checkpoint(trained["checkpoint"], task=NAME)
+    assert (model.config.obs_dim, model.config.act_dim, model.config.latent_dim) == (1, 1, 4)
 
     # evaluate against the registry's event
-    scores = evaluate_model(model.eval(), {"test": splits["test"]}, event=toy_world.event,
-                            task=NAME, checkpoint=result.checkpoint)  # fmt: skip
+    scores = evaluate(EvaluateJob(checkpoint=trained["checkpoint"], data=folder,
+                                  json=tmp_path / "eval.json"))  # fmt: skip
     test = scores["splits"]["test"]
     assert scores["event"] == "switch" and (scores["lead"], scores["window"]) == (0, 1)
     assert np.isfinite(test["mse"]) and test["gates"]["table"] is not None
+    assert json.loads((tmp_path / "eval.json").read_text())["event"] == "switch"
 
 
 def test_the_toy_world_is_gone_afterwards():

@@ -1,4 +1,4 @@
-"""The GateL0RD cell (supplement A, DESIGN.md 6): a reference implementation, one line per equation.
+"""The GateL0RD cell (supplement A): a reference implementation, one line per equation.
 
 Symbols used in this module: B = batch, I = input size (output of f_pre), H = latent size
 (``hidden_size``), O = output size.

@@ -1,4 +1,4 @@
-"""Checkpoints (DESIGN.md 3.3): one ``.pt`` file holding a plain dict, loaded ``weights_only``.
+"""Checkpoints: one ``.pt`` file holding a plain dict, loaded ``weights_only``.
 
 The dict holds ``format_version``, ``model_type``, ``config`` (JSON-able values of
 :class:`~world_models.config.ModelConfig`), ``task``, ``obs_dim``, ``act_dim``, ``state_dict``,

@@ -1,4 +1,4 @@
-"""Configuration of the world models (DESIGN.md 6, supplement B.1-B.5, C).
+"""Configuration of the world models (supplement B.1-B.5, C).
 
 One frozen, keyword-only dataclass, :class:`ModelConfig`, describes every model type: the shared
 wrapper (f_init, f_pre, recurrent core, f_post) and the options of each core. It round-trips

@@ -1,7 +1,8 @@
 """Sequence datasets for training and evaluating world models.
 
-A split of a dataset (DESIGN.md 3.3) is a mapping of arrays; :class:`SequenceData` holds it as
-tensors, and :func:`iter_batches` draws the minibatches of one training epoch from it.
+A split of a dataset (docs/architecture.md, "Files") is a mapping of arrays;
+:class:`SequenceData` holds it as tensors, and :func:`iter_batches` draws the minibatches of
+one training epoch from it.
 
 Symbols used in shapes:
     S: number of sequences in the split.

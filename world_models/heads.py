@@ -1,4 +1,4 @@
-"""Feed-forward parts of the shared wrapper (DESIGN.md 6): f_init, f_pre and f_post.
+"""Feed-forward parts of the shared wrapper: f_init, f_pre and f_post.
 
 Symbols: B = batch, k = ``init_steps``, D = obs_dim, A = act_dim, S = state size of the
 recurrent core (f_init's output), O = output size of the core.

@@ -1,4 +1,4 @@
-"""The shared world-model wrapper: f_init -> f_pre -> recurrent core -> f_post (DESIGN.md 3.1, 6).
+"""The shared world-model wrapper: f_init -> f_pre -> recurrent core -> f_post.
 
 Symbols: B = batch of sequences, T = time steps, N = candidates (planner population),
 H = horizon, D = obs_dim, A = act_dim, L = latent size, S = flat state size of the core,

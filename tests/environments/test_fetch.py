@@ -113,7 +113,7 @@ def test_oracle_rollout_equals_env_step_bit_for_bit(env, seed, dtype):
 
 
 def test_set_state_and_forward_is_not_exact_but_copy_data_is(env):
-    """Why the oracle copies MjData: a state restore + forward pass drifts (DESIGN.md 4)."""
+    """Why the oracle copies MjData: a state restore + forward pass drifts (architecture.md)."""
     env.reset(seed=4)
     base = env.unwrapped
     m, d = base.mj_model, base.mj_data
