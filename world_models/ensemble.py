@@ -1,0 +1,316 @@
+"""An ensemble of K world models of one world, behind the rollout protocol.
+
+Symbols: K = members, N = candidates, H = horizon, D = obs_dim, A = act_dim, L = latent size,
+S = flat state size of a member's core.
+
+The members share one :class:`~world_models.config.ModelConfig` (they differ only in their
+weights). :meth:`Ensemble.rollout` runs all K members in one batched call: the members'
+parameters are stacked (``torch.func.stack_module_state``) and the reference path of one
+member is vectorised over them (``torch.func.vmap`` of ``torch.func.functional_call``). The
+fused fast paths (:mod:`world_models.gatel0rd`, :mod:`world_models.fused_rnn`) run compiled
+loops over preallocated buffers and cannot be vmapped, and PyTorch's own LSTM/GRU/RNN cells have
+no batching rule, so the vmapped model uses the reference path with the baseline cells written
+as their equations (:func:`world_models.fused_rnn.lstm_step` and its siblings, the same
+operations as PyTorch's cells). :meth:`Ensemble.rollout_loop` is the plain loop over members,
+each on its own configured path, that the batched call is tested against.
+
+What the planner sees (the rollout protocol plus a members axis):
+
+```
+state = ens.observe(obs_hist [T+1, D], act_hist [T, A])   # every member filters the history
+pred  = ens.rollout(o_t, action_seqs [N, H, A], state)
+pred.obs              [N, H, D]      the members' mean prediction (for callers without ensembles)
+pred.members.obs      [K, N, H, D]   every member's prediction
+pred.members.latent   [K, N, H, L]
+pred.members.gates    [K, N, H, L]   (GateL0RD only, else None)
+```
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, stack_module_state, vmap
+
+from world_models.fused_rnn import elman_step, gru_step, lstm_step
+from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, _check
+
+__all__ = ["Ensemble", "EnsembleRollout", "EnsembleState", "check_members"]
+
+
+class EnsembleState(NamedTuple):
+    """What :meth:`Ensemble.observe` inferred: one :class:`ModelState` per member, stacked."""
+
+    h: Tensor | None
+    """``[K, 1 or N, S]`` every member's flat core state, or ``None`` while T < k."""
+    t: int
+    """T, the number of real inputs consumed."""
+    obs_window: Tensor | None
+    """``[1, T + 1, D]`` real observations while T < k (shared by the members), else ``None``."""
+    act_window: Tensor | None
+    """``[1, T, A]`` real actions while T < k, else ``None``."""
+
+    def member(self, index: int) -> ModelState:
+        """The :class:`ModelState` of member ``index``."""
+        return ModelState(None if self.h is None else self.h[index], self.t, self.obs_window,
+                          self.act_window)
+
+
+class EnsembleRollout(NamedTuple):
+    """Result of :meth:`Ensemble.rollout`: the protocol's fields plus ``members``."""
+
+    obs: Tensor
+    """``[N, H, D]`` the members' mean predicted o_{t+1} .. o_{t+H}."""
+    latent: Tensor | None
+    """``[N, H, L]`` the first member's latent states (the mean of latents means nothing)."""
+    gates: Tensor | None
+    """``[N, H, L]`` the first member's gate activations (GateL0RD only, else ``None``)."""
+    members: Rollout
+    """Every member's :class:`~world_models.model.Rollout`, ``[K, N, H, *]``."""
+
+
+# ---------------------------------------------------------------- the baseline cells as equations
+class _LSTMEquations(nn.LSTMCell):
+    """``nn.LSTMCell`` with its step written out (vmappable; same parameters and operations)."""
+
+    def forward(self, x: Tensor, hx: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:  # noqa: D102
+        return lstm_step(x, hx[0], hx[1], self.weight_ih, self.weight_hh, self.bias_ih,
+                         self.bias_hh)
+
+
+class _GRUEquations(nn.GRUCell):
+    """``nn.GRUCell`` with its step written out."""
+
+    def forward(self, x: Tensor, h: Tensor) -> Tensor:  # noqa: D102
+        return gru_step(x, h, self.weight_ih, self.weight_hh, self.bias_ih, self.bias_hh)
+
+
+class _ElmanEquations(nn.RNNCell):
+    """Tanh ``nn.RNNCell`` with its step written out."""
+
+    def forward(self, x: Tensor, h: Tensor) -> Tensor:  # noqa: D102
+        return elman_step(x, h, self.weight_ih, self.weight_hh, self.bias_ih, self.bias_hh)
+
+
+_EQUATIONS = {nn.LSTMCell: _LSTMEquations, nn.GRUCell: _GRUEquations, nn.RNNCell: _ElmanEquations}
+
+
+def _vmappable(model: WorldModel) -> WorldModel:
+    """A parameter-free (meta) copy of ``model`` on the reference path with equation cells."""
+    shell = WorldModel(dataclasses.replace(model.config, impl="reference"))
+    cells = getattr(shell.core, "cells", None)
+    if cells is not None:
+        for cell in cells:
+            cls = _EQUATIONS.get(type(cell))
+            if cls is not None:
+                cell.__class__ = cls  # same parameters, same names; only forward differs
+    return shell.to("meta").eval()
+
+
+class _Call(nn.Module):
+    """``forward`` = one method of the wrapped model, so ``functional_call`` can reach it."""
+
+    def __init__(self, model: WorldModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, method: str, *args) -> tuple[Tensor, ...]:  # noqa: D102
+        if method == "observe":
+            return (self.model.observe(*args).h,)
+        o_t, seqs, h, t, obs_w, act_w = args
+        state = None if h is None and obs_w is None else ModelState(h, t, obs_w, act_w)
+        pred = self.model.rollout(o_t, seqs, state)
+        return tuple(x for x in pred if x is not None)
+
+
+def check_members(configs: Sequence[dict], sources: Sequence[str | Path]) -> None:
+    """Refuses members whose configs (as dicts) differ, naming the field and both files.
+
+    Raises:
+        ValueError: for fewer than one member or a differing field.
+    """
+    if not configs:
+        raise ValueError("an ensemble needs at least one member, got none")
+    first = configs[0]
+    for config, source in zip(configs[1:], sources[1:], strict=True):
+        for name in sorted(set(first) | set(config)):
+            if first.get(name) != config.get(name):
+                raise ValueError(
+                    f"ensemble members differ in {name}: {first.get(name)!r} in {sources[0]}, "
+                    f"{config.get(name)!r} in {source}; members must share one ModelConfig")
+
+
+class Ensemble(nn.Module):
+    """K world models of one world (same config, different weights) as one model.
+
+    Args:
+        members: the K :class:`~world_models.model.WorldModel` (eval mode is used for rollouts).
+        sources: a name per member for error messages (e.g. its file). Default: ``member i``.
+
+    Attributes:
+        members: the members (an ``nn.ModuleList``).
+        config: the members' shared config.
+
+    Raises:
+        ValueError: for no members or members whose configs differ (naming field and sources).
+    """
+
+    def __init__(self, members: Sequence[WorldModel],
+                 sources: Sequence[str | Path] | None = None) -> None:
+        super().__init__()
+        sources = list(sources) if sources is not None else [
+            f"member {i}" for i in range(len(members))]
+        for member, source in zip(members, sources, strict=True):
+            if not isinstance(member, WorldModel):
+                raise TypeError(f"Ensemble: {source} is a {type(member).__name__}, "
+                                f"not a WorldModel")
+        check_members([m.config.to_dict() for m in members], sources)
+        self.members = nn.ModuleList(members)
+        self.config = members[0].config
+        self._call = _Call(_vmappable(members[0]))
+        self._stacked: tuple[dict, dict] | None = None
+
+    @property
+    def size(self) -> int:
+        """K, the number of members."""
+        return len(self.members)
+
+    @property
+    def has_gates(self) -> bool:
+        """Whether the members report gate activations (GateL0RD)."""
+        return self.members[0].has_gates
+
+    def _stack(self) -> tuple[dict, dict]:
+        """The members' parameters and buffers stacked along a leading K axis (cached)."""
+        if self._stacked is None:
+            params, buffers = stack_module_state([_Call(m) for m in self.members])
+            self._stacked = ({k: v.detach() for k, v in params.items()}, buffers)
+        return self._stacked
+
+    def _apply(self, fn, recurse=True):  # noqa: D102 - device/dtype moves invalidate the stack
+        self._stacked = None
+        return super()._apply(fn, recurse)
+
+    def load_state_dict(self, *args, **kwargs):  # noqa: D102 - new weights invalidate the stack
+        self._stacked = None
+        return super().load_state_dict(*args, **kwargs)
+
+    def _batched(self, method: str, *args: Tensor | int | None, dims: tuple) -> tuple:
+        params, buffers = self._stack()
+
+        def one(p: dict, b: dict, *tensors: Tensor | None) -> tuple[Tensor, ...]:
+            full = iter(tensors)
+            call_args = [next(full) if d != "const" else a for a, d in zip(args, dims,
+                                                                            strict=True)]
+            return functional_call(self._call, (p, b), (method, *call_args))
+
+        tensor_args = [a for a, d in zip(args, dims, strict=True) if d != "const"]
+        in_dims = (0, 0, *[d for d in dims if d != "const"])
+        with torch.no_grad():
+            return vmap(one, in_dims=in_dims)(params, buffers, *tensor_args)
+
+    # ------------------------------------------------------------------ the rollout protocol
+    def observe(self, obs_hist: Tensor, act_hist: Tensor) -> EnsembleState:
+        """Filters a real history with every member (one batched call).
+
+        Args:
+            obs_hist: ``[T + 1, D]`` real observations o_0 .. o_T.
+            act_hist: ``[T, A]`` real actions a_0 .. a_{T-1}.
+
+        Returns:
+            An :class:`EnsembleState` (``h`` ``[K, 1, S]``, or the shared window while T < k).
+        """
+        cfg = self.config
+        _check("observe", "act_hist", act_hist, f"[T, act_dim={cfg.act_dim}]",
+               act_hist.ndim == 2 and act_hist.shape[1] == cfg.act_dim)
+        steps = act_hist.shape[0]
+        _check("observe", "obs_hist", obs_hist, f"[T+1={steps + 1}, obs_dim={cfg.obs_dim}]",
+               tuple(obs_hist.shape) == (steps + 1, cfg.obs_dim))
+        if steps < cfg.init_steps:
+            state = self.members[0].observe(obs_hist, act_hist)
+            return EnsembleState(None, state.t, state.obs_window, state.act_window)
+        (h,) = self._batched("observe", obs_hist, act_hist, dims=(None, None))
+        return EnsembleState(h.clone(), steps, None, None)
+
+    def rollout(self, o_t: Tensor, action_seqs: Tensor,
+                state: EnsembleState | None = None) -> EnsembleRollout:
+        """Predicts H steps of every member for N candidates in one batched call.
+
+        Args:
+            o_t: ``[D]`` or ``[N, D]`` current observation.
+            action_seqs: ``[N, H, A]`` candidate actions.
+            state: from :meth:`observe`, or ``None`` at the episode start.
+
+        Returns:
+            An :class:`EnsembleRollout`: ``obs`` ``[N, H, D]`` the member mean, ``members``
+            the per-member :class:`~world_models.model.Rollout` ``[K, N, H, *]``.
+        """
+        cfg = self.config
+        _check("rollout", "action_seqs", action_seqs, f"[N, H, act_dim={cfg.act_dim}]",
+               action_seqs.ndim == 3 and action_seqs.shape[2] == cfg.act_dim
+               and action_seqs.shape[1] >= 1)
+        n = action_seqs.shape[0]
+        _check("rollout", "o_t", o_t, f"[obs_dim={cfg.obs_dim}] or [N={n}, obs_dim]",
+               o_t.shape[-1:] == (cfg.obs_dim,) and (o_t.ndim == 1 or (
+                   o_t.ndim == 2 and o_t.shape[0] in (1, n))))
+        if state is not None and state.h is not None:
+            _check("rollout", "state.h", state.h, f"[K={self.size}, 1 or N={n}, S]",
+                   state.h.ndim == 3 and state.h.shape[0] == self.size
+                   and state.h.shape[1] in (1, n))
+        if state is None:
+            h, t, obs_w, act_w = None, 0, None, None
+        else:
+            h, t, obs_w, act_w = state.h, state.t, state.obs_window, state.act_window
+        dims = (None, None, 0 if h is not None else "const", "const",
+                None if obs_w is not None else "const", None if act_w is not None else "const")
+        out = self._batched("rollout", o_t, action_seqs, h, t, obs_w, act_w, dims=dims)
+        gates = out[2] if self.has_gates else None
+        members = Rollout(out[0], out[1], gates)
+        return EnsembleRollout(out[0].mean(0), out[1][0], None if gates is None else gates[0],
+                               members)
+
+    def rollout_loop(self, o_t: Tensor, action_seqs: Tensor,
+                     state: EnsembleState | None = None) -> EnsembleRollout:
+        """:meth:`rollout` as a Python loop over the members, each on its own path."""
+        preds = [m.rollout(o_t, action_seqs, None if state is None else state.member(i))
+                 for i, m in enumerate(self.members)]
+        obs = torch.stack([p.obs for p in preds])
+        latent = torch.stack([p.latent for p in preds])
+        gates = torch.stack([p.gates for p in preds]) if self.has_gates else None
+        return EnsembleRollout(obs.mean(0), latent[0], None if gates is None else gates[0],
+                               Rollout(obs, latent, gates))
+
+    def observe_loop(self, obs_hist: Tensor, act_hist: Tensor) -> EnsembleState:
+        """:meth:`observe` as a Python loop over the members."""
+        states = [m.observe(obs_hist, act_hist) for m in self.members]
+        if states[0].h is None:
+            return EnsembleState(None, states[0].t, states[0].obs_window, states[0].act_window)
+        return EnsembleState(torch.stack([s.h for s in states]), states[0].t, None, None)
+
+    # ------------------------------------------------------------------ evaluation
+    def forward(self, obs: Tensor, actions: Tensor, *, teacher_prob: float = 1.0,
+                generator: torch.Generator | None = None) -> SequenceOutput:
+        """The members' mean prediction of :meth:`WorldModel.forward` (a loop over members).
+
+        ``latent`` and ``gates`` are the first member's; ``gate_reg`` the members' mean.
+        """
+        outs = [m(obs, actions, teacher_prob=teacher_prob, generator=generator)
+                for m in self.members]
+        pred = torch.stack([o.pred_obs for o in outs]).mean(0)
+        gate_reg = torch.stack([o.gate_reg for o in outs]).mean()
+        return SequenceOutput(pred, outs[0].latent, outs[0].gates, gate_reg)
+
+    def initial_latent(self, obs: Tensor, actions: Tensor) -> Tensor:
+        """The first member's h_0 (see :meth:`WorldModel.initial_latent`)."""
+        return self.members[0].initial_latent(obs, actions)
+
+    def member_copies(self) -> list[WorldModel]:
+        """Independent copies of the members (e.g. to train one further)."""
+        return [copy.deepcopy(m) for m in self.members]
+
