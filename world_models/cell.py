@@ -21,10 +21,16 @@ from world_models.config import GATE_PENALTIES, GATE_TYPES
 class HeavisideST(torch.autograd.Function):
     """Heaviside step Theta(x) = [x > 0] with a straight-through gradient (identity backward)."""
 
+    generate_vmap_rule = True  # elementwise: torch.func.vmap may batch it (ensembles)
+
     @staticmethod
-    def forward(ctx, x: Tensor) -> Tensor:
+    def forward(x: Tensor) -> Tensor:
         """Returns 1.0 where ``x > 0`` and 0.0 elsewhere, in the dtype of ``x``."""
         return (x > 0).to(x.dtype)
+
+    @staticmethod
+    def setup_context(ctx, inputs: tuple, output: Tensor) -> None:
+        """Nothing to save: the backward is the identity."""
 
     @staticmethod
     def backward(ctx, grad_output: Tensor) -> Tensor:

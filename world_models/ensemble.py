@@ -120,10 +120,8 @@ class _Call(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, method: str, *args) -> tuple[Tensor, ...]:  # noqa: D102
-        if method == "observe":
-            return (self.model.observe(*args).h,)
-        o_t, seqs, h, t, obs_w, act_w = args
+    def forward(self, o_t: Tensor, seqs: Tensor, h: Tensor | None, t: int,
+                obs_w: Tensor | None, act_w: Tensor | None) -> tuple[Tensor, ...]:  # noqa: D102
         state = None if h is None and obs_w is None else ModelState(h, t, obs_w, act_w)
         pred = self.model.rollout(o_t, seqs, state)
         return tuple(x for x in pred if x is not None)
@@ -152,17 +150,20 @@ class Ensemble(nn.Module):
     Args:
         members: the K :class:`~world_models.model.WorldModel` (eval mode is used for rollouts).
         sources: a name per member for error messages (e.g. its file). Default: ``member i``.
+        batched: :meth:`rollout` runs the members in one vmapped call (True) or as
+            :meth:`rollout_loop` (False); both give the same numbers (to float rounding).
 
     Attributes:
         members: the members (an ``nn.ModuleList``).
         config: the members' shared config.
+        batched: as the argument.
 
     Raises:
         ValueError: for no members or members whose configs differ (naming field and sources).
     """
 
     def __init__(self, members: Sequence[WorldModel],
-                 sources: Sequence[str | Path] | None = None) -> None:
+                 sources: Sequence[str | Path] | None = None, *, batched: bool = True) -> None:
         super().__init__()
         sources = list(sources) if sources is not None else [
             f"member {i}" for i in range(len(members))]
@@ -175,6 +176,7 @@ class Ensemble(nn.Module):
         self.config = members[0].config
         self._call = _Call(_vmappable(members[0]))
         self._stacked: tuple[dict, dict] | None = None
+        self.batched = bool(batched)
 
     @property
     def size(self) -> int:
@@ -201,14 +203,19 @@ class Ensemble(nn.Module):
         self._stacked = None
         return super().load_state_dict(*args, **kwargs)
 
-    def _batched(self, method: str, *args: Tensor | int | None, dims: tuple) -> tuple:
+    def _batched(self, *args: Tensor | int | None, dims: tuple) -> tuple:
+        """``_Call(member)(*args)`` for every member at once.
+
+        ``dims`` holds one entry per arg: a vmap in_dim (0: one per member, None: shared) or
+        ``"const"`` (not a tensor, passed as is).
+        """
         params, buffers = self._stack()
 
         def one(p: dict, b: dict, *tensors: Tensor | None) -> tuple[Tensor, ...]:
             full = iter(tensors)
             call_args = [next(full) if d != "const" else a for a, d in zip(args, dims,
                                                                             strict=True)]
-            return functional_call(self._call, (p, b), (method, *call_args))
+            return functional_call(self._call, (p, b), tuple(call_args))
 
         tensor_args = [a for a, d in zip(args, dims, strict=True) if d != "const"]
         in_dims = (0, 0, *[d for d in dims if d != "const"])
@@ -217,7 +224,10 @@ class Ensemble(nn.Module):
 
     # ------------------------------------------------------------------ the rollout protocol
     def observe(self, obs_hist: Tensor, act_hist: Tensor) -> EnsembleState:
-        """Filters a real history with every member (one batched call).
+        """Filters a real history with every member.
+
+        A loop over the members on their own (fused) paths: a history is one sequence, where
+        the vmapped reference path costs several times the K fused unrolls.
 
         Args:
             obs_hist: ``[T + 1, D]`` real observations o_0 .. o_T.
@@ -226,17 +236,10 @@ class Ensemble(nn.Module):
         Returns:
             An :class:`EnsembleState` (``h`` ``[K, 1, S]``, or the shared window while T < k).
         """
-        cfg = self.config
-        _check("observe", "act_hist", act_hist, f"[T, act_dim={cfg.act_dim}]",
-               act_hist.ndim == 2 and act_hist.shape[1] == cfg.act_dim)
-        steps = act_hist.shape[0]
-        _check("observe", "obs_hist", obs_hist, f"[T+1={steps + 1}, obs_dim={cfg.obs_dim}]",
-               tuple(obs_hist.shape) == (steps + 1, cfg.obs_dim))
-        if steps < cfg.init_steps:
-            state = self.members[0].observe(obs_hist, act_hist)
-            return EnsembleState(None, state.t, state.obs_window, state.act_window)
-        (h,) = self._batched("observe", obs_hist, act_hist, dims=(None, None))
-        return EnsembleState(h.clone(), steps, None, None)
+        states = [m.observe(obs_hist, act_hist) for m in self.members]
+        if states[0].h is None:
+            return EnsembleState(None, states[0].t, states[0].obs_window, states[0].act_window)
+        return EnsembleState(torch.stack([s.h for s in states]), states[0].t, None, None)
 
     def rollout(self, o_t: Tensor, action_seqs: Tensor,
                 state: EnsembleState | None = None) -> EnsembleRollout:
@@ -263,13 +266,15 @@ class Ensemble(nn.Module):
             _check("rollout", "state.h", state.h, f"[K={self.size}, 1 or N={n}, S]",
                    state.h.ndim == 3 and state.h.shape[0] == self.size
                    and state.h.shape[1] in (1, n))
+        if not self.batched:
+            return self.rollout_loop(o_t, action_seqs, state)
         if state is None:
             h, t, obs_w, act_w = None, 0, None, None
         else:
             h, t, obs_w, act_w = state.h, state.t, state.obs_window, state.act_window
         dims = (None, None, 0 if h is not None else "const", "const",
                 None if obs_w is not None else "const", None if act_w is not None else "const")
-        out = self._batched("rollout", o_t, action_seqs, h, t, obs_w, act_w, dims=dims)
+        out = self._batched(o_t, action_seqs, h, t, obs_w, act_w, dims=dims)
         gates = out[2] if self.has_gates else None
         members = Rollout(out[0], out[1], gates)
         return EnsembleRollout(out[0].mean(0), out[1][0], None if gates is None else gates[0],
@@ -285,13 +290,6 @@ class Ensemble(nn.Module):
         gates = torch.stack([p.gates for p in preds]) if self.has_gates else None
         return EnsembleRollout(obs.mean(0), latent[0], None if gates is None else gates[0],
                                Rollout(obs, latent, gates))
-
-    def observe_loop(self, obs_hist: Tensor, act_hist: Tensor) -> EnsembleState:
-        """:meth:`observe` as a Python loop over the members."""
-        states = [m.observe(obs_hist, act_hist) for m in self.members]
-        if states[0].h is None:
-            return EnsembleState(None, states[0].t, states[0].obs_window, states[0].act_window)
-        return EnsembleState(torch.stack([s.h for s in states]), states[0].t, None, None)
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, obs: Tensor, actions: Tensor, *, teacher_prob: float = 1.0,

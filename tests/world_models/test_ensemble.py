@@ -41,10 +41,12 @@ def test_batched_rollout_matches_the_loop(world, model_type, steps):
         o_t, state, state_loop = torch.randn(cfg.obs_dim, generator=g), None, None
     else:
         obs, act = _history(cfg, steps)
-        o_t, state, state_loop = obs[-1], ens.observe(obs, act), ens.observe_loop(obs, act)
+        o_t, state = obs[-1], ens.observe(obs, act)
+        state_loop = state
         if state.h is not None:
             assert state.h.shape[:2] == (3, 1)
-            torch.testing.assert_close(state.h, state_loop.h, atol=ATOL, rtol=0)
+            for i, m in enumerate(ens.members):
+                torch.testing.assert_close(state.h[i], m.observe(obs, act).h, atol=0, rtol=0)
     pred = ens.rollout(o_t, seqs, state)
     ref = ens.rollout_loop(o_t, seqs, state_loop)
     assert pred.members.obs.shape == (3, 7, 5, cfg.obs_dim)
@@ -86,3 +88,21 @@ def test_bad_shapes_are_refused():
         ens.rollout(torch.zeros(4), torch.zeros(3, 5, 7))
     with pytest.raises(ValueError, match="obs_hist"):
         ens.observe(torch.zeros(3, 4), torch.zeros(3, 2))
+
+
+@pytest.mark.parametrize("gate", ["heaviside", "sigmoid"])
+def test_batched_rollout_matches_the_loop_for_every_gate(gate):
+    ens = Ensemble(_members("rrc", "gatelord", gate=gate))
+    obs, act = _history(ens.config, 4)
+    seqs = torch.randn(6, 5, 2)
+    pred = ens.rollout(obs[-1], seqs, ens.observe(obs, act))
+    ref = ens.rollout_loop(obs[-1], seqs, ens.observe(obs, act))
+    torch.testing.assert_close(pred.members.obs, ref.members.obs, atol=ATOL, rtol=0)
+    torch.testing.assert_close(pred.members.gates, ref.members.gates, atol=ATOL, rtol=0)
+
+
+def test_unbatched_ensemble_is_the_loop():
+    ens = Ensemble(_members("rrc", "lstm", k=2), batched=False)
+    seqs, o_t = torch.randn(3, 4, 2), torch.randn(4)
+    torch.testing.assert_close(ens.rollout(o_t, seqs).members.obs,
+                               ens.rollout_loop(o_t, seqs).members.obs, atol=0, rtol=0)
