@@ -4,13 +4,20 @@
 """
 
 from world_models.cell import GateL0RDCell, gate_penalty, heaviside_st
-from world_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from world_models.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    save_ensemble,
+)
 from world_models.config import MODEL_TYPES, ModelConfig, default_model_config
+from world_models.ensemble import Ensemble
 from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, build_model
 
 __all__ = [
     "MODEL_TYPES",
     "CheckpointError",
+    "Ensemble",
     "GateL0RDCell",
     "ModelConfig",
     "ModelState",
@@ -23,4 +30,5 @@ __all__ = [
     "heaviside_st",
     "load_checkpoint",
     "save_checkpoint",
+    "save_ensemble",
 ]
