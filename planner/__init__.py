@@ -16,12 +16,14 @@ from planner.baselines import (
 )
 from planner.icem import ICEM, ICEMConfig
 from planner.mpc import (
+    ENSEMBLE_COSTS,
     DynamicsModel,
     EpisodeRecord,
     PlanningTask,
     PredictedRollout,
     Prediction,
     StepRecord,
+    member_cost,
     run_episode,
     run_episodes,
     summarize,
@@ -35,6 +37,7 @@ __all__ = [
     "CEMConfig",
     "CostFn",
     "DynamicsModel",
+    "ENSEMBLE_COSTS",
     "EpisodeRecord",
     "ICEM",
     "ICEMConfig",
@@ -51,6 +54,7 @@ __all__ = [
     "StepRecord",
     "colored_noise",
     "make_optimizer",
+    "member_cost",
     "run_episode",
     "run_episodes",
     "summarize",

@@ -14,6 +14,13 @@ and the tasks implement. At every environment step ``t`` it
    ``optimizer.plan(cost_fn)`` once (the optimizer warm-starts itself inside ``plan``);
 3. executes the plan's first action (float32 numpy) in the env and records the step;
 4. stops early when ``task.success(info)`` holds or the env terminates or truncates.
+
+An ensemble of models (the rollout protocol plus a ``members`` field on the prediction, whose
+``obs`` is ``[K, N, H, obs_dim]``, one row per member) is planned with the task cost of every
+member's trajectory, aggregated over the members by :func:`member_cost`: ``"mean"``,
+``"pessimistic"`` (mean + kappa * std) or ``"fixed"`` (one member per candidate for the whole
+horizon, candidate n on member n mod K: PETS' TS-inf). A prediction without ``members`` is
+costed as ``task.cost(pred.obs)``, whatever the aggregation.
 """
 
 from __future__ import annotations
@@ -31,12 +38,14 @@ import torch
 from planner.base import Optimizer, PlanResult
 
 __all__ = [
+    "ENSEMBLE_COSTS",
     "DynamicsModel",
     "EpisodeRecord",
     "PlanningTask",
     "PredictedRollout",
     "Prediction",
     "StepRecord",
+    "member_cost",
     "run_episode",
     "run_episodes",
     "summarize",
@@ -48,6 +57,8 @@ logger = logging.getLogger(__name__)
 _NUM_RECORDED_ELITES = 3  # elites rolled out next to the best sequence when recording
 _MAX_INFO_ARRAY = 64  # arrays in info with more entries than this are left out of final_info
 _DROP = object()  # marker for values left out of final_info
+ENSEMBLE_COSTS = ("mean", "pessimistic", "fixed")
+"""How :func:`member_cost` aggregates an ensemble's per-member costs."""
 
 
 class Prediction(Protocol):
@@ -59,6 +70,8 @@ class Prediction(Protocol):
     """``[N, H, L]`` latent states, or None for models without one."""
     gates: torch.Tensor | None
     """``[N, H, L]`` gate activations (GateL0RD only), else None."""
+    # An ensemble's prediction also has ``members``: the same fields with a leading members
+    # axis (``members.obs`` ``[K, N, H, obs_dim]``); ``obs`` is then the members' mean.
 
 
 class DynamicsModel(Protocol):
@@ -100,12 +113,14 @@ class PredictedRollout(NamedTuple):
         obs: ``[k, H, obs_dim]`` predicted observations.
         latent: ``[k, H, L]`` latent states, or None.
         gates: ``[k, H, L]`` gate activations, or None.
+        member_obs: ``[K, k, H, obs_dim]`` every member's prediction (ensembles), or None.
     """
 
     action_seqs: torch.Tensor
     obs: torch.Tensor
     latent: torch.Tensor | None
     gates: torch.Tensor | None
+    member_obs: torch.Tensor | None = None
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -173,6 +188,8 @@ def run_episode(
     seed: int,
     on_step: Callable[[StepRecord], None] | None = None,
     record_predictions: bool = False,
+    ensemble_cost: str = "mean",
+    kappa: float = 1.0,
 ) -> EpisodeRecord:
     """Run one receding-horizon episode (see the module docstring).
 
@@ -186,14 +203,18 @@ def run_episode(
         on_step: Called with a :class:`StepRecord` after every env step.
         record_predictions: Roll out the best sequence and a few elites once more per step and
             put the prediction into the :class:`StepRecord` (for plots and Rerun logs).
+        ensemble_cost: How an ensemble's member costs are aggregated (:func:`member_cost`);
+            unused for a single model.
+        kappa: The std weight of ``"pessimistic"``.
 
     Returns:
         The :class:`EpisodeRecord`.
 
     Raises:
-        ValueError: If the observation is not 1-D or the action sizes of env and optimizer
-            disagree.
+        ValueError: If the observation is not 1-D, the action sizes of env and optimizer
+            disagree or ``ensemble_cost`` is unknown.
     """
+    _check_ensemble_cost(ensemble_cost, kappa)
     episode_steps = int(task.episode_steps)
     act_dim = optimizer.act_dim
     space_shape = getattr(getattr(env, "action_space", None), "shape", None)
@@ -224,7 +245,8 @@ def run_episode(
             state = model.observe(obs_hist[: t + 1], act_hist[:t])
 
             def cost_fn(seqs: torch.Tensor, o_t: torch.Tensor = o_t, state: Any = state):
-                return task.cost(model.rollout(o_t, seqs, state).obs)  # [N]
+                pred = model.rollout(o_t, seqs, state)
+                return member_cost(task.cost, pred, ensemble_cost, kappa)  # [N]
 
             result = optimizer.plan(cost_fn)
             elapsed_ms = (time.perf_counter() - start) * 1e3
@@ -290,6 +312,8 @@ def run_episodes(
     on_episode: Callable[[EpisodeRecord], None] | None = None,
     on_step: Callable[[StepRecord], None] | None = None,
     record_predictions: bool = False,
+    ensemble_cost: str = "mean",
+    kappa: float = 1.0,
 ) -> list[EpisodeRecord]:
     """Run :func:`run_episode` once per seed, in order.
 
@@ -302,6 +326,8 @@ def run_episodes(
         on_episode: Called with each :class:`EpisodeRecord` (e.g. a progress bar update).
         on_step: Passed to :func:`run_episode`.
         record_predictions: Passed to :func:`run_episode`.
+        ensemble_cost: Passed to :func:`run_episode`.
+        kappa: Passed to :func:`run_episode`.
 
     Returns:
         The records, in the order of ``seeds``.
@@ -316,11 +342,56 @@ def run_episodes(
             seed=seed,
             on_step=on_step,
             record_predictions=record_predictions,
+            ensemble_cost=ensemble_cost,
+            kappa=kappa,
         )
         records.append(record)
         if on_episode is not None:
             on_episode(record)
     return records
+
+
+def _check_ensemble_cost(how: str, kappa: float) -> None:
+    if how not in ENSEMBLE_COSTS:
+        raise ValueError(f"ensemble_cost must be one of {', '.join(ENSEMBLE_COSTS)}, got {how!r}")
+    if not math.isfinite(kappa):
+        raise ValueError(f"kappa must be a finite number, got {kappa}")
+
+
+def member_cost(
+    cost: Callable[[torch.Tensor], torch.Tensor],
+    pred: Prediction,
+    how: str = "mean",
+    kappa: float = 1.0,
+) -> torch.Tensor:
+    """The planning cost ``[N]`` of a prediction, aggregated over an ensemble's members.
+
+    Args:
+        cost: The task cost, ``[M, H, obs_dim] -> [M]``, applied to each row independently.
+        pred: A prediction; with ``members`` (``members.obs`` ``[K, N, H, obs_dim]``) the cost
+            is computed per member trajectory, else it is ``cost(pred.obs)``.
+        how: ``"mean"``: the mean over the members; ``"pessimistic"``: mean + ``kappa`` * std
+            (the population std over the K members); ``"fixed"``: candidate n is costed on
+            member n mod K only, for the whole horizon.
+        kappa: The std weight of ``"pessimistic"``.
+
+    Returns:
+        ``[N]`` costs, lower is better.
+    """
+    members = getattr(pred, "members", None)
+    if members is None:
+        return cost(pred.obs)
+    obs = members.obs  # [K, N, H, D]
+    k, n = obs.shape[:2]
+    if how == "fixed":
+        rows = torch.arange(n, device=obs.device)
+        return cost(obs[rows % k, rows])
+    costs = cost(obs.reshape(k * n, *obs.shape[2:])).reshape(k, n)
+    if how == "mean":
+        return costs.mean(0)
+    if how == "pessimistic":
+        return costs.mean(0) + kappa * costs.std(0, correction=0)
+    raise ValueError(f"ensemble_cost must be one of {', '.join(ENSEMBLE_COSTS)}, got {how!r}")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -386,11 +457,13 @@ def _predict(model: DynamicsModel, o_t: torch.Tensor, state: Any, result: PlanRe
     """One extra rollout of the best sequence and up to 3 elites ``[k, H, A]``."""
     seqs = torch.cat([result.best_seq[None], result.elites[:_NUM_RECORDED_ELITES]])
     pred = model.rollout(o_t, seqs, state)
+    members = getattr(pred, "members", None)
     return PredictedRollout(
         action_seqs=seqs,
         obs=pred.obs,
         latent=getattr(pred, "latent", None),
         gates=getattr(pred, "gates", None),
+        member_obs=None if members is None else members.obs,
     )
 
 
