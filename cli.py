@@ -557,8 +557,21 @@ def _add_plan_parser(sub: Any) -> None:
         help="name of the model in `gatelord table` (default: its model type), e.g. to tell two "
         "checkpoints of one type apart",
     )
+    _add_ensemble_cost_options(p)
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_plan)
+
+
+def _add_ensemble_cost_options(p: argparse.ArgumentParser) -> None:
+    """How an ensemble checkpoint's member costs are aggregated (``plan``, ``diagnose``)."""
+    from planner import ENSEMBLE_COSTS
+
+    p.add_argument(
+        "--ensemble-cost", choices=ENSEMBLE_COSTS, default="mean",
+        help="ensemble checkpoints: the task cost per member, aggregated as the mean (default), "
+        "mean + kappa * std ('pessimistic') or one member per candidate ('fixed', PETS TS-inf)",
+    )  # fmt: skip
+    p.add_argument("--kappa", type=float, default=1.0, help="std weight of 'pessimistic' (1.0)")
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -570,7 +583,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         task=args.task, model=args.model, planner=args.planner, episodes=args.episodes,
         seed=args.seed, population=args.population, horizon=args.horizon,
         iterations=args.iterations, elites=args.elites, label=args.label, json=args.json,
-        rerun=args.rerun,
+        rerun=args.rerun, ensemble_cost=args.ensemble_cost, kappa=args.kappa,
     )  # fmt: skip
     bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
     wins = [0, 0]
@@ -894,7 +907,7 @@ def _add_sweep_parser(sub: Any) -> None:
     p.set_defaults(func=cmd_sweep)
 
 
-def _add_sweep_grid_options(grid: Any) -> None:
+def _add_sweep_grid_options(grid: Any, out: bool = True) -> None:
     grid.add_argument(
         "--config",
         type=Path,
@@ -933,7 +946,8 @@ def _add_sweep_grid_options(grid: Any) -> None:
         metavar="[TASK=]DIR",
         help="generalisation dataset (val: gen MSE in training; test: evaluated)",
     )
-    grid.add_argument("--out", type=Path, default=None, help="sweep folder")
+    if out:
+        grid.add_argument("--out", type=Path, default=None, help="sweep folder")
 
 
 def _add_sweep_run_options(run: Any) -> None:
@@ -1037,6 +1051,44 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return sweep_command(spec, dry_run=args.dry_run, tables=not args.no_tables)
 
 
+# --- ensemble -------------------------------------------------------------------------------
+def _add_ensemble_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "ensemble",
+        help="combine K checkpoints of one world into an ensemble checkpoint",
+        description="Writes one ensemble .pt from member checkpoints (same world and config, "
+        "other weights), or from the cells of a sweep folder (--sweep DIR with the grid of one "
+        "task, model type and variant; --train runs those cells first, locally or on Ray). "
+        "plan, diagnose and evaluate take the file like any checkpoint.",
+    )
+    p.add_argument("members", nargs="*", type=Path, help="member checkpoint files")
+    p.add_argument("--out", dest="ensemble_out", type=Path, required=True, help="ensemble .pt")
+    p.add_argument("--sweep", type=Path, default=None, help="sweep folder of the members' cells")
+    p.add_argument("--train", action="store_true", help="run the --sweep cells first")
+    _add_sweep_grid_options(p.add_argument_group("the members' cells (with --sweep)"), out=False)
+    p.add_argument("--epochs", type=_positive_int, default=None, help="training epochs")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a setting")
+    _add_sweep_run_options(p.add_argument_group("run (with --train)"))
+    p.set_defaults(func=cmd_ensemble, schedule=None, plan_episodes=None)
+
+
+def cmd_ensemble(args: argparse.Namespace) -> int:
+    """Build an ensemble checkpoint; print its members."""
+    from jobs.ensemble import EnsembleJob, build_ensemble
+
+    spec = None
+    if args.sweep is not None:
+        spec = _sweep_spec(argparse.Namespace(**{**vars(args), "out": args.sweep}))
+    elif args.train:
+        raise UserError("--train needs --sweep DIR (where the members' cells are trained)")
+    job = EnsembleJob(out=args.ensemble_out, members=tuple(args.members), sweep=args.sweep,
+                      spec=spec, train=args.train)  # fmt: skip
+    result = build_ensemble(job)
+    print(f"{result['out']}: {len(result['members'])} {result['model_type']} members of "
+          f"{result['task']}, seeds {[m['seed'] for m in result['members']]}")
+    return 0
+
+
 # --- fetch-policy -----------------------------------------------------------------------------
 def _add_fetch_policy_parser(sub: Any) -> None:
     from jobs.generation import DEFAULT_FETCH_POLICY
@@ -1082,6 +1134,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_generate_parser, _add_train_parser, _add_evaluate_parser, _add_plan_parser,
         _add_diagnose_parser, _add_refine_parser, _add_table_parser, _add_sweep_parser,
         _add_fetch_policy_parser,
+        _add_ensemble_parser,
     ):  # fmt: skip
         add(sub)
     return parser

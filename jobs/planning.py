@@ -20,7 +20,7 @@ import torch
 from core import files
 from core.files import file_sha256
 from environments.oracle import make_oracle
-from planner import OPTIMIZERS, make_optimizer, run_episode, summarize
+from planner import ENSEMBLE_COSTS, OPTIMIZERS, make_optimizer, run_episode, summarize
 from tasks.base import Task, get_task
 
 logger = logging.getLogger(__name__)
@@ -34,7 +34,9 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
     """The model for ``spec``: ``oracle``, ``random`` or a checkpoint path.
 
     Returns:
-        (model implementing the rollout protocol, description dict for the results).
+        (model implementing the rollout protocol, description dict for the results). An
+        ensemble file also gives ``ensemble``: ``{"members": K, "member_sha256": [...],
+        "member_seeds": [...]}``.
     """
     if spec in MODEL_KEYWORDS:
         return make_oracle(env), {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
@@ -53,7 +55,35 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
         "checkpoint_sha256": file_sha256(path),
         "checkpoint_summary": meta.get("summary", {}),
     }
+    if meta.get("kind") == "ensemble":
+        info["ensemble"] = {
+            "members": len(meta["members"]),
+            "member_sha256": [m["sha256"] for m in meta["members"]],
+            "member_seeds": [m["summary"].get("seed") for m in meta["members"]],
+        }
     return model, info
+
+
+def ensemble_settings(model_info: dict[str, Any], ensemble_cost: str, kappa: float) -> dict:
+    """The results' ``ensemble`` entry: the file's members plus the cost aggregation.
+
+    Empty (nothing added to the results) for a single model or a keyword model.
+    """
+    if "ensemble" not in model_info:
+        return {}
+    settings = {**model_info["ensemble"], "cost": ensemble_cost}
+    if ensemble_cost == "pessimistic":
+        settings["kappa"] = kappa
+    return {"ensemble": settings}
+
+
+def check_ensemble_cost(ensemble_cost: str, kappa: float) -> None:
+    """Raises ValueError for an unknown aggregation or a kappa that is not a finite number."""
+    if ensemble_cost not in ENSEMBLE_COSTS:
+        raise ValueError(f"ensemble cost must be one of {', '.join(ENSEMBLE_COSTS)}, "
+                         f"got {ensemble_cost!r}")
+    if not isinstance(kappa, int | float) or not abs(kappa) < float("inf"):
+        raise ValueError(f"kappa must be a finite number, got {kappa!r}")
 
 
 def planner_overrides(
@@ -113,6 +143,8 @@ def plan_task(
     rerun: str | Path | None = None,
     on_episode: Callable[[Any], None] | None = None,
     label: str | None = None,
+    ensemble_cost: str = "mean",
+    kappa: float = 1.0,
 ) -> dict[str, Any]:
     """Plan ``episodes`` episodes of a task and return the results dict.
 
@@ -130,6 +162,10 @@ def plan_task(
         on_episode: called with each ``EpisodeRecord``.
         label: name of this model in tables (default: the model type, or the keyword), e.g.
             to tell two checkpoints of the same type apart.
+        ensemble_cost: for an ensemble file, how the member costs are aggregated
+            (``planner.member_cost``: ``mean``, ``pessimistic``, ``fixed``); recorded in the
+            results' ``ensemble`` entry.
+        kappa: the std weight of ``pessimistic``.
 
     Raises:
         ValueError: bad settings, before any episode runs.
@@ -142,6 +178,7 @@ def plan_task(
     horizon = task.horizon if horizon is None else horizon
     if horizon < 2:
         raise ValueError(f"horizon must be >= 2, got {horizon}")
+    check_ensemble_cost(ensemble_cost, kappa)
     if model_spec == "random":
         planner = "random"
     overrides = {} if planner == "random" else planner_overrides(
@@ -167,7 +204,7 @@ def plan_task(
                 recorder.start_episode(index, s, env)
             record = run_episode(
                 env, model, task, optimizer, seed=s, on_step=on_step,
-                record_predictions=recorder is not None,
+                record_predictions=recorder is not None, ensemble_cost=ensemble_cost, kappa=kappa,
             )  # fmt: skip
             records.append(record)
             if recorder is not None:
@@ -183,6 +220,7 @@ def plan_task(
         "kind": "plan",
         "task": task.name,
         **model_info,
+        **ensemble_settings(model_info, ensemble_cost, kappa),
         "label": label or model_info["model"],
         "planner": planner,
         "planner_config": {"horizon": horizon, **overrides},
@@ -218,6 +256,8 @@ class PlanJob:
         label: name of the model in tables (None: its model type or keyword).
         json: write the results JSON here.
         rerun: write a Rerun recording of every episode to this ``.rrd`` file.
+        ensemble_cost: for an ensemble file: ``mean``, ``pessimistic`` or ``fixed``.
+        kappa: the std weight of ``pessimistic``.
     """
 
     task: str
@@ -232,6 +272,8 @@ class PlanJob:
     label: str | None = None
     json: str | Path | None = None
     rerun: str | Path | None = None
+    ensemble_cost: str = "mean"
+    kappa: float = 1.0
 
 
 def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[str, Any]:
@@ -245,6 +287,7 @@ def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[
         job.task, str(job.model), planner=job.planner, episodes=job.episodes, seed=job.seed,
         population=job.population, horizon=job.horizon, iterations=job.iterations,
         elites=job.elites, rerun=job.rerun, on_episode=on_episode, label=job.label,
+        ensemble_cost=job.ensemble_cost, kappa=job.kappa,
     )  # fmt: skip
     if job.json:
         logger.info("results written to %s", write_json(results, job.json))

@@ -1,0 +1,80 @@
+"""gatelord ensemble (files and sweep cells) and planning with the ensemble file."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from cli import main
+from jobs.ensemble import EnsembleJob, build_ensemble
+from jobs.grid import SweepError, SweepSpec
+from jobs.planning import plan_task
+from tests.jobs.helpers import FAST
+from world_models.checkpoint import load_checkpoint
+from world_models.ensemble import Ensemble
+
+CELLS = [f"archive/sweeps/planning/shepherd-gatelord-plan-s{s}/model.pt" for s in range(3)]
+TINY = {"episodes": 1, "population": 16, "horizon": 5, "iterations": 1, "elites": 4}
+
+
+def test_the_verb_builds_from_files_and_refuses_a_mix(tmp_path, capsys):
+    assert main(["ensemble", "--out", str(tmp_path / "e.pt"), *CELLS[:2]]) == 0
+    assert "2 gatelord members of shepherd, seeds [0, 1]" in capsys.readouterr().out
+    assert main(["ensemble", "--out", str(tmp_path / "bad.pt"), CELLS[0],
+                 "checkpoints/shepherd-lstm.pt"]) == 2
+    assert "differ in model_type" in capsys.readouterr().err
+    assert not (tmp_path / "bad.pt").exists()
+    assert main(["ensemble", "--out", str(tmp_path / "x.pt"), "--train"]) == 2
+
+
+def test_members_trained_as_sweep_cells(tmp_path, rrc_data, capsys):
+    sweep, out = tmp_path / "sweep", tmp_path / "ens.pt"
+    argv = ["ensemble", "--out", str(out), "--sweep", str(sweep), "--tasks", "rrc",
+            "--models", "gru", "--seeds", "0-1", "--data", str(rrc_data["time"]),
+            "--gen-data", str(rrc_data["random"]), "--backend", "local",
+            *[f"--set={k}={v}" for k, v in FAST.items()]]
+    assert main(argv) == 2  # refused: the cells are not trained yet
+    assert "cells not done" in capsys.readouterr().err and not out.exists()
+    assert main([*argv, "--train"]) == 0
+    model, info = load_checkpoint(out)
+    assert isinstance(model, Ensemble) and info["summary"]["seeds"] == [0, 1]
+    assert [m["source"] for m in info["members"]] == [
+        str(sweep / f"rrc-gru-base-s{s}" / "model.pt") for s in (0, 1)]
+    spec = SweepSpec(tasks=("rrc",), models=("gru", "lstm"), seeds=(0,),
+                     data={"rrc": str(rrc_data["time"])}, settings=FAST)
+    with pytest.raises(SweepError, match="one task, model type and variant"):
+        build_ensemble(EnsembleJob(out=tmp_path / "x.pt", sweep=sweep, spec=spec))
+
+
+def test_plan_with_an_ensemble_records_its_aggregation(tmp_path):
+    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=tuple(CELLS)))["out"]
+    res = plan_task("shepherd", ens, **TINY, ensemble_cost="pessimistic", kappa=0.5)
+    assert res["ensemble"]["members"] == 3 and res["ensemble"]["cost"] == "pessimistic"
+    assert res["ensemble"]["kappa"] == 0.5 and res["ensemble"]["member_seeds"] == [0, 1, 2]
+    json.dumps(res)
+    single = plan_task("shepherd", CELLS[0], **TINY)
+    assert "ensemble" not in single
+    with pytest.raises(ValueError, match="ensemble cost must be one of"):
+        plan_task("shepherd", ens, **TINY, ensemble_cost="max")
+
+
+def test_a_single_model_plans_bit_identically_whatever_the_ensemble_flags():
+    a = plan_task("rrc", "checkpoints/rrc-gatelord.pt", **TINY, seed=2)
+    b = plan_task("rrc", "checkpoints/rrc-gatelord.pt", **TINY, seed=2,
+                  ensemble_cost="fixed", kappa=3.0)
+    strip = ("wall_s", "ms_per_step")
+    for r in (a, b):
+        for key in strip:
+            r.pop(key)
+        for e in r["episodes"]:
+            e.pop("ms_per_step")
+    assert a == b
+
+
+def test_copies_of_one_model_predict_alike():
+    ens = Ensemble([load_checkpoint("checkpoints/rrc-gatelord.pt")[0]] * 2)
+    seqs, o_t = torch.randn(8, 5, 2), torch.randn(4)
+    pred = ens.rollout(o_t, seqs)
+    torch.testing.assert_close(pred.members.obs[0], pred.members.obs[1], atol=0, rtol=0)
