@@ -645,6 +645,7 @@ def _add_diagnose_parser(sub: Any) -> None:
         default=None,
         help="write a Rerun recording (.rrd) with the imagined and the real best plan per step",
     )
+    _add_ensemble_cost_options(p)
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_diagnose)
 
@@ -677,6 +678,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             threshold=args.threshold,
             rerun=args.rerun,
             on_episode=on_episode,
+            ensemble_cost=args.ensemble_cost,
+            kappa=args.kappa,
         )
     print(summary_line(results))
     print(verdict_table(results), end="")

@@ -82,7 +82,14 @@ import gymnasium as gym
 import torch
 
 from environments.oracle import make_oracle
-from jobs.planning import build_optimizer, load_planning_model, planner_overrides
+from jobs.planning import (
+    build_optimizer,
+    check_ensemble_cost,
+    ensemble_settings,
+    load_planning_model,
+    planner_overrides,
+)
+from jobs.recording import member_disagreement
 from planner import OPTIMIZERS, run_episode, summarize
 from planner.mpc import StepRecord
 from tasks.base import Task, get_task
@@ -460,6 +467,8 @@ def _diagnose_episode(
     seed: int,
     threshold: float,
     recorder: Any = None,
+    ensemble_cost: str = "mean",
+    kappa: float = 1.0,
 ) -> tuple[dict[str, Any], Any]:
     """Run one MPC episode, check every step, re-plan with the oracle if it failed.
 
@@ -478,8 +487,12 @@ def _diagnose_episode(
     checks: list[PlanCheck] = []
     history = _History()
 
+    disagreement: list[float] = []
+
     def on_step(step: StepRecord) -> None:
         history.add(step)
+        if step.prediction.member_obs is not None:
+            disagreement.append(member_disagreement(step.prediction.member_obs[:, 0]))
         check, real_obs = check_step(
             episode_task, simulator, step, env.states[step.t], threshold=threshold
         )
@@ -495,8 +508,9 @@ def _diagnose_episode(
             recorder.log_replay(step.t, step.obs, real_obs.numpy(), scalars)
 
     record = run_episode(
-        env, model, task, optimizer, seed=seed, on_step=on_step, record_predictions=True
-    )
+        env, model, task, optimizer, seed=seed, on_step=on_step, record_predictions=True,
+        ensemble_cost=ensemble_cost, kappa=kappa,
+    )  # fmt: skip
     oracle_checks: list[OracleCheck] = []
     if not record.success:
         oracle = make_oracle(env)
@@ -515,7 +529,12 @@ def _diagnose_episode(
             )
     result = verdict(record.success, checks, oracle_checks)
     logger.info("episode seed=%d: %s", seed, result)
+    members = {} if not disagreement else {
+        "member_disagreement": [_or_none(d) for d in disagreement],
+        "mean_member_disagreement": _or_none(_mean(disagreement)),
+    }
     return {
+        **members,
         **record.to_dict(),
         "verdict": result,
         "model_error_steps": [c.t for c in checks if is_model_error(c)],
@@ -541,6 +560,8 @@ def diagnose_task(
     rerun: str | Path | None = None,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     make_model: Callable[[gym.Env], Any] | None = None,
+    ensemble_cost: str = "mean",
+    kappa: float = 1.0,
 ) -> dict[str, Any]:
     """Plan and diagnose ``episodes`` episodes; returns the results dict.
 
@@ -561,6 +582,12 @@ def diagnose_task(
         on_episode: called with each episode's dict (with its ``verdict``).
         make_model: builds the model (rollout protocol) from the planning env, instead of
             loading ``model_spec`` (which then only names it), e.g. a wrapped oracle in tests.
+        ensemble_cost: for an ensemble checkpoint, the aggregation of the member costs (as
+            ``gatelord plan``); the episodes then also hold ``member_disagreement`` (per MPC
+            step, :func:`jobs.recording.member_disagreement` of the members' predictions for
+            the executed best plan) and ``mean_member_disagreement``, the summary its mean
+            over all steps.
+        kappa: the std weight of ``pessimistic``.
 
     Returns:
         ``{"schema_version", "kind": "diagnose", "task", "model", "checkpoint", ...,
@@ -573,6 +600,7 @@ def diagnose_task(
             episode runs.
     """
     task = _validate(task_name, model_spec, planner, episodes, horizon, threshold)
+    check_ensemble_cost(ensemble_cost, kappa)
     horizon = task.horizon if horizon is None else horizon
     # the task's budget under the command-line options, as gatelord plan
     overrides = planner_overrides(planner, population, iterations, elites, task.planner_defaults)
@@ -597,6 +625,7 @@ def diagnose_task(
             out, record = _diagnose_episode(
                 env, model, task, optimizer, oracle_optimizer,
                 index=index, seed=s, threshold=threshold, recorder=recorder,
+                ensemble_cost=ensemble_cost, kappa=kappa,
             )  # fmt: skip
             if recorder is not None:
                 recorder.end_episode(record)
@@ -612,6 +641,7 @@ def diagnose_task(
         "kind": "diagnose",
         "task": task.name,
         **model_info,
+        **ensemble_settings(model_info, ensemble_cost, kappa),
         "planner": planner,
         "planner_config": {"horizon": horizon, **overrides},
         "seed": seed,
@@ -651,6 +681,9 @@ def summarize_diagnosis(records: Sequence[Any], episodes: Sequence[dict]) -> dic
         "optimistic": sum(bool(e["model_error_steps"]) for e in episodes),
         "pessimistic": sum(bool(e["misjudged_steps"]) for e in episodes),
     }
+    spread = [d for e in episodes for d in e.get("member_disagreement", []) if d is not None]
+    if spread:
+        summary["mean_member_disagreement"] = _mean(spread)
     parts = [c["diverge_part"] for c in steps if c["diverge_part"] is not None]
     summary["steps_diverging"] = len(parts) / len(steps) if steps else None
     summary["first_divergent_part"] = {p: parts.count(p) for p in sorted(set(parts))}
@@ -675,7 +708,9 @@ def summary_line(results: dict[str, Any]) -> str:
         f"{fmt(s['mean_real_cost'])}; best plans diverging in "
         f"{fmt(100 * s['steps_diverging'] if s['steps_diverging'] is not None else None)}% of "
         "steps"
-    )
+        + (f"; member disagreement {s['mean_member_disagreement']:.4f} per step"
+           if "mean_member_disagreement" in s else "")
+    )  # fmt: skip
 
 
 def verdict_table(results: dict[str, Any]) -> str:
@@ -687,6 +722,15 @@ def verdict_table(results: dict[str, Any]) -> str:
         count = s["verdicts"][name]
         lines.append(f"| {name} | {count} | {count / n:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def _mean(values: Sequence[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else math.nan
+
+
+def _or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:

@@ -7,7 +7,10 @@ Per episode ``e`` the recording holds, under ``episode_{e:03d}/``:
 * ``world/true/{object}`` - the true position of every object at every env step (also the
   occluded sheep, read from the env's hidden state);
 * ``world/plan/best/{object}`` and ``world/plan/elites/{object}`` - the predicted trajectory of
-  the best plan and of a few elites as line strips;
+  the best plan and of a few elites as line strips (for an ensemble the members' mean);
+* ``world/plan/members/m{i}/{object}`` - for an ensemble: member i's predicted trajectory of
+  the best plan, and ``plan/member_std`` the members' disagreement on it (the std over members
+  of the predicted observations, mean over the horizon and the observation dims);
 * ``plan/best_cost``, ``plan/ms`` - the best plan's predicted cost and the planning time;
 * ``env/{flag}`` - the hidden flags from ``info`` (0/1), e.g. ``controlled``, ``gate_open``;
 * ``model/gates_open`` and ``model/latent/h{i}`` - for models with gates / latent states
@@ -60,6 +63,16 @@ def _boxes(rr, mins, sizes, colors):
         half = [tuple(z / 2 for z in sz) for sz in sizes]
         return rr.Boxes3D(centers=centers, half_sizes=half, colors=colors)
     return rr.Boxes2D(mins=mins, sizes=sizes, colors=colors)
+
+
+def member_disagreement(member_obs: Any) -> float:
+    """The std over members of predicted observations ``[K, H, obs_dim]``, mean over H and dims.
+
+    Non-finite entries (e.g. a masked sheep) are left out; ``nan`` if none is finite.
+    """
+    std = member_obs.std(0, correction=0)  # [H, obs_dim]
+    finite = std[std.isfinite()]
+    return float(finite.mean()) if finite.numel() else float("nan")
 
 
 class EpisodeRecorder:
@@ -160,6 +173,8 @@ class EpisodeRecorder:
                     f"{root}/world/plan/elites/{name}",
                     _strips(rr, strips[1:], colors=[faded], radii=self._radius / 8),
                 )
+        if getattr(pred, "member_obs", None) is not None:
+            self._log_members(pred.member_obs, step.obs)
         if pred.gates is not None:
             gates = pred.gates[0, 0].detach().cpu().numpy()  # [L] at the executed real input
             self.rec.log(f"{root}/model/gates_open", rr.Scalars(float((gates > 0).sum())))
@@ -167,6 +182,23 @@ class EpisodeRecorder:
             latent = pred.latent[0, 0].detach().cpu().numpy()  # [L]
             for i, h in enumerate(latent):
                 self.rec.log(f"{root}/model/latent/h{i}", rr.Scalars(float(h)))
+
+    def _log_members(self, member_obs: Any, obs: np.ndarray) -> None:
+        """Every member's imagined best plan (``member_obs`` ``[K, k, H, obs_dim]``)."""
+        rr, v = self._rr, self.task.visuals
+        best = member_obs[:, 0].detach().cpu().numpy()  # [K, H, obs_dim]
+        self.rec.log(f"{self._root}/plan/member_std",
+                     rr.Scalars(float(member_disagreement(member_obs[:, 0]))))
+        start = v.positions(obs[None, None])  # {obj: [1, 1, 2]}
+        for name, traj in v.positions(best).items():  # {obj: [K, H, 2]}
+            strips = np.concatenate([np.repeat(start[name], len(traj), 0), traj], axis=1)
+            faded = tuple(int(c * 0.7 + 255 * 0.3) for c in v.colors[name])
+            for i, strip in enumerate(strips):
+                self.rec.log(
+                    f"{self._root}/world/plan/members/m{i}/{name}",
+                    _strips(rr, [strip[np.isfinite(strip).all(-1)]], colors=[faded],
+                            radii=self._radius / 8),
+                )  # fmt: skip
 
     def log_replay(
         self, t: int, obs: np.ndarray, real_obs: np.ndarray, scalars: dict[str, float]

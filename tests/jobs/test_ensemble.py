@@ -78,3 +78,31 @@ def test_copies_of_one_model_predict_alike():
     seqs, o_t = torch.randn(8, 5, 2), torch.randn(4)
     pred = ens.rollout(o_t, seqs)
     torch.testing.assert_close(pred.members.obs[0], pred.members.obs[1], atol=0, rtol=0)
+
+
+def test_diagnose_reports_member_disagreement_and_records_every_member(tmp_path):
+    from jobs.diagnose import diagnose_task, summary_line
+    from jobs.recording import member_disagreement
+    from tests.jobs.test_planning import read_rrd
+
+    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=tuple(CELLS)))["out"]
+    rrd = tmp_path / "d.rrd"
+    res = diagnose_task("shepherd", ens, episodes=1, population=16, horizon=5, iterations=1,
+                        elites=4, rerun=rrd)
+    episode = res["episodes"][0]
+    spread = episode["member_disagreement"]
+    assert len(spread) == episode["steps"] and all(d > 0 for d in spread)
+    assert episode["mean_member_disagreement"] == pytest.approx(sum(spread) / len(spread))
+    assert res["summary"]["mean_member_disagreement"] == pytest.approx(sum(spread) / len(spread))
+    assert res["ensemble"]["members"] == 3 and "member disagreement" in summary_line(res)
+    ents = read_rrd(rrd)
+    for i in range(3):
+        assert ents[f"/episode_000/world/plan/members/m{i}/agent"] == episode["steps"]
+    assert ents["/episode_000/plan/member_std"] == episode["steps"]
+    single = diagnose_task("shepherd", CELLS[0], episodes=1, population=16, horizon=5,
+                           iterations=1, elites=4)
+    assert "member_disagreement" not in single["episodes"][0]
+    assert "mean_member_disagreement" not in single["summary"]
+    # the disagreement by hand: members (0, 2) and (0, 0) per step -> std 1 and 0 -> 0.5
+    obs = torch.tensor([[[0.0, 0.0]], [[2.0, 0.0]]])  # [K=2, H=1, D=2]
+    assert member_disagreement(obs) == pytest.approx(0.5)
