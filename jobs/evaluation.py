@@ -4,7 +4,9 @@
 autoregressive prediction MSE on the test split of the data (and of a generalisation dataset,
 as the split ``generalization``), the gate openings against the onsets of the world's event
 (supplement Table 2) and the latent dimensions used (:func:`world_models.evaluate.evaluate_model`);
-optionally the scores as JSON, PNG plots and a Rerun recording.
+optionally the scores as JSON, PNG plots and a Rerun recording. An ensemble checkpoint is
+scored on its members' mean prediction (gates and latents: its first member's), and its
+results also hold ``members``: each member's autoregressive MSE per split.
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ def evaluate(job: EvaluateJob) -> dict[str, Any]:
         window=window if job.window is None else job.window,
         lead=lead if job.lead is None else job.lead,
     )  # fmt: skip
+    if ckpt.get("kind") == "ensemble":
+        result["members"] = member_scores(model, ckpt, splits)
     if job.json:
         from core.files import write_json
 
@@ -93,6 +97,22 @@ def evaluate(job: EvaluateJob) -> dict[str, Any]:
     if job.plots or job.rerun:
         _write_views(job, world.name, model, ckpt, splits, world.event)
     return result
+
+
+def member_scores(model, ckpt: dict, splits: dict) -> list[dict]:
+    """Each member's autoregressive MSE per split (an ensemble's own scores are its mean's).
+
+    Returns:
+        ``[{"source", "sha256", "seed", "mse": {split: mse}}]``, one entry per member.
+    """
+    from world_models.evaluate import autoregressive_scores
+
+    return [
+        {"source": info["source"], "sha256": info["sha256"], "seed": info["summary"].get("seed"),
+         "mse": {name: autoregressive_scores(member, data)["mse"]
+                 for name, data in splits.items()}}
+        for member, info in zip(model.members, ckpt["members"], strict=True)
+    ]  # fmt: skip
 
 
 def _write_views(

@@ -207,6 +207,10 @@ def refine(
     task = get_task(task_name)
     model, meta = load_checkpoint(checkpoint, task=task_name, obs_dim=task.obs_dim,
                                   act_dim=task.act_dim)  # fmt: skip
+    if meta.get("kind") == "ensemble":
+        sources = ", ".join(m["source"] for m in meta["members"])
+        raise ValueError(f"refine: {checkpoint} is an ensemble; refine its members ({sources}) "
+                         f"one by one and combine them with `gatelord ensemble`")
     meta_data, splits = load_dataset(data, ("train", "val"))
     if meta_data["task"] != task_name:
         raise ValueError(f"refine: {data} holds {meta_data['task']!r} data, not {task_name!r}")

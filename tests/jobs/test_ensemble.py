@@ -106,3 +106,44 @@ def test_diagnose_reports_member_disagreement_and_records_every_member(tmp_path)
     # the disagreement by hand: members (0, 2) and (0, 0) per step -> std 1 and 0 -> 0.5
     obs = torch.tensor([[[0.0, 0.0]], [[2.0, 0.0]]])  # [K=2, H=1, D=2]
     assert member_disagreement(obs) == pytest.approx(0.5)
+
+
+def _perturbed_member(tmp_path, source, scale, seed):
+    from world_models.checkpoint import save_checkpoint
+
+    model, info = load_checkpoint(source)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+    summary = {**info["summary"], "seed": seed}
+    return save_checkpoint(tmp_path / f"m{seed}.pt", model, task=info["task"], summary=summary)
+
+
+def test_evaluate_scores_the_member_mean_and_each_member(tmp_path, rrc_data):
+    from jobs.data import load_sequences
+    from jobs.evaluation import EvaluateJob, evaluate
+    from world_models.evaluate import predict
+
+    files = [_perturbed_member(tmp_path, "checkpoints/rrc-gatelord.pt", 0.05, s) for s in (1, 2)]
+    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=tuple(files)))["out"]
+    res = evaluate(EvaluateJob(checkpoint=ens, data=rrc_data["time"], size=16))
+    data = load_sequences(rrc_data["time"], "test", "rrc", 16)[0]
+    members = [load_checkpoint(f)[0] for f in files]
+    mean = torch.stack([predict(m, data).pred_obs for m in members]).mean(0)
+    by_hand = (mean.double() - data.obs[:, 1:].double()).pow(2).mean().item()
+    assert res["splits"]["test"]["mse"] == pytest.approx(by_hand, rel=1e-4)
+    own = [(predict(m, data).pred_obs.double() - data.obs[:, 1:].double()).pow(2).mean().item()
+           for m in members]
+    assert [m["mse"]["test"] for m in res["members"]] == pytest.approx(own, rel=1e-9)
+    assert [m["seed"] for m in res["members"]] == [1, 2]
+    assert len(set([*own, by_hand])) == 3
+
+
+def test_refine_refuses_an_ensemble_naming_its_members(tmp_path, rrc_data):
+    from jobs.refine import refine
+
+    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=(
+        "checkpoints/rrc-gatelord.pt", "checkpoints/rrc-gatelord.pt")))["out"]
+    with pytest.raises(ValueError, match=r"is an ensemble; refine its members \(checkpoints"):
+        refine("rrc", ens, rrc_data["time"], tmp_path / "out.pt")

@@ -1,0 +1,106 @@
+"""Ensemble speed: K members' rollout against one model's, in one process, 1 thread.
+
+Times, for GateL0RD at RRC planning sizes (N = 256 candidates, H = 50, RRC model sizes,
+untrained weights: speed does not depend on them), from a state that ``observe`` filtered from
+a 10-step history:
+
+* ``single``: one model's rollout (its fused path);
+* ``batched``: the ensemble's rollout, all K members in one vmapped call (``Ensemble.rollout``);
+* ``loop``: the same as a Python loop over the members, each on its fused path
+  (``Ensemble.rollout_loop``);
+
+and one iCEM MPC step (3 iterations, ``observe`` + ``plan``, mean member cost) with the single
+model, the batched and the looped ensemble. Calls are interleaved round by round and the
+median per call is printed with the ratios to ``single``.
+
+Usage: python benchmarks/bench_ensemble.py [--members 3] [--rounds 20] [--cpu-time]
+    [--task rrc] [--model gatelord]
+"""
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from planner import make_optimizer, member_cost
+from tasks import get_task
+from world_models.config import default_model_config
+from world_models.ensemble import Ensemble
+from world_models.model import build_model
+
+
+def _timer(fn, clock):
+    def timed():
+        start = clock()
+        fn()
+        return 1e3 * (clock() - start)
+
+    return timed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--members", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--task", default="rrc")
+    parser.add_argument("--model", default="gatelord")
+    parser.add_argument("--population", type=int, default=256)
+    parser.add_argument("--cpu-time", action="store_true", help="process CPU time, not wall")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    clock = time.process_time if args.cpu_time else time.perf_counter
+    task = get_task(args.task)
+    config = default_model_config(args.task, args.model)
+    members = []
+    for seed in range(args.members):
+        torch.manual_seed(seed)
+        members.append(build_model(config).eval())
+    batched, looped = Ensemble(members), Ensemble(members, batched=False)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(11, task.obs_dim, generator=g)
+    act = torch.rand(10, task.act_dim, generator=g) * 2 - 1
+    seqs = torch.rand(args.population, task.horizon, task.act_dim, generator=g) * 2 - 1
+    single_state, ens_state = members[0].observe(obs, act), batched.observe(obs, act)
+    o_t = obs[-1]
+
+    def mpc_step(model, state_of):
+        opt = make_optimizer("icem", horizon=task.horizon, action_low=-torch.ones(task.act_dim),
+                             action_high=torch.ones(task.act_dim), num_samples=args.population,
+                             generator=torch.Generator().manual_seed(0))
+
+        def step():
+            with torch.no_grad():
+                state = state_of(model)
+                opt.plan(lambda s: member_cost(task.cost, model.rollout(o_t, s, state)))
+        return step
+
+    calls = {
+        "rollout single": lambda: members[0].rollout(o_t, seqs, single_state),
+        "rollout batched": lambda: batched.rollout(o_t, seqs, ens_state),
+        "rollout loop": lambda: batched.rollout_loop(o_t, seqs, ens_state),
+        "MPC step single": mpc_step(members[0], lambda m: m.observe(obs, act)),
+        "MPC step batched": mpc_step(batched, lambda m: m.observe(obs, act)),
+        "MPC step loop": mpc_step(looped, lambda m: m.observe(obs, act)),
+    }
+    timers = {name: _timer(fn, clock) for name, fn in calls.items()}
+    for t in timers.values():  # warm-up
+        t()
+    times = {name: [] for name in timers}
+    for _ in range(args.rounds):
+        for name, t in timers.items():
+            times[name].append(t())
+    med = {name: statistics.median(v) for name, v in times.items()}
+    print(f"{args.model} {args.task}: K={args.members} members, N={args.population}, "
+          f"H={task.horizon}, 1 thread, median of {args.rounds} rounds "
+          f"({'CPU' if args.cpu_time else 'wall'} time)")
+    for kind in ("rollout", "MPC step"):
+        base = med[f"{kind} single"]
+        for variant in ("single", "batched", "loop"):
+            ms = med[f"{kind} {variant}"]
+            print(f"  {kind + ' ' + variant:18s} {ms:8.2f} ms   x{ms / base:5.2f} of single")
+        print(f"  {kind}: batched / loop = {med[f'{kind} batched'] / med[f'{kind} loop']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
