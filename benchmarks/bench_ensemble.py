@@ -8,6 +8,8 @@ a 10-step history:
 * ``batched``: the ensemble's rollout, all K members in one vmapped call (``Ensemble.rollout``);
 * ``loop``: the same as a Python loop over the members, each on its fused path
   (``Ensemble.rollout_loop``);
+* ``single K*N``: one model's rollout of K * N candidates (its fused path): what any batched
+  path costs at least if the rollout's time grows with the candidates times the widths;
 
 and one iCEM MPC step (3 iterations, ``observe`` + ``plan``, mean member cost) with the single
 model, the batched and the looped ensemble. Calls are interleaved round by round and the
@@ -63,6 +65,7 @@ def main() -> None:
     seqs = torch.rand(args.population, task.horizon, task.act_dim, generator=g) * 2 - 1
     single_state, ens_state = members[0].observe(obs, act), batched.observe(obs, act)
     o_t = obs[-1]
+    wide = seqs.repeat(args.members, 1, 1)
 
     def mpc_step(model, state_of):
         opt = make_optimizer("icem", horizon=task.horizon, action_low=-torch.ones(task.act_dim),
@@ -79,6 +82,7 @@ def main() -> None:
         "rollout single": lambda: members[0].rollout(o_t, seqs, single_state),
         "rollout batched": lambda: batched.rollout(o_t, seqs, ens_state),
         "rollout loop": lambda: batched.rollout_loop(o_t, seqs, ens_state),
+        "rollout single K*N": lambda: members[0].rollout(o_t, wide, single_state),
         "MPC step single": mpc_step(members[0], lambda m: m.observe(obs, act)),
         "MPC step batched": mpc_step(batched, lambda m: m.observe(obs, act)),
         "MPC step loop": mpc_step(looped, lambda m: m.observe(obs, act)),
@@ -96,7 +100,9 @@ def main() -> None:
           f"({'CPU' if args.cpu_time else 'wall'} time)")
     for kind in ("rollout", "MPC step"):
         base = med[f"{kind} single"]
-        for variant in ("single", "batched", "loop"):
+        for variant in ("single", "batched", "loop", "single K*N"):
+            if f"{kind} {variant}" not in med:
+                continue
             ms = med[f"{kind} {variant}"]
             print(f"  {kind + ' ' + variant:18s} {ms:8.2f} ms   x{ms / base:5.2f} of single")
         print(f"  {kind}: batched / loop = {med[f'{kind} batched'] / med[f'{kind} loop']:.2f}")
