@@ -12,6 +12,8 @@ Modules:
     :mod:`jobs.data`       the dataset splits those jobs read, checked against the world.
     :mod:`jobs.planning`   ``gatelord plan``: a task + a model (oracle, random or a checkpoint)
                            + an optimizer -> the planning results JSON.
+    :mod:`jobs.ensemble`   ``gatelord ensemble``: K checkpoints of one world (files, or sweep
+                           cells trained on the way) -> one ensemble checkpoint.
     :mod:`jobs.recording`  Rerun recordings of planning episodes (``--rerun OUT.rrd``).
     :mod:`jobs.diagnose`   ``gatelord diagnose``: model error or planner error, per episode.
     :mod:`jobs.refine`     ``gatelord refine``: fine-tune a model on the planner's own episodes,
@@ -54,6 +56,8 @@ _EXPORTS = {
     "evaluate": "jobs.evaluation",
     "PlanJob": "jobs.planning",
     "plan": "jobs.planning",
+    "EnsembleJob": "jobs.ensemble",
+    "build_ensemble": "jobs.ensemble",
     "is_sweep_folder": "jobs.aggregate",
     "sweep_tables": "jobs.aggregate",
     "table_command": "jobs.aggregate",
