@@ -174,8 +174,8 @@ class Ensemble(nn.Module):
         check_members([m.config.to_dict() for m in members], sources)
         self.members = nn.ModuleList(members)
         self.config = members[0].config
-        self._call = _Call(_vmappable(members[0]))
-        self._stacked: tuple[dict, dict] | None = None
+        self._shell = (_Call(_vmappable(members[0])),)  # a tuple: not a registered submodule
+        self._stacked: tuple[tuple, dict, dict] | None = None
         self.batched = bool(batched)
 
     @property
@@ -189,19 +189,18 @@ class Ensemble(nn.Module):
         return self.members[0].has_gates
 
     def _stack(self) -> tuple[dict, dict]:
-        """The members' parameters and buffers stacked along a leading K axis (cached)."""
-        if self._stacked is None:
+        """The members' parameters and buffers stacked along a leading K axis.
+
+        Cached, and stacked again when a member's tensors were replaced or changed in place
+        (e.g. ``load_state_dict``, ``.to()``, an optimizer step): the key is each tensor's
+        identity, version counter, storage, dtype and device.
+        """
+        tensors = [*self.members.parameters(), *self.members.buffers()]
+        key = tuple((id(t), t._version, t.data_ptr(), t.dtype, t.device) for t in tensors)
+        if self._stacked is None or self._stacked[0] != key:
             params, buffers = stack_module_state([_Call(m) for m in self.members])
-            self._stacked = ({k: v.detach() for k, v in params.items()}, buffers)
-        return self._stacked
-
-    def _apply(self, fn, recurse=True):  # noqa: D102 - device/dtype moves invalidate the stack
-        self._stacked = None
-        return super()._apply(fn, recurse)
-
-    def load_state_dict(self, *args, **kwargs):  # noqa: D102 - new weights invalidate the stack
-        self._stacked = None
-        return super().load_state_dict(*args, **kwargs)
+            self._stacked = (key, {k: v.detach() for k, v in params.items()}, buffers)
+        return self._stacked[1], self._stacked[2]
 
     def _batched(self, *args: Tensor | int | None, dims: tuple) -> tuple:
         """``_Call(member)(*args)`` for every member at once.
@@ -215,7 +214,7 @@ class Ensemble(nn.Module):
             full = iter(tensors)
             call_args = [next(full) if d != "const" else a for a, d in zip(args, dims,
                                                                             strict=True)]
-            return functional_call(self._call, (p, b), tuple(call_args))
+            return functional_call(self._shell[0], (p, b), tuple(call_args))
 
         tensor_args = [a for a, d in zip(args, dims, strict=True) if d != "const"]
         in_dims = (0, 0, *[d for d in dims if d != "const"])

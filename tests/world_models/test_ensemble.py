@@ -106,3 +106,22 @@ def test_unbatched_ensemble_is_the_loop():
     seqs, o_t = torch.randn(3, 4, 2), torch.randn(4)
     torch.testing.assert_close(ens.rollout(o_t, seqs).members.obs,
                                ens.rollout_loop(o_t, seqs).members.obs, atol=0, rtol=0)
+
+
+def test_changed_member_weights_are_restacked_and_the_ensemble_has_no_meta_tensors():
+    members = _members("rrc", "gatelord", k=2)
+    ens = Ensemble(members)
+    assert all(p.device.type == "cpu" for p in ens.parameters())
+    assert len(list(ens.parameters())) == sum(len(list(m.parameters())) for m in members)
+    seqs, o_t = torch.randn(3, 4, 2), torch.randn(4)
+    before = ens.rollout(o_t, seqs).members.obs
+    with torch.no_grad():
+        members[1].f_post.bias.add_(1.0)  # in place
+    after = ens.rollout(o_t, seqs).members.obs
+    torch.testing.assert_close(after[0], before[0], atol=0, rtol=0)
+    torch.testing.assert_close(after[1], members[1].rollout(o_t, seqs).obs, atol=ATOL, rtol=0)
+    members[0].load_state_dict(members[1].state_dict())
+    again = ens.rollout(o_t, seqs).members.obs
+    torch.testing.assert_close(again[0], again[1], atol=0, rtol=0)
+    ens.to(torch.float64)  # replaced tensors: stacked again, in the new dtype
+    assert ens.rollout(o_t.double(), seqs.double()).members.obs.dtype == torch.float64
