@@ -77,6 +77,19 @@ def ensemble_settings(model_info: dict[str, Any], ensemble_cost: str, kappa: flo
     return {"ensemble": settings}
 
 
+def default_label(model_info: dict[str, Any], ensemble_cost: str) -> str:
+    """The model's name in tables: its type or keyword; an ensemble's ``TYPE-ensK[-COST]``.
+
+    E.g. ``gatelord-ens3`` (mean cost) or ``gatelord-ens3-pessimistic``, so that ensembles
+    and single models of one type get rows of their own.
+    """
+    ensemble = model_info.get("ensemble")
+    if ensemble is None:
+        return model_info["model"]
+    cost = "" if ensemble_cost == "mean" else f"-{ensemble_cost}"
+    return f"{model_info['model']}-ens{ensemble['members']}{cost}"
+
+
 def check_ensemble_cost(ensemble_cost: str, kappa: float) -> None:
     """Raises ValueError for an unknown aggregation or a kappa that is not a finite number."""
     if ensemble_cost not in ENSEMBLE_COSTS:
@@ -160,8 +173,9 @@ def plan_task(
         elites: number of elites (default 10).
         rerun: write a Rerun recording of every episode to this ``.rrd`` file.
         on_episode: called with each ``EpisodeRecord``.
-        label: name of this model in tables (default: the model type, or the keyword), e.g.
-            to tell two checkpoints of the same type apart.
+        label: name of this model in tables (default: the model type, or the keyword; an
+            ensemble's :func:`default_label`), e.g. to tell two checkpoints of the same type
+            apart.
         ensemble_cost: for an ensemble file, how the member costs are aggregated
             (``planner.member_cost``: ``mean``, ``pessimistic``, ``fixed``); recorded in the
             results' ``ensemble`` entry.
@@ -221,7 +235,7 @@ def plan_task(
         "task": task.name,
         **model_info,
         **ensemble_settings(model_info, ensemble_cost, kappa),
-        "label": label or model_info["model"],
+        "label": label or default_label(model_info, ensemble_cost),
         "planner": planner,
         "planner_config": {"horizon": horizon, **overrides},
         "seed": seed,

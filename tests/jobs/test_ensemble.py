@@ -53,9 +53,11 @@ def test_plan_with_an_ensemble_records_its_aggregation(tmp_path):
     res = plan_task("shepherd", ens, **TINY, ensemble_cost="pessimistic", kappa=0.5)
     assert res["ensemble"]["members"] == 3 and res["ensemble"]["cost"] == "pessimistic"
     assert res["ensemble"]["kappa"] == 0.5 and res["ensemble"]["member_seeds"] == [0, 1, 2]
+    assert res["label"] == "gatelord-ens3-pessimistic" and res["model"] == "gatelord"
     json.dumps(res)
     single = plan_task("shepherd", CELLS[0], **TINY)
-    assert "ensemble" not in single
+    assert "ensemble" not in single and single["label"] == "gatelord"
+    assert plan_task("shepherd", ens, **TINY)["label"] == "gatelord-ens3"
     with pytest.raises(ValueError, match="ensemble cost must be one of"):
         plan_task("shepherd", ens, **TINY, ensemble_cost="max")
 
