@@ -12,7 +12,8 @@ a 10-step history:
   path costs at least if the rollout's time grows with the candidates times the widths;
 
 and one iCEM MPC step (3 iterations, ``observe`` + ``plan``, mean member cost) with the single
-model, the batched and the looped ensemble. Calls are interleaved round by round and the
+model, the batched and the looped ensemble, and with the ``fixed`` cost (each candidate on its
+own member only, ``Ensemble.rollout_assigned``). Calls are interleaved round by round and the
 median per call is printed with the ratios to ``single``.
 
 Usage: python benchmarks/bench_ensemble.py [--members 3] [--rounds 20] [--cpu-time]
@@ -67,7 +68,7 @@ def main() -> None:
     o_t = obs[-1]
     wide = seqs.repeat(args.members, 1, 1)
 
-    def mpc_step(model, state_of):
+    def mpc_step(model, state_of, fixed=False):
         opt = make_optimizer("icem", horizon=task.horizon, action_low=-torch.ones(task.act_dim),
                              action_high=torch.ones(task.act_dim), num_samples=args.population,
                              generator=torch.Generator().manual_seed(0))
@@ -75,7 +76,11 @@ def main() -> None:
         def step():
             with torch.no_grad():
                 state = state_of(model)
-                opt.plan(lambda s: member_cost(task.cost, model.rollout(o_t, s, state)))
+                if fixed:  # one member per candidate (Ensemble.rollout_assigned)
+                    opt.plan(lambda s: task.cost(model.rollout_assigned(
+                        o_t, s, state, torch.arange(s.shape[0]) % model.size).obs))
+                else:
+                    opt.plan(lambda s: member_cost(task.cost, model.rollout(o_t, s, state)))
         return step
 
     calls = {
@@ -86,6 +91,7 @@ def main() -> None:
         "MPC step single": mpc_step(members[0], lambda m: m.observe(obs, act)),
         "MPC step batched": mpc_step(batched, lambda m: m.observe(obs, act)),
         "MPC step loop": mpc_step(looped, lambda m: m.observe(obs, act)),
+        "MPC step fixed": mpc_step(looped, lambda m: m.observe(obs, act), fixed=True),
     }
     timers = {name: _timer(fn, clock) for name, fn in calls.items()}
     for t in timers.values():  # warm-up
@@ -100,7 +106,7 @@ def main() -> None:
           f"({'CPU' if args.cpu_time else 'wall'} time)")
     for kind in ("rollout", "MPC step"):
         base = med[f"{kind} single"]
-        for variant in ("single", "batched", "loop", "single K*N"):
+        for variant in ("single", "batched", "loop", "single K*N", "fixed"):
             if f"{kind} {variant}" not in med:
                 continue
             ms = med[f"{kind} {variant}"]

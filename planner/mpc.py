@@ -20,7 +20,9 @@ An ensemble of models (the rollout protocol plus a ``members`` field on the pred
 member's trajectory, aggregated over the members by :func:`member_cost`: ``"mean"``,
 ``"pessimistic"`` (mean + kappa * std) or ``"fixed"`` (one member per candidate for the whole
 horizon, candidate n on member n mod K: PETS' TS-inf). A prediction without ``members`` is
-costed as ``task.cost(pred.obs)``, whatever the aggregation.
+costed as ``task.cost(pred.obs)``, whatever the aggregation. For ``"fixed"``, a model with
+``rollout_assigned(o_t, seqs, state, members [N])`` and ``size`` (K) is asked for each
+candidate's own member only (the same costs, one rollout of N candidates instead of K).
 """
 
 from __future__ import annotations
@@ -215,6 +217,7 @@ def run_episode(
             disagree or ``ensemble_cost`` is unknown.
     """
     _check_ensemble_cost(ensemble_cost, kappa)
+    assigned = ensemble_cost == "fixed" and hasattr(model, "rollout_assigned")
     episode_steps = int(task.episode_steps)
     act_dim = optimizer.act_dim
     space_shape = getattr(getattr(env, "action_space", None), "shape", None)
@@ -245,6 +248,10 @@ def run_episode(
             state = model.observe(obs_hist[: t + 1], act_hist[:t])
 
             def cost_fn(seqs: torch.Tensor, o_t: torch.Tensor = o_t, state: Any = state):
+                if assigned:  # each candidate on its own member only
+                    rows = torch.arange(seqs.shape[0], device=seqs.device)
+                    pred = model.rollout_assigned(o_t, seqs, state, rows % model.size)
+                    return task.cost(pred.obs)
                 pred = model.rollout(o_t, seqs, state)
                 return member_cost(task.cost, pred, ensemble_cost, kappa)  # [N]
 

@@ -290,6 +290,51 @@ class Ensemble(nn.Module):
         return EnsembleRollout(obs.mean(0), latent[0], None if gates is None else gates[0],
                                Rollout(obs, latent, gates))
 
+    def rollout_assigned(self, o_t: Tensor, action_seqs: Tensor, state: EnsembleState | None,
+                         assign: Tensor) -> Rollout:
+        """Candidate n rolled out by member ``assign[n]`` only (PETS' TS-inf), on its fast path.
+
+        Each member rolls out its own candidates, so the cost is about one model's rollout of
+        the N candidates, whatever K.
+
+        Args:
+            o_t: ``[D]`` or ``[N, D]`` current observation.
+            action_seqs: ``[N, H, A]`` candidate actions.
+            state: from :meth:`observe`, or ``None`` at the episode start.
+            assign: ``[N]`` member index in ``[0, K)`` of every candidate.
+
+        Returns:
+            A :class:`~world_models.model.Rollout` ``[N, H, *]``: row n is member
+            ``assign[n]``'s prediction.
+        """
+        n, cfg = action_seqs.shape[0], self.config
+        if assign.shape != (n,) or bool((assign < 0).any()) or bool((assign >= self.size).any()):
+            raise ValueError(f"Ensemble.rollout_assigned: assign must be [N={n}] member indices "
+                             f"in [0, {self.size}), got shape {tuple(assign.shape)}")
+        o_t = o_t.reshape(-1, cfg.obs_dim).expand(n, -1)
+        parts: list[tuple[Tensor, Rollout]] = []
+        for k, member in enumerate(self.members):
+            rows = (assign == k).nonzero().squeeze(1)
+            if not rows.numel():
+                continue
+            sub = None
+            if state is not None:
+                sub = state.member(k)
+                if sub.h is not None and sub.h.shape[0] == n:
+                    sub = sub._replace(h=sub.h[rows])
+            parts.append((rows, member.rollout(o_t[rows], action_seqs[rows], sub)))
+
+        def gather(field: int) -> Tensor | None:
+            first = parts[0][1][field]
+            if first is None:
+                return None
+            out = first.new_empty((n, *first.shape[1:]))
+            for rows, pred in parts:
+                out[rows] = pred[field]
+            return out
+
+        return Rollout(gather(0), gather(1), gather(2))
+
     # ------------------------------------------------------------------ evaluation
     def forward(self, obs: Tensor, actions: Tensor, *, teacher_prob: float = 1.0,
                 generator: torch.Generator | None = None) -> SequenceOutput:

@@ -101,3 +101,53 @@ def test_mean_is_the_mean_of_the_member_costs_not_the_cost_of_the_mean():
     pred = _pred([[1.0], [3.0]])
     squares = lambda obs: (obs**2).sum(dim=(1, 2))  # noqa: E731
     assert member_cost(squares, pred, "mean").tolist() == [5.0]  # (1 + 9) / 2, not 2 ** 2
+
+
+def test_rollout_assigned_costs_what_fixed_costs_on_the_full_rollout():
+    from world_models.config import default_model_config
+    from world_models.ensemble import Ensemble
+    from world_models.model import build_model
+
+    members = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        members.append(build_model(default_model_config("rrc", "gatelord")).eval())
+    ens = Ensemble(members)
+    seqs, o_t = torch.rand(9, 6, 2) * 2 - 1, torch.rand(4)
+    state = ens.observe(o_t[None], torch.zeros(0, 2))
+    rows = torch.arange(9)
+    direct = member_cost(_summed, ens.rollout(o_t, seqs, state), "fixed")
+    assigned = _summed(ens.rollout_assigned(o_t, seqs, state, rows % 3).obs)
+    torch.testing.assert_close(assigned, direct, atol=1e-5, rtol=0)
+
+
+class AssignedBiasedEnsemble(BiasedEnsemble):
+    """:class:`BiasedEnsemble` that can roll out each candidate on its own member only."""
+
+    size = 2
+
+    def __init__(self, bias):
+        super().__init__(bias)
+        self.calls = {"rollout": 0, "rollout_assigned": 0}
+
+    def rollout(self, o_t, action_seqs, state):
+        self.calls["rollout"] += 1
+        return super().rollout(o_t, action_seqs, state)
+
+    def rollout_assigned(self, o_t, action_seqs, state, assign):
+        self.calls["rollout_assigned"] += 1
+        good = self.exact.rollout(o_t, action_seqs, state).obs
+        steps = torch.arange(1, action_seqs.shape[1] + 1, dtype=torch.float32)[:, None]
+        obs = torch.where((assign == 1)[:, None, None], good + self.bias * steps, good)
+        return SimpleNamespace(obs=obs, latent=None, gates=None)
+
+
+def test_fixed_plans_alike_with_and_without_rollout_assigned():
+    runs = []
+    for model in (BiasedEnsemble([0.05, 0.0]), AssignedBiasedEnsemble([0.05, 0.0])):
+        steps = []
+        record = run_episode(PointMassEnv(), model, ReachTask(), optimizer("icem", num_samples=32),
+                             seed=3, on_step=steps.append, ensemble_cost="fixed")
+        runs.append((record.costs, [s.action.tolist() for s in steps]))
+    assert runs[0] == runs[1]
+    assert model.calls["rollout_assigned"] > 0 and model.calls["rollout"] == 0

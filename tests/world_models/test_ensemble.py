@@ -125,3 +125,25 @@ def test_changed_member_weights_are_restacked_and_the_ensemble_has_no_meta_tenso
     torch.testing.assert_close(again[0], again[1], atol=0, rtol=0)
     ens.to(torch.float64)  # replaced tensors: stacked again, in the new dtype
     assert ens.rollout(o_t.double(), seqs.double()).members.obs.dtype == torch.float64
+
+
+@pytest.mark.parametrize("model_type", ["gatelord", "lstm", "crnn"])
+@pytest.mark.parametrize("steps", [None, 0, 6])
+def test_rollout_assigned_is_each_candidates_member(model_type, steps):
+    ens = Ensemble(_members("shepherd", model_type))
+    cfg = ens.config
+    seqs = torch.randn(7, 5, cfg.act_dim)
+    if steps is None:
+        o_t, state = torch.randn(cfg.obs_dim), None
+    else:
+        obs, act = _history(cfg, steps)
+        o_t, state = obs[-1], ens.observe(obs, act)
+    assign = torch.tensor([2, 0, 1, 2, 2, 0, 1])
+    got = ens.rollout_assigned(o_t, seqs, state, assign)
+    full = ens.rollout_loop(o_t, seqs, state).members
+    rows = torch.arange(7)
+    torch.testing.assert_close(got.obs, full.obs[assign, rows], atol=ATOL, rtol=0)
+    torch.testing.assert_close(got.latent, full.latent[assign, rows], atol=ATOL, rtol=0)
+    assert (got.gates is None) == (model_type != "gatelord")
+    with pytest.raises(ValueError, match="member indices in"):
+        ens.rollout_assigned(o_t, seqs, state, assign + 1)
