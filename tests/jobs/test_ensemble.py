@@ -149,3 +149,17 @@ def test_refine_refuses_an_ensemble_naming_its_members(tmp_path, rrc_data):
         "checkpoints/rrc-gatelord.pt", "checkpoints/rrc-gatelord.pt")))["out"]
     with pytest.raises(ValueError, match=r"is an ensemble; refine its members \(checkpoints"):
         refine("rrc", ens, rrc_data["time"], tmp_path / "out.pt")
+
+
+def test_the_plan_verb_takes_the_aggregation_flags(tmp_path, capsys):
+    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=tuple(CELLS[:2])))["out"]
+    out = tmp_path / "r.json"
+    assert main(["plan", "--task", "shepherd", "--model", ens, "--episodes", "1",
+                 "--population", "16", "--horizon", "5", "--iterations", "1", "--elites", "4",
+                 "--ensemble-cost", "fixed", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["ensemble"]["cost"] == "fixed" and "kappa" not in res["ensemble"]
+    assert res["label"] == "gatelord-ens2-fixed"
+    with pytest.raises(SystemExit):  # argparse refuses the choice
+        main(["plan", "--task", "shepherd", "--model", ens, "--ensemble-cost", "max"])
+    assert "invalid choice: 'max'" in capsys.readouterr().err
