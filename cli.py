@@ -554,8 +554,8 @@ def _add_plan_parser(sub: Any) -> None:
     p.add_argument(
         "--label",
         default=None,
-        help="name of the model in `gatelord table` (default: its model type), e.g. to tell two "
-        "checkpoints of one type apart",
+        help="name of the model in `gatelord table` (default: its model type; an ensemble's "
+        "TYPE-ensK[-COST]), e.g. to tell two checkpoints of one type apart",
     )
     _add_ensemble_cost_options(p)
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
@@ -1082,8 +1082,12 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     spec = None
     if args.sweep is not None:
         spec = _sweep_spec(argparse.Namespace(**{**vars(args), "out": args.sweep}))
-    elif args.train:
-        raise UserError("--train needs --sweep DIR (where the members' cells are trained)")
+    elif args.train or args.dry_run:
+        raise UserError("--train and --dry-run need --sweep DIR (the members' cells)")
+    if args.dry_run:  # the cells' states, as gatelord sweep --dry-run lists them
+        from jobs.sweep import sweep_command
+
+        return sweep_command(spec, dry_run=True)
     job = EnsembleJob(out=args.ensemble_out, members=tuple(args.members), sweep=args.sweep,
                       spec=spec, train=args.train)  # fmt: skip
     result = build_ensemble(job)

@@ -37,6 +37,8 @@ def test_members_trained_as_sweep_cells(tmp_path, rrc_data, capsys):
             *[f"--set={k}={v}" for k, v in FAST.items()]]
     assert main(argv) == 2  # refused: the cells are not trained yet
     assert "cells not done" in capsys.readouterr().err and not out.exists()
+    assert main([*argv, "--dry-run"]) == 0
+    assert "2 cells: 0 done, 0 stale, 0 partial, 2 new" in capsys.readouterr().out
     assert main([*argv, "--train"]) == 0
     model, info = load_checkpoint(out)
     assert isinstance(model, Ensemble) and info["summary"]["seeds"] == [0, 1]
