@@ -7,10 +7,12 @@ from world_models.cell import GateL0RDCell, gate_penalty, heaviside_st
 from world_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES, ModelConfig, default_model_config
 from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, build_model
+from world_models.module import GateL0RD
 
 __all__ = [
     "MODEL_TYPES",
     "CheckpointError",
+    "GateL0RD",
     "GateL0RDCell",
     "ModelConfig",
     "ModelState",
