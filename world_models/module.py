@@ -47,20 +47,27 @@ class GateL0RD(nn.Module):
             "reference": :meth:`GateL0RDCell.forward` step by step. Both give the same values
             and gradients up to floating-point rounding, and use the same gate noise.
 
-    Inputs: input, h_0, return_gates=False, generator=None
+    Inputs: input, h_0, return_gates=False, generator=None, *, mask=None, return_states=False
         - **input**: tensor of shape ``(T, I)`` (unbatched), ``(T, B, I)`` or, with
           ``batch_first=True``, ``(B, T, I)``.
         - **h_0**: tensor of shape ``(L, H)`` (unbatched) or ``(L, B, H)``, the initial hidden
           state of each layer. Default: zeros.
         - **return_gates**: if ``True``, also return the gate activations.
         - **generator**: ``torch.Generator`` the gate noise is drawn from (training mode).
+        - **mask** (keyword, not in ``nn.GRU``): tensor of shape ``(T,)``, ``(T, B)`` or, batch
+          first, ``(B, T)``; every layer's h_{t-1} is multiplied by ``mask[t]`` before step t
+          (0 starts a new episode there: the state restarts from zeros). Default: no mask.
+        - **return_states** (keyword): if ``True``, also return every layer's h_t for every t.
 
-    Outputs: output, h_n (and gates with ``return_gates=True``)
+    Outputs: output, h_n (then gates with ``return_gates=True``, then states with
+    ``return_states=True``)
         - **output**: tensor of shape ``(T, H)``, ``(T, B, H)`` or ``(B, T, H)``: y_t of the
           last layer for every t.
         - **h_n**: tensor of shape ``(L, H)`` or ``(L, B, H)``: h_T of each layer.
         - **gates**: tensor of shape ``(L, T, H)``, ``(L, T, B, H)`` or, batch first,
           ``(L, B, T, H)``: Lambda_t of each layer (differentiable).
+        - **states**: the shape of gates: h_t of each layer (h_n is ``states[:, -1]`` unless
+          batch first, then ``states[:, :, -1]``).
 
     Attributes:
         cells: the ``nn.ModuleList`` of the L ``GateL0RDCell`` (parameters, state_dict keys
@@ -107,7 +114,8 @@ class GateL0RD(nn.Module):
         return out
 
     def forward(self, input: Tensor, h0: Tensor | None = None, return_gates: bool = False,
-                generator: torch.Generator | None = None):
+                generator: torch.Generator | None = None, *, mask: Tensor | None = None,
+                return_states: bool = False):
         """Runs the layers over the sequence; see the class docstring for shapes."""
         unbatched = input.dim() == 2
         if input.dim() not in (2, 3) or input.shape[-1] != self.input_size:
@@ -123,37 +131,49 @@ class GateL0RD(nn.Module):
         if h0.shape != (self.num_layers, batch, self.hidden_size):
             raise ValueError(f"GateL0RD: expected h0 {(self.num_layers, batch, self.hidden_size)}"
                              f", got {tuple(h0.shape)}")
+        if mask is not None:
+            mask = mask.unsqueeze(1) if unbatched else (mask.t() if self.batch_first else mask)
+            if mask.shape != x.shape[:2]:
+                raise ValueError(f"GateL0RD: expected mask {tuple(x.shape[:2])} (time-major), "
+                                 f"got {tuple(mask.shape)}")
+            mask = mask.to(x.dtype)[..., None]  # [T, B, 1]
         run = self._layer_fast if self.impl == "fast" else self._layer_reference
-        h_n, gates = [], []
+        h_n, gates, states = [], [], []
         for layer, cell in enumerate(self.cells):
             noise = None
             if self.training and cell.gate_noise_std > 0:
                 noise = cell.draw_noise(x.new_empty(x.shape[0], batch, self.hidden_size),
                                         generator)
-            x, h, gate = run(cell, x, h0[layer], noise)
-            h_n.append(h)
+            x, h_all, gate = run(cell, x, h0[layer], noise, mask)
+            h_n.append(h_all[-1])
             gates.append(gate)
-        h_n, gates = torch.stack(h_n), torch.stack(gates)  # [L, B, H], [L, T, B, H]
+            states.append(h_all)
+        # [L, B, H]; [L, T, B, H] each
+        h_n, gates, states = torch.stack(h_n), torch.stack(gates), torch.stack(states)
         if unbatched:
-            x, h_n, gates = x.squeeze(1), h_n.squeeze(1), gates.squeeze(2)
+            x, h_n = x.squeeze(1), h_n.squeeze(1)
+            gates, states = gates.squeeze(2), states.squeeze(2)
         elif self.batch_first:
-            x, gates = x.transpose(0, 1), gates.transpose(1, 2)
-        return (x, h_n, gates) if return_gates else (x, h_n)
+            x, gates, states = x.transpose(0, 1), gates.transpose(1, 2), states.transpose(1, 2)
+        return (x, h_n) + ((gates,) if return_gates else ()) + ((states,) if return_states else ())
 
     @staticmethod
-    def _layer_reference(cell: GateL0RDCell, x: Tensor, h: Tensor,
-                         noise: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        """One layer as a loop of cell steps: y ``[T, B, H]``, h_T ``[B, H]``, gates."""
-        ys, gates = [], []
+    def _layer_reference(cell: GateL0RDCell, x: Tensor, h: Tensor, noise: Tensor | None,
+                         mask: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """One layer as a loop of cell steps: y, h_1 .. h_T and gates, ``[T, B, H]`` each."""
+        ys, hs, gates = [], [], []
         for t in range(x.shape[0]):
+            if mask is not None:
+                h = h * mask[t]
             y, h, gate = cell(x[t], h, noise=None if noise is None else noise[t])
             ys.append(y)
+            hs.append(h)
             gates.append(gate)
-        return torch.stack(ys), h, torch.stack(gates)
+        return torch.stack(ys), torch.stack(hs), torch.stack(gates)
 
     @staticmethod
-    def _layer_fast(cell: GateL0RDCell, x: Tensor, h: Tensor,
-                    noise: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    def _layer_fast(cell: GateL0RDCell, x: Tensor, h: Tensor, noise: Tensor | None,
+                    mask: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         """One layer with the input products and the outputs outside the time loop."""
         inp, hid = x.shape[-1], cell.hidden_size
         w0, b0 = cell.gr_weights[0], cell.gr_biases[0]  # [2, out_0, I + H], [2, out_0]
@@ -164,6 +184,8 @@ class GateL0RD(nn.Module):
         deeper = list(zip(cell.gr_weights[1:], cell.gr_biases[1:], strict=True))
         hs, gates = [], []
         for t in range(x.shape[0]):
+            if mask is not None:
+                h = h * mask[t]
             a = torch.addmm(a_x[t], h, w0h.t())
             s, r = a[:, :out0], a[:, out0:]
             for weight, bias in deeper:
@@ -181,4 +203,4 @@ class GateL0RD(nn.Module):
         y = po[..., :hid].tanh()
         if cell.output_gate:
             y = y * torch.sigmoid(po[..., hid:])
-        return y, h, torch.stack(gates)
+        return y, h_all, torch.stack(gates)

@@ -213,6 +213,36 @@ def test_state_dict_is_the_cells():
     assert "num_layers=2" in repr(rnn)
 
 
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_mask_restarts_the_state_and_states_are_every_h(impl):
+    torch.manual_seed(10)
+    rnn = GateL0RD(3, 4, num_layers=2, impl=impl).double().eval()
+    x = torch.randn(8, 2, 3, dtype=torch.float64)
+    h0 = torch.randn(2, 2, 4, dtype=torch.float64)
+    mask = torch.ones(8, 2, dtype=torch.float64)
+    mask[3, 0] = 0.0  # sequence 0 starts over at t = 3; sequence 1 never does
+    out, hn, gates, states = rnn(x, h0, return_gates=True, mask=mask, return_states=True)
+    assert states.shape == (2, 8, 2, 4)
+    torch.testing.assert_close(states[:, -1], hn)
+    # sequence 0: steps 0..2 from h0, then steps 3.. from zeros; sequence 1: whole from h0
+    a, ha = rnn(x[:3, :1], h0[:, :1])
+    b, hb = rnn(x[3:, :1])
+    c, hc = rnn(x[:, 1:], h0[:, 1:])
+    torch.testing.assert_close(out[:, :1], torch.cat([a, b]), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out[:, 1:], c, rtol=0, atol=1e-12)
+    torch.testing.assert_close(hn, torch.cat([hb, hc], 1), rtol=0, atol=1e-12)
+    # the layer-0 states are the hand-stepped h
+    _, _, _, unmasked = rnn(x, h0, return_gates=True, return_states=True)
+    torch.testing.assert_close(states[:, :, 1], unmasked[:, :, 1], rtol=0, atol=1e-12)
+    assert not torch.allclose(states[:, 3:, 0], unmasked[:, 3:, 0])
+    bf = GateL0RD(3, 4, num_layers=2, batch_first=True, impl=impl).double().eval()
+    bf.load_state_dict(rnn.state_dict())
+    out_bf, _ = bf(x.transpose(0, 1), h0, mask=mask.t())
+    torch.testing.assert_close(out_bf, out.transpose(0, 1), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="mask"):
+        rnn(x, mask=mask.t())
+
+
 def test_docstring_examples():
     result = doctest.testmod(world_models.module, extraglobs={"torch": torch})
     assert result.attempted > 0 and result.failed == 0
