@@ -20,7 +20,7 @@ ALLOWED: dict[str, frozenset[str]] = {
     "world_models": frozenset({"core"}),
     "planner": frozenset({"core"}),
     "tasks": frozenset({"core", "environments"}),
-    "jobs": frozenset({"core", "environments", "world_models", "planner", "tasks"}),
+    "jobs": frozenset({"core", "environments", "world_models", "planner", "tasks", "rl"}),
     "rl": frozenset({"core", "world_models"}),
 }
 """Package -> the project packages it may import. ``cli`` may import any; none imports it."""
