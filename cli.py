@@ -1066,6 +1066,77 @@ def cmd_fetch_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- rl -------------------------------------------------------------------------------------
+RL_CELLS = ("gatelord", "lstm", "gru")  # rl.model.CELLS
+
+
+def _add_rl_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "rl", help="train and evaluate PPO agents in MiniGrid (LSTM, GRU or GateL0RD cell)",
+        description="Reinforcement learning in MiniGrid with a recurrent PPO actor-critic "
+        "(jobs/rl.py, rl/): `rl train` trains and checkpoints (resumable), `rl evaluate` "
+        "reports success rate, mean reward and gate openings, also on another env id.",
+    )
+    rl_sub = p.add_subparsers(dest="rl_command", required=True, metavar="ACTION")
+    t = rl_sub.add_parser("train", help="train an agent (resumes a folder of the same settings)")
+    t.add_argument("--env", default="MiniGrid-DoorKey-5x5-v0", help="MiniGrid env id")
+    t.add_argument("--cell", choices=RL_CELLS, default="gatelord", help="recurrent cell")
+    t.add_argument("--frames", type=_positive_int, default=200_000, help="frames to train for")
+    t.add_argument("--seed", type=int, default=0, help="seed of model, sampling and envs")
+    t.add_argument("--out", type=Path, required=True, help="output folder (policy.pt, log.json)")
+    t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    t.add_argument("--envs", type=_positive_int, default=None, help="parallel envs (16)")
+    t.add_argument("--checkpoint-every", type=_positive_int, default=10,
+                   help="updates between checkpoints")
+    t.set_defaults(func=cmd_rl_train)
+    e = rl_sub.add_parser("evaluate", help="evaluate a trained agent")
+    e.add_argument("--policy", type=Path, required=True, help="training folder or its policy.pt")
+    e.add_argument("--env", default=None, help="env id (default: the one trained on)")
+    e.add_argument("--episodes", type=_positive_int, default=100, help="episodes to run")
+    e.add_argument("--seed", type=int, default=1_000_000, help="episode k is seeded seed + k")
+    e.add_argument("--argmax", action="store_true", help="most likely action, not sampled")
+    e.add_argument("--json", type=Path, default=None, help="also write the results here")
+    e.set_defaults(func=cmd_rl_evaluate)
+
+
+def cmd_rl_train(args: argparse.Namespace) -> int:
+    """Train a MiniGrid agent with a tqdm bar (frames/s, return, success)."""
+    from jobs.rl import RLTrainJob, ppo_config, train_rl
+
+    _set_threads(1)
+    config = ppo_config(env_id=args.env, cell=args.cell, frames=args.frames, seed=args.seed,
+                        lr=args.lr, num_envs=args.envs)
+    bar = _progress_bar(config.frames, f"rl {config.cell} {config.env_id}", unit="frame")
+
+    def on_update(row: dict) -> None:
+        bar.n = min(row["frames"], config.frames)
+        bar.set_postfix(fps=f"{row['fps']:.0f}", ret=f"{row['return']:.2f}",
+                        success=f"{row['success']:.2f}")
+
+    job = RLTrainJob(out=args.out, ppo=config, checkpoint_every=args.checkpoint_every)
+    try:
+        summary = train_rl(job, on_update)
+    finally:
+        bar.close()
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_rl_evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a trained MiniGrid agent and print the statistics."""
+    from core.files import write_json
+    from jobs.rl import RLEvaluateJob, evaluate_rl
+
+    _set_threads(1)
+    result = evaluate_rl(RLEvaluateJob(policy=args.policy, env_id=args.env,
+                                       episodes=args.episodes, seed=args.seed,
+                                       argmax=args.argmax))
+    if args.json is not None:
+        write_json(args.json, result)
+    print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
+    return 0
+
+
 # --- parser ---------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of every subcommand."""
@@ -1081,7 +1152,7 @@ def build_parser() -> argparse.ArgumentParser:
     for add in (
         _add_generate_parser, _add_train_parser, _add_evaluate_parser, _add_plan_parser,
         _add_diagnose_parser, _add_refine_parser, _add_table_parser, _add_sweep_parser,
-        _add_fetch_policy_parser,
+        _add_fetch_policy_parser, _add_rl_parser,
     ):  # fmt: skip
         add(sub)
     return parser

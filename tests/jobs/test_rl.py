@@ -1,0 +1,86 @@
+"""jobs.rl and `gatelord rl`: train (checkpoint, resume), evaluate (zero-shot), learning."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from cli import main
+from jobs.rl import RLEvaluateJob, RLTrainJob, evaluate_rl, ppo_config, train_rl
+from rl.checkpoint import PolicyCheckpointError, model_from, read_policy
+
+
+def _train(out, *extra):
+    return main(["rl", "train", "--env", "MiniGrid-DoorKey-5x5-v0", "--envs", "4",
+                 "--out", str(out), "--checkpoint-every", "1", *extra])
+
+
+def test_train_checkpoint_resume_and_evaluate(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _train(out, "--frames", "1024", "--cell", "gatelord") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 1024 and summary["updates"] == 2 and not summary["resumed"]
+    log = json.loads((out / "log.json").read_text())
+    assert [row["frames"] for row in log["history"]] == [512, 1024]
+    for row in log["history"]:
+        for key in ("policy_loss", "value_loss", "entropy", "gate_reg", "grad_norm"):
+            assert math.isfinite(row[key]), key
+    data = read_policy(out / "policy.pt")
+    assert data["progress"] == {"updates": 2, "passes": 8, "frames": 1024}
+    assert data["config"]["cell"] == "gatelord" and data["config"]["num_envs"] == 4
+    model = model_from(data)
+    assert not model.training
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, data["state_dict"][key])
+    # resume: more frames continue from the checkpoint
+    assert _train(out, "--frames", "1536", "--cell", "gatelord") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["resumed"] and summary["updates"] == 3
+    assert len(json.loads((out / "log.json").read_text())["history"]) == 3
+    # other settings in the same folder are refused
+    assert _train(out, "--frames", "2048", "--cell", "lstm") == 2
+    assert "other settings" in capsys.readouterr().err
+    # evaluate, on the training env and zero-shot on a larger one
+    assert main(["rl", "evaluate", "--policy", str(out), "--episodes", "6",
+                 "--env", "MiniGrid-DoorKey-6x6-v0", "--json", str(tmp_path / "ev.json")]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    stored = json.loads((tmp_path / "ev.json").read_text())
+    assert printed["env_id"] == "MiniGrid-DoorKey-6x6-v0"
+    assert printed["trained_on"] == "MiniGrid-DoorKey-5x5-v0" and printed["episodes"] == 6
+    assert 0.0 <= printed["success_rate"] <= 1.0 and printed["mean_gate_openings"] > 0
+    assert len(stored["returns"]) == 6
+    assert printed["success_rate"] == sum(r > 0 for r in stored["returns"]) / 6
+
+
+def test_evaluate_is_seeded_and_gates_only_for_gatelord(tmp_path):
+    out = tmp_path / "lstm"
+    train_rl(RLTrainJob(out=out, ppo=ppo_config(cell="lstm", num_envs=2, frames=256)))
+    job = RLEvaluateJob(policy=out / "policy.pt", episodes=5, parallel=3, max_steps=30)
+    a, b = evaluate_rl(job), evaluate_rl(job)
+    assert a == b and a["mean_gate_openings"] is None
+    assert 1 <= a["mean_length"] <= 30 and len(a["returns"]) == 5
+
+
+def test_a_file_with_pickled_code_is_refused(tmp_path):
+    path = tmp_path / "policy.pt"
+    torch.save({"kind": "rl-policy", "x": torch.nn.Linear(2, 2)}, path)
+    with pytest.raises(PolicyCheckpointError, match="pickled"):
+        read_policy(path)
+    with pytest.raises(PolicyCheckpointError, match="does not exist"):
+        read_policy(tmp_path / "missing.pt")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cell", ["gatelord", "lstm"])
+def test_learns_doorkey_5x5_from_scratch(tmp_path, cell):
+    summary = train_rl(RLTrainJob(out=tmp_path / cell,
+                                  ppo=ppo_config(cell=cell, frames=FRAMES_5X5, seed=0)))
+    result = evaluate_rl(RLEvaluateJob(policy=tmp_path / cell, episodes=100))
+    assert summary["success"] >= 0.9
+    assert result["success_rate"] >= 0.9 and result["mean_reward"] >= 0.5
+
+
+FRAMES_5X5 = 200_000
