@@ -215,8 +215,10 @@ class PPO:
         self.config = config
         self.envs = make_vector_env(config.env_id, config.num_envs, config.max_steps)
         n_actions = int(self.envs.single_action_space.n)
-        self.model = model or ACModel(n_actions, config.cell, config.hidden_size,
-                                      gate_noise_std=config.gate_noise_std)
+        if model is None:
+            model = ACModel(n_actions, config.cell, config.hidden_size,
+                            gate_noise_std=config.gate_noise_std)
+        self.model = model
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr,
                                           eps=config.adam_eps)
         self.updates = self.passes = 0
