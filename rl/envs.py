@@ -18,7 +18,14 @@ def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None 
     from minigrid.wrappers import ImgObsWrapper
 
     kwargs = {} if max_steps is None else {"max_steps": max_steps}
-    return ImgObsWrapper(gym.make(env_id, render_mode=render_mode, **kwargs))
+    try:
+        env = gym.make(env_id, render_mode=render_mode, **kwargs)
+    except gym.error.Error as error:
+        raise ValueError(f"cannot make environment {env_id!r}: {error}") from None
+    if "image" not in getattr(env.observation_space, "spaces", {}):
+        env.close()
+        raise ValueError(f"{env_id!r} is not a MiniGrid environment (no 'image' observation)")
+    return ImgObsWrapper(env)
 
 
 def make_vector_env(env_id: str, num_envs: int,

@@ -64,6 +64,14 @@ def test_evaluate_is_seeded_and_gates_only_for_gatelord(tmp_path):
     assert 1 <= a["mean_length"] <= 30 and len(a["returns"]) == 5
 
 
+@pytest.mark.parametrize(("env", "message"), [("MiniGrid-Nope-v0", "cannot make"),
+                                               ("CartPole-v1", "not a MiniGrid")])
+def test_a_bad_env_id_is_one_line_exit_2(tmp_path, capsys, env, message):
+    assert main(["rl", "train", "--env", env, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
 def test_a_file_with_pickled_code_is_refused(tmp_path):
     path = tmp_path / "policy.pt"
     torch.save({"kind": "rl-policy", "x": torch.nn.Linear(2, 2)}, path)
