@@ -1,8 +1,8 @@
 """Experiment jobs: how an experiment runs, on top of the task definitions in :mod:`tasks`.
 
 ``jobs`` sits at the downstream end of the data flow (docs/architecture.md): it imports
-``environments``, ``world_models``, ``planner`` and ``tasks``; nothing there imports it (only
-``cli``). A reader finds "what a task is" in :mod:`tasks` and "how an experiment runs" here.
+``environments``, ``world_models``, ``planner``, ``tasks`` and ``rl``; nothing there imports it
+(only ``cli``). A reader finds "what a task is" in :mod:`tasks` and "how an experiment runs" here.
 Modules:
 
     :mod:`jobs.generation` ``gatelord generate``: a world + a dataset kind -> a dataset folder.
@@ -26,6 +26,7 @@ Modules:
     :mod:`jobs.fetch_policy`  ``gatelord fetch-policy``: distil the Fetch data policy from
                            the guided expert of :mod:`jobs.fetch_expert` (which is also a
                            data source of the Fetch datasets).
+    :mod:`jobs.rl`         ``gatelord rl train | evaluate``: PPO agents in MiniGrid (:mod:`rl`).
 
 The names below are imported lazily, so ``import jobs`` does not import torch or Ray.
 """
@@ -57,6 +58,10 @@ _EXPORTS = {
     "is_sweep_folder": "jobs.aggregate",
     "sweep_tables": "jobs.aggregate",
     "table_command": "jobs.aggregate",
+    "RLTrainJob": "jobs.rl",
+    "train_rl": "jobs.rl",
+    "RLEvaluateJob": "jobs.rl",
+    "evaluate_rl": "jobs.rl",
 }
 
 __all__ = sorted(_EXPORTS)
