@@ -1097,6 +1097,10 @@ def _add_rl_parser(sub: Any) -> None:
     e.add_argument("--argmax", action="store_true", help="most likely action, not sampled")
     e.add_argument("--json", type=Path, default=None, help="also write the results here")
     e.set_defaults(func=cmd_rl_evaluate)
+    c = rl_sub.add_parser("plot", help="learning curves of training runs (mean +/- std)")
+    c.add_argument("runs", nargs="+", type=Path, help="training folders (grouped by env, cell)")
+    c.add_argument("--out", type=Path, required=True, help="PNG to write")
+    c.set_defaults(func=cmd_rl_plot)
 
 
 def cmd_rl_train(args: argparse.Namespace) -> int:
@@ -1134,6 +1138,18 @@ def cmd_rl_evaluate(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json(args.json, result)
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
+    return 0
+
+def cmd_rl_plot(args: argparse.Namespace) -> int:
+    """Plot success rate and mean reward against frames, mean +/- std over seeds."""
+    from jobs.rl import learning_curves, plot_learning_curves
+
+    curves = learning_curves(args.runs)
+    plot_learning_curves(curves, args.out)
+    for name, curve in curves.items():
+        print(f"{name}: seeds {curve['seeds']}, final success {curve['success_mean'][-1]:.2f}, "
+              f"return {curve['return_mean'][-1]:.3f} at {curve['frames'][-1]} frames")
+    logger.info("wrote %s", args.out)
     return 0
 
 

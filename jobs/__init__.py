@@ -26,7 +26,7 @@ Modules:
     :mod:`jobs.fetch_policy`  ``gatelord fetch-policy``: distil the Fetch data policy from
                            the guided expert of :mod:`jobs.fetch_expert` (which is also a
                            data source of the Fetch datasets).
-    :mod:`jobs.rl`         ``gatelord rl train | evaluate``: PPO agents in MiniGrid (:mod:`rl`).
+    :mod:`jobs.rl`         ``gatelord rl train | evaluate | plot``: PPO agents in MiniGrid.
 
 The names below are imported lazily, so ``import jobs`` does not import torch or Ray.
 """

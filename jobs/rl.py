@@ -1,4 +1,4 @@
-"""``gatelord rl train`` and ``gatelord rl evaluate``: PPO agents in MiniGrid (:mod:`rl`).
+"""``gatelord rl train | evaluate | plot``: PPO agents in MiniGrid (:mod:`rl`).
 
 :func:`train_rl` (job :class:`RLTrainJob`) trains the actor-critic of :mod:`rl.model` with the
 PPO of :mod:`rl.ppo` and writes into the output folder ``policy.pt`` (the weights-only
@@ -12,12 +12,16 @@ DoorKey-8x8 -> DoorKey-16x16): success rate (return > 0, as in the paper), mean 
 episode length and, for GateL0RD, the mean number of gate openings per episode (units with
 Lambda_t > 0, summed over the steps). The model runs in eval mode (no gate noise) and samples
 its actions (``argmax=True``: the most likely one); episode k is seeded ``seed + k``.
+
+:func:`learning_curves` and :func:`plot_learning_curves` turn the ``log.json`` of several runs
+into success and reward curves against frames (mean and std over seeds, per env and cell).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -219,3 +223,64 @@ def ppo_config(**overrides) -> PPOConfig:
     """A :class:`PPOConfig` with the given fields changed (``None`` values are ignored)."""
     return dataclasses.replace(PPOConfig(), **{k: v for k, v in overrides.items()
                                                if v is not None})
+
+
+def learning_curves(runs: list[Path]) -> dict[str, dict]:
+    """Success rate and return against frames per (env, cell), mean and std over the runs.
+
+    Args:
+        runs: training folders (each with ``log.json``).
+
+    Returns:
+        ``{"ENV cell": {"frames": [...], "success_mean", "success_std", "return_mean",
+        "return_std", "seeds": [...]}}``; the curves of one group are cut to its shortest run.
+        The values at each update are those over the last 100 episodes (``log.json``).
+    """
+    groups: dict[str, list[tuple[int, list[dict]]]] = {}
+    for run in runs:
+        log = read_json(Path(run) / LOG_FILE)
+        if not log or not log.get("history"):
+            raise ValueError(f"{run} holds no training log ({LOG_FILE})")
+        cfg = log["config"]
+        groups.setdefault(f"{cfg['env_id']} {cfg['cell']}", []).append((cfg["seed"],
+                                                                       log["history"]))
+    out = {}
+    for name, members in sorted(groups.items()):
+        steps = min(len(history) for _, history in members)
+        curves = {key: np.array([[row[key] for row in history[:steps]] for _, history in members])
+                  for key in ("success", "return")}
+        out[name] = {"frames": [row["frames"] for row in members[0][1][:steps]],
+                     "seeds": [seed for seed, _ in members]}
+        with warnings.catch_warnings():  # updates before any episode ended: NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for key, values in curves.items():
+                out[name][f"{key}_mean"] = np.nanmean(values, 0).tolist()
+                out[name][f"{key}_std"] = np.nanstd(values, 0).tolist()
+    return out
+
+
+def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
+    """Writes the curves of :func:`learning_curves` as a PNG (success rate and mean reward)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, curve in curves.items():
+        frames = np.array(curve["frames"])
+        for ax, key in zip(axes, ("success", "return"), strict=True):
+            mean, std = np.array(curve[f"{key}_mean"]), np.array(curve[f"{key}_std"])
+            ax.plot(frames, mean, label=f"{name} ({len(curve['seeds'])} seeds)")
+            ax.fill_between(frames, mean - std, mean + std, alpha=0.25)
+    for ax, label in zip(axes, ("success rate", "mean reward"), strict=True):
+        ax.set_xlabel("frames")
+        ax.set_ylabel(f"{label} (last 100 episodes)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -9,7 +9,15 @@ import pytest
 import torch
 
 from cli import main
-from jobs.rl import RLEvaluateJob, RLTrainJob, evaluate_rl, ppo_config, train_rl
+from core.files import write_json
+from jobs.rl import (
+    RLEvaluateJob,
+    RLTrainJob,
+    evaluate_rl,
+    learning_curves,
+    ppo_config,
+    train_rl,
+)
 from rl.checkpoint import PolicyCheckpointError, model_from, read_policy
 
 
@@ -53,6 +61,25 @@ def test_train_checkpoint_resume_and_evaluate(tmp_path, capsys):
     assert 0.0 <= printed["success_rate"] <= 1.0 and printed["mean_gate_openings"] > 0
     assert len(stored["returns"]) == 6
     assert printed["success_rate"] == sum(r > 0 for r in stored["returns"]) / 6
+    assert main(["rl", "plot", str(out), "--out", str(tmp_path / "curves.png")]) == 0
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    assert "MiniGrid-DoorKey-5x5-v0 gatelord: seeds [0]" in capsys.readouterr().out
+
+
+def test_learning_curves_mean_and_std_over_seeds(tmp_path):
+    for seed, success in ((0, [0.0, 0.5, 1.0]), (1, [0.2, 0.7])):
+        history = [{"frames": 100 * (i + 1), "success": v, "return": v / 2}
+                   for i, v in enumerate(success)]
+        write_json(tmp_path / f"s{seed}" / "log.json", {
+            "config": {"env_id": "E", "cell": "lstm", "seed": seed}, "history": history})
+    curves = learning_curves([tmp_path / "s0", tmp_path / "s1"])
+    curve = curves["E lstm"]
+    assert curve["frames"] == [100, 200] and curve["seeds"] == [0, 1]
+    assert curve["success_mean"] == pytest.approx([0.1, 0.6])
+    assert curve["success_std"] == pytest.approx([0.1, 0.1])
+    assert curve["return_mean"] == pytest.approx([0.05, 0.3])
+    with pytest.raises(ValueError, match="no training log"):
+        learning_curves([tmp_path])
 
 
 def test_evaluate_is_seeded_and_gates_only_for_gatelord(tmp_path):
