@@ -1096,6 +1096,9 @@ def _add_rl_parser(sub: Any) -> None:
     e.add_argument("--seed", type=int, default=1_000_000, help="episode k is seeded seed + k")
     e.add_argument("--argmax", action="store_true", help="most likely action, not sampled")
     e.add_argument("--json", type=Path, default=None, help="also write the results here")
+    e.add_argument("--gif", type=Path, default=None,
+                   help="also write the first --gif-episodes episodes as an animated GIF")
+    e.add_argument("--gif-episodes", type=_positive_int, default=3, help="episodes in the GIF")
     e.set_defaults(func=cmd_rl_evaluate)
     c = rl_sub.add_parser("plot", help="learning curves of training runs (mean +/- std)")
     c.add_argument("runs", nargs="+", type=Path, help="training folders (grouped by env, cell)")
@@ -1138,6 +1141,12 @@ def cmd_rl_evaluate(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json(args.json, result)
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
+    if args.gif is not None:
+        from jobs.rl import record_episodes
+
+        gif = record_episodes(args.policy, args.gif, env_id=args.env,
+                              episodes=args.gif_episodes, seed=args.seed, argmax=args.argmax)
+        logger.info("wrote %s (%d frames)", gif["path"], gif["frames"])
     return 0
 
 def cmd_rl_plot(args: argparse.Namespace) -> int:

@@ -284,3 +284,46 @@ def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+@torch.no_grad()
+def record_episodes(policy: Path, path: Path, *, env_id: str | None = None, episodes: int = 3,
+                    seed: int = 1_000_000, argmax: bool = False, fps: int = 8,
+                    max_steps: int | None = None) -> dict:
+    """Writes ``episodes`` episodes of the policy as one animated GIF (full-grid renders).
+
+    Episode k is seeded ``seed + k`` and the actions are drawn as in :func:`evaluate_rl` with
+    one environment (so the episodes match ``evaluate_rl(..., parallel=1)``).
+
+    Returns:
+        ``{"path", "env_id", "frames", "returns", "lengths"}``.
+    """
+    from PIL import Image
+
+    data = read_policy(_policy_file(Path(policy)))
+    model = model_from(data)
+    env_id = env_id or data["config"]["env_id"]
+    env = make_env(env_id, render_mode="rgb_array", max_steps=max_steps)
+    gen = torch.Generator().manual_seed(seed)
+    images, returns, lengths = [], [], []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        memory, total, done = torch.zeros(1, model.memory_size), 0.0, False
+        images.append(env.render())
+        while not done:
+            logits, _, memory, _ = model(torch.as_tensor(obs[None]), memory)
+            action = (logits.argmax(1) if argmax
+                      else torch.multinomial(logits.exp(), 1, generator=gen)[:, 0])
+            obs, reward, term, trunc, _ = env.step(int(action[0]))
+            total += float(reward)
+            done = term or trunc
+            images.append(env.render())
+        returns.append(total)
+        lengths.append(len(images) - sum(lengths) - k - 1)
+    env.close()
+    frames = [Image.fromarray(image) for image in images]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
+    return {"path": str(path), "env_id": env_id, "frames": len(frames), "returns": returns,
+            "lengths": lengths}

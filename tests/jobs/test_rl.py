@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -16,6 +17,7 @@ from jobs.rl import (
     evaluate_rl,
     learning_curves,
     ppo_config,
+    record_episodes,
     train_rl,
 )
 from rl.checkpoint import PolicyCheckpointError, model_from, read_policy
@@ -89,6 +91,16 @@ def test_evaluate_is_seeded_and_gates_only_for_gatelord(tmp_path):
     a, b = evaluate_rl(job), evaluate_rl(job)
     assert a == b and a["mean_gate_openings"] is None
     assert 1 <= a["mean_length"] <= 30 and len(a["returns"]) == 5
+    # the GIF's episodes are evaluate_rl's with one environment
+    one = evaluate_rl(dataclasses.replace(job, episodes=2, parallel=1, max_steps=6))
+    gif = record_episodes(out, tmp_path / "ep.gif", episodes=2, max_steps=6)
+    assert gif["returns"] == one["returns"]
+    assert sum(gif["lengths"]) == 2 * one["mean_length"]
+    assert gif["frames"] == sum(gif["lengths"]) + 2
+    from PIL import Image
+
+    with Image.open(tmp_path / "ep.gif") as image:  # Pillow merges repeated frames
+        assert 1 < image.n_frames <= gif["frames"]
 
 
 @pytest.mark.parametrize(("env", "message"), [("MiniGrid-Nope-v0", "cannot make"),
