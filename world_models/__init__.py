@@ -13,11 +13,13 @@ from world_models.checkpoint import (
 from world_models.config import MODEL_TYPES, ModelConfig, default_model_config
 from world_models.ensemble import Ensemble
 from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, build_model
+from world_models.module import GateL0RD
 
 __all__ = [
     "MODEL_TYPES",
     "CheckpointError",
     "Ensemble",
+    "GateL0RD",
     "GateL0RDCell",
     "ModelConfig",
     "ModelState",
