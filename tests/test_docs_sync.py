@@ -71,7 +71,7 @@ def test_slug_follows_github():
 
 def test_every_link_into_the_docs_names_a_heading_that_exists():
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-    anchors = {page.resolve(): _anchors(page) for page in pages}
+    anchors = {page.resolve(): _anchors(page) for page in [*pages, ROOT / "BENCHMARKS.md"]}
     broken = []
     for page in pages:
         for target, anchor in re.findall(r"\]\(([^)#\s]*)#([^)\s]+)\)", page.read_text()):
