@@ -278,12 +278,9 @@ def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
         ax.set_ylabel(f"{label} (last 100 episodes)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    from jobs.tables import save_figure
+
+    return save_figure(fig, path)
 
 
 @torch.no_grad()

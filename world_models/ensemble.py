@@ -39,7 +39,14 @@ from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
 from world_models.fused_rnn import elman_step, gru_step, lstm_step
-from world_models.model import ModelState, Rollout, SequenceOutput, WorldModel, _check
+from world_models.model import (
+    ModelState,
+    Rollout,
+    SequenceOutput,
+    WorldModel,
+    _check,
+    check_rollout_inputs,
+)
 
 __all__ = ["Ensemble", "EnsembleRollout", "EnsembleState", "check_members"]
 
@@ -254,13 +261,7 @@ class Ensemble(nn.Module):
             the per-member :class:`~world_models.model.Rollout` ``[K, N, H, *]``.
         """
         cfg = self.config
-        _check("rollout", "action_seqs", action_seqs, f"[N, H, act_dim={cfg.act_dim}]",
-               action_seqs.ndim == 3 and action_seqs.shape[2] == cfg.act_dim
-               and action_seqs.shape[1] >= 1)
-        n = action_seqs.shape[0]
-        _check("rollout", "o_t", o_t, f"[obs_dim={cfg.obs_dim}] or [N={n}, obs_dim]",
-               o_t.shape[-1:] == (cfg.obs_dim,) and (o_t.ndim == 1 or (
-                   o_t.ndim == 2 and o_t.shape[0] in (1, n))))
+        n = check_rollout_inputs(cfg, o_t, action_seqs)
         if state is not None and state.h is not None:
             _check("rollout", "state.h", state.h, f"[K={self.size}, 1 or N={n}, S]",
                    state.h.ndim == 3 and state.h.shape[0] == self.size

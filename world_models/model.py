@@ -91,6 +91,22 @@ def _check(where: str, name: str, x: Tensor, expected: str, ok: bool) -> None:
         raise ValueError(f"WorldModel.{where}: {name} must be {expected}, got {tuple(x.shape)}")
 
 
+def check_rollout_inputs(cfg: ModelConfig, o_t: Tensor, action_seqs: Tensor) -> int:
+    """Checks the shapes of a rollout's ``o_t`` and ``action_seqs``; returns N.
+
+    Raises:
+        TypeError, ValueError: naming the argument, the expected and the given shape.
+    """
+    _check("rollout", "action_seqs", action_seqs, f"[N, H, act_dim={cfg.act_dim}]",
+           action_seqs.ndim == 3 and action_seqs.shape[2] == cfg.act_dim
+           and action_seqs.shape[1] >= 1)
+    n = action_seqs.shape[0]
+    _check("rollout", "o_t", o_t, f"[obs_dim={cfg.obs_dim}] or [N={n}, obs_dim]",
+           o_t.shape[-1:] == (cfg.obs_dim,) and (o_t.ndim == 1 or (
+               o_t.ndim == 2 and o_t.shape[0] in (1, n))))
+    return n
+
+
 class WorldModel(nn.Module):
     """A recurrent world model: f_init, f_pre (tanh MLP), a recurrent core, f_post (linear).
 
@@ -296,13 +312,7 @@ class WorldModel(nn.Module):
             A :class:`Rollout` with ``obs`` ``[N, H, D]`` = o_hat_{t+1} .. o_hat_{t+H}.
         """
         cfg = self.config
-        _check("rollout", "action_seqs", action_seqs, f"[N, H, act_dim={cfg.act_dim}]",
-               action_seqs.ndim == 3 and action_seqs.shape[2] == cfg.act_dim
-               and action_seqs.shape[1] >= 1)
-        n = action_seqs.shape[0]
-        _check("rollout", "o_t", o_t, f"[obs_dim={cfg.obs_dim}] or [N={n}, obs_dim]",
-               o_t.shape[-1:] == (cfg.obs_dim,) and (o_t.ndim == 1 or (
-                   o_t.ndim == 2 and o_t.shape[0] in (1, n))))
+        n = check_rollout_inputs(cfg, o_t, action_seqs)
         o_t = o_t.reshape(-1, cfg.obs_dim).expand(n, -1)  # [N, D]
         if state is None:
             state = ModelState(None, 0, o_t[:, None], o_t.new_zeros(n, 0, cfg.act_dim))
