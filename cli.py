@@ -652,8 +652,8 @@ def _add_diagnose_parser(sub: Any) -> None:
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
     """Plan episodes, replay every best plan on the ground truth, give per-episode verdicts."""
+    from core.files import write_json
     from jobs.diagnose import diagnose_task, summary_line, verdict_table
-    from jobs.planning import write_json
 
     _set_threads(args.threads)
     bar = _progress_bar(args.episodes, f"diagnose {args.task} {Path(args.model).stem}", "ep")
@@ -684,7 +684,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     print(summary_line(results))
     print(verdict_table(results), end="")
     if args.json:
-        logger.info("diagnosis written to %s", write_json(results, args.json))
+        logger.info("diagnosis written to %s", write_json(args.json, results))
     if args.rerun:
         logger.info("Rerun recording written to %s (open with `rerun %s`)", args.rerun, args.rerun)
     return 0

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from core.files import file_sha256
 from environments.fetch_mlp import load_policy
-from environments.shards import sha256
 
 # Share of expert episodes (jobs.fetch_expert.ExpertSource) next to the distilled policy, per
 # dataset (CLI --expert-share). An expert episode costs ~40 s of CPU (50 steps at ~0.8 s)
@@ -118,7 +118,7 @@ def policy_fingerprint(policy: Any) -> str:
         path = Path(policy)
         if not path.is_file():
             raise FetchDataError(f"data policy checkpoint {path} does not exist")
-        return "sha256:" + sha256(path)
+        return "sha256:" + file_sha256(path)
     fingerprint = getattr(policy, "fingerprint", None)
     if fingerprint is not None:
         return str(fingerprint)

@@ -50,7 +50,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from core.cluster import start_ray
-from core.files import atomic_write, file_sha256, write_json, write_npz
+from core.files import file_sha256, write_json, write_npz
 
 logger = logging.getLogger(__name__)
 
@@ -81,11 +81,6 @@ class ShardKey(Protocol):
     @property
     def count(self) -> int:
         """Episodes in the shard."""
-
-
-# --- files ---------------------------------------------------------------------------------
-sha256 = file_sha256
-"""Hex sha256 of a file's bytes (:func:`core.files.file_sha256`)."""
 
 
 class ShardStore:
@@ -126,7 +121,7 @@ class ShardStore:
         if any(entry.get(k) != v for k, v in wanted.items()):
             logger.warning("shard %s is stale (other settings); regenerating it", path.name)
             return False
-        if sha256(path) != entry.get("sha256"):
+        if file_sha256(path) != entry.get("sha256"):
             logger.warning("shard %s is corrupt (sha256 mismatch); regenerating it", path.name)
             return False
         return True
@@ -145,7 +140,7 @@ class ShardStore:
             "settings": self.settings,
             "first_seed": spec.first_seed,
             "count": spec.count,
-            "sha256": sha256(path),
+            "sha256": file_sha256(path),
             "seconds": float(arrays["seconds"]),
         }
         write_json(
@@ -392,9 +387,5 @@ __all__ = [
     "ShardKey",
     "ShardStore",
     "SplitQuota",
-    "atomic_write",
     "fill_quotas",
-    "sha256",
-    "write_json",
-    "write_npz",
 ]

@@ -93,10 +93,6 @@ def log_path(out: str | Path, cell: Cell) -> Path:
     return Path(out) / "logs" / f"{cell.name}.log"
 
 
-write_json_atomic = write_json
-"""JSON written atomically, readable by all (:func:`core.files.write_json`)."""
-
-
 def read_record(folder: str | Path) -> dict[str, Any] | None:
     """The ``cell.json`` of a cell folder, None if missing or unreadable."""
     record = read_json(Path(folder) / CELL_FILE)
@@ -448,7 +444,7 @@ def _evaluate(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any
     result = evaluate(job)
     result["checkpoint"]["path"] = str(final / "model.pt")
     result["sweep_cell"] = {"name": cell.name, "variant": cell.variant, "label": cell.label}
-    write_json_atomic(work / "eval.json", result)
+    write_json(work / "eval.json", result)
     gen = result["splits"].get("generalization")
     return {"test_mse": result["splits"]["test"]["mse"], "gen_mse": gen["mse"] if gen else None}
 

@@ -248,11 +248,6 @@ def plan_task(
     return results
 
 
-def write_json(results: dict[str, Any], path: str | Path) -> Path:
-    """Write results JSON atomically (:func:`core.files.write_json`)."""
-    return files.write_json(path, results)
-
-
 @dataclass(frozen=True, kw_only=True)
 class PlanJob:
     """What to plan: the arguments of :func:`plan_task`, and where to write the results.
@@ -304,5 +299,5 @@ def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[
         ensemble_cost=job.ensemble_cost, kappa=job.kappa,
     )  # fmt: skip
     if job.json:
-        logger.info("results written to %s", write_json(results, job.json))
+        logger.info("results written to %s", files.write_json(job.json, results))
     return results

@@ -49,9 +49,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.files import atomic_write, file_sha256, write_npz
+from core.files import atomic_write, file_sha256, write_json, write_npz
 from environments.datasets import TASKS, load_dataset, replay
-from jobs.planning import build_optimizer, planner_overrides, write_json
+from jobs.planning import build_optimizer, planner_overrides
 from planner import run_episode
 from tasks.base import get_task
 from world_models.checkpoint import load_checkpoint
@@ -269,11 +269,11 @@ def refine(
             "val_mse": trained["val_mse"], "seconds": time.perf_counter() - start,
         })  # fmt: skip
         current = round_out
-        write_json(summary, work / "refine.json")
+        write_json(work / "refine.json", summary)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out, lambda tmp: shutil.copyfile(current, tmp))
     summary["out"] = str(out)
-    write_json(summary, work / "refine.json")
+    write_json(work / "refine.json", summary)
     return summary
 
 
@@ -322,7 +322,7 @@ def _check_settings(path: Path, settings: dict[str, Any]) -> None:
             raise ValueError(f"refine: {path.parent} was made with other settings ({diffs}); "
                              "remove it or pass another --work")  # fmt: skip
         return
-    write_json(settings, path)
+    write_json(path, settings)
 
 
 def _first_held_out(episodes: int, fraction: float) -> int:

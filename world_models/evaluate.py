@@ -33,7 +33,6 @@ __all__ = [
     "autoregressive_scores",
     "error_by_event_offset",
     "evaluate_model",
-    "file_sha256",
     "gate_event_table",
     "predict",
     "relative_latents",

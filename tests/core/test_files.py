@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -65,6 +66,19 @@ def test_atomic_write_leaves_the_old_file_on_error(tmp_path):
         files.atomic_write(target, broken)
     assert sorted(p.name for p in target.parent.iterdir()) == ["x.npz"]
     assert target.stat().st_mode & 0o777 == 0o644
+
+
+def test_write_json_keeps_the_old_content_when_a_later_write_fails(tmp_path):
+    target = tmp_path / "x.json"
+    files.write_json(target, {"a": 1})
+
+    def broken(tmp):
+        tmp.write_text("half")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        files.atomic_write(target, broken)
+    assert json.loads(target.read_text()) == {"a": 1} and len(list(tmp_path.iterdir())) == 1
 
 
 @pytest.mark.parametrize(

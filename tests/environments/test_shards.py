@@ -7,7 +7,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import pytest
 
 from environments import shards
 
@@ -63,19 +62,6 @@ def test_store_resume_rules(tmp_path, caplog):
     assert not list(folder.glob(".*tmp*"))
     (folder / "manifest.json").write_text("{not json")
     assert not shards.ShardStore(folder, "hash-a").valid(b)
-
-
-def test_atomic_write_leaves_no_partial_file(tmp_path):
-    target = tmp_path / "x.json"
-    shards.write_json(target, {"a": 1})
-
-    def broken(tmp):
-        tmp.write_text("half")
-        raise RuntimeError("killed")
-
-    with pytest.raises(RuntimeError):
-        shards.atomic_write(target, broken)
-    assert json.loads(target.read_text()) == {"a": 1} and len(list(tmp_path.iterdir())) == 1
 
 
 def fill(store, quotas, filtered=True, seen=None):

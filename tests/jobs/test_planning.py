@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from jobs.planning import plan_task, write_json
+from core.files import write_json
+from jobs.planning import plan_task
 
 
 def read_rrd(path):
@@ -42,7 +43,7 @@ def test_random_baseline_and_json(tmp_path):
     res = plan_task("shepherd", "random", episodes=2, seed=1)
     assert res["planner"] == "random" and res["model"] == "random"
     assert all(e["steps"] == 60 or e["success"] for e in res["episodes"])
-    path = write_json(res, tmp_path / "r.json")
+    path = write_json(tmp_path / "r.json", res)
     assert json.loads(path.read_text())["success_rate"] == res["success_rate"]
 
 
