@@ -25,6 +25,7 @@ __all__ = [
     "settings_hash",
     "write_json",
     "write_npz",
+    "write_torch",
 ]
 
 TMP_MARK = ".tmp-"
@@ -72,6 +73,22 @@ def write_npz(path: str | Path, arrays: dict[str, Any]) -> Path:
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as handle:  # a handle: np.savez would append ".npz" to a name
             np.savez(handle, **arrays)
+
+    return atomic_write(path, write)
+
+
+def write_torch(path: str | Path, payload: Any) -> Path:
+    """Writes ``torch.save(payload)`` atomically (see :func:`atomic_write`).
+
+    The payload goes through an open file handle: given a file name, ``torch.save`` records the
+    temporary name as the archive's internal prefix, so the same payload would give other
+    bytes each time. torch is imported here, not with this module.
+    """
+    import torch
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            torch.save(payload, handle)
 
     return atomic_write(path, write)
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from core.files import atomic_write
+from core.files import write_torch
 from environments.fetch import ACT_DIM, STATE_DIM
 
 GOAL_DIM = 3
@@ -92,7 +92,7 @@ def save_policy(policy: FetchPolicy, path: str | os.PathLike, report: dict | Non
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "report": json.loads(json.dumps(report or {})),
     }
-    atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    write_torch(path, payload)
 
 
 def load_policy(path: str | os.PathLike) -> tuple[FetchPolicy, dict]:

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from core.files import atomic_write
+from core.files import write_torch
 from rl.model import ACModel
 
 FORMAT_VERSION = 1
@@ -58,11 +58,7 @@ def save_policy(path: str | os.PathLike, model: ACModel, config: dict, *,
         "summary": dict(summary or {}),
     }
 
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:
-            torch.save(payload, handle)
-
-    return atomic_write(path, write)
+    return write_torch(path, payload)
 
 
 def read_policy(path: str | os.PathLike) -> dict[str, Any]:

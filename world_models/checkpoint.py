@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from core.files import atomic_write, file_sha256
+from core.files import file_sha256, write_torch
 from world_models.config import ModelConfig
 from world_models.ensemble import Ensemble, check_members
 from world_models.model import WorldModel, build_model
@@ -98,12 +98,8 @@ def save_checkpoint(path: str | os.PathLike, model: WorldModel, *, task: str, su
 
 
 def _write(where: str, path: Path, payload: dict) -> Path:
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:  # a handle: a file name would become the zip's prefix
-            torch.save(payload, handle)
-
     try:
-        atomic_write(path, write)
+        write_torch(path, payload)
     except OSError as error:
         raise CheckpointError(f"{where}: cannot write {path}: {_one_line(error)}") from None
     return path

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from core.files import atomic_write
+from core.files import atomic_write, write_torch
 from core.worlds import get_world, world_names
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
@@ -533,7 +533,7 @@ def train(
             "history": history, "best_val_mse": best_val, "best_epoch": best_epoch,
             "train_s": train_s, "wall_s": wall_s, "legs": legs,
         }  # fmt: skip
-        atomic_write(state_path, lambda tmp: torch.save(state, tmp))
+        write_torch(state_path, state)
         _write_metrics(metrics_path, history)
         if epoch_done in config.snapshots:
             snap = snapshot_path(out, epoch_done)

@@ -81,6 +81,17 @@ def test_write_json_keeps_the_old_content_when_a_later_write_fails(tmp_path):
     assert json.loads(target.read_text()) == {"a": 1} and len(list(tmp_path.iterdir())) == 1
 
 
+def test_write_torch_gives_the_same_bytes_for_the_same_payload(tmp_path):
+    import torch
+
+    payload = {"w": torch.arange(4.0), "name": "x"}
+    a = files.write_torch(tmp_path / "a.pt", payload)
+    b = files.write_torch(tmp_path / "b.pt", payload)
+    assert a.read_bytes() == b.read_bytes()  # no temporary name inside the archive
+    assert torch.load(a, weights_only=True)["w"].tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pt", "b.pt"]
+
+
 @pytest.mark.parametrize(
     ("module", "heavy"),
     [
