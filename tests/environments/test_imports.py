@@ -1,6 +1,7 @@
-"""``environments`` imports only ``core`` and third-party libraries, and has no import cycle.
+"""The modules of ``environments`` import one another without a cycle.
 
 Every import statement counts, also the ones inside functions (a lazy import is still an edge).
+That ``environments`` imports nothing above it is ``tests/test_layering.py``'s check.
 """
 
 import ast
@@ -8,7 +9,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "environments"
-UPSTREAM = {"planner", "tasks", "jobs", "world_models", "cli"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -30,16 +30,6 @@ def _graph() -> dict[str, set[str]]:
         name: {m for m in _imports(path) if m in modules and m != name}
         for name, path in modules.items()
     }
-
-
-def test_environments_import_nothing_upstream():
-    bad = {
-        f"{p.name}: {name}"
-        for p in PACKAGE.glob("*.py")
-        for name in _imports(p)
-        if name.split(".")[0] in UPSTREAM
-    }
-    assert not bad, f"environments/ imports upstream packages: {sorted(bad)}"
 
 
 def test_environments_modules_have_no_import_cycle():
