@@ -804,6 +804,14 @@ def _add_table_parser(sub: Any) -> None:
         "default there: the task's GateL0RD row)",
     )
     p.add_argument(
+        "--success-rate",
+        type=float,
+        default=0.9,
+        metavar="RATE",
+        help="for the RL cells of a sweep folder: the training success rate over the last 100 "
+        "episodes whose frames to reach are reported and tested (default 0.9)",
+    )
+    p.add_argument(
         "--tasks",
         type=_names,
         default=None,
@@ -822,7 +830,8 @@ def cmd_table(args: argparse.Namespace) -> int:
 
     if len(args.results) == 1 and is_sweep_folder(args.results[0]):
         out = None if args.out == Path("results/planning") else args.out  # default OUT/tables
-        return table_command(args.results[0], out, reference=args.reference, tasks=args.tasks)
+        return table_command(args.results[0], out, reference=args.reference, tasks=args.tasks,
+                             success_rate=args.success_rate)
     if args.tasks:
         raise UserError(f"--tasks {','.join(args.tasks)}: only for a `gatelord sweep` folder, "
                         f"not for plan JSON files ({args.results[0]}, ...)")
@@ -866,6 +875,13 @@ TOML file (--config; the command line overrides it):
               models = [...] / tasks = [...] restrict it to part of the grid
   [run]       backend, workers, address, retries, reuse = ["OTHER_SWEEP_DIR", ...]
 
+RL cells (docs/rl.md, "Sweeps"): [grid] envs = ["MiniGrid-DoorKey-8x8-v0", ...] instead of
+tasks, models from gatelord, lstm, gru; setting keys: the PPOConfig fields (frames, lr,
+num_envs, ...), zero_shot, eval_episodes, eval_seed, checkpoint_every; a table value
+{ENV = value} is per environment. E.g.:
+  gatelord sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-8x8-v0 --seeds 0-4
+  gatelord sweep --config sweeps/minigrid.toml --set frames=100000 --dry-run
+
 setting keys (TOML and --set): ModelConfig fields (gate, gate_noise_std, output_gate,
 gate_penalty, use_init, num_layers, latent_dim, impl, ...), TrainConfig fields (epochs,
 lr, gate_lambda, p_min, ss_decay, batch_size, eval_every, ...), schedule, no_init,
@@ -883,7 +899,13 @@ def _add_sweep_parser(sub: Any) -> None:
         description=_SWEEP_DESCRIPTION,
         epilog=_SWEEP_EPILOG,
     )
-    _add_sweep_grid_options(p.add_argument_group("grid"))
+    grid = p.add_argument_group("grid")
+    _add_sweep_grid_options(grid)
+    grid.add_argument(
+        "--envs", type=_names, default=None,
+        help="comma-separated MiniGrid environment ids: a grid of RL cells (PPO agents, "
+        "--models gatelord,lstm,gru) instead of --tasks",
+    )  # fmt: skip
     settings = p.add_argument_group("settings (override the file's, variants included)")
     settings.add_argument("--epochs", type=_positive_int, default=None, help="training epochs")
     settings.add_argument(
@@ -1018,6 +1040,7 @@ def _sweep_spec(args: argparse.Namespace):
         gen_data=parse_path_map(args.gen_data, "--gen-data"),
         overrides=overrides,
         out=str(args.out) if args.out is not None else None,
+        envs=getattr(args, "envs", None),
         run={
             "backend": args.backend,
             "workers": args.workers,

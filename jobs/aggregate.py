@@ -224,7 +224,8 @@ def _of_tasks(
             f"cells here are of: {', '.join(present)}"
         )
     kept = [r for r in records if r["task"] in tasks]
-    names = {k: [n for n in v if n.split("-", 1)[0] in tasks] for k, v in excluded.items()}
+    names = {k: [n for n in v if any(n.startswith(f"{t}-") for t in tasks)]
+             for k, v in excluded.items()}
     return kept, names
 
 
@@ -599,6 +600,10 @@ class SweepTables:
     """Cell names left out: ``stale`` (other settings than the latest run) and ``unfinished``."""
     cost_rows: list[CostRow] = field(default_factory=list)
     comparisons: list[Comparison] = field(default_factory=list)
+    rl_rows: list[Any] = field(default_factory=list)
+    """:class:`jobs.rl_tables.RLRow` per environment x cell type x variant of the RL cells."""
+    rl_tests: list[Any] = field(default_factory=list)
+    """:class:`jobs.rl_tables.RLTest` s between the RL rows of each environment."""
 
 
 def sweep_tables(
@@ -608,6 +613,7 @@ def sweep_tables(
     with_plot: bool = True,
     reference: str | None = None,
     tasks: Sequence[str] | None = None,
+    success_rate: float = 0.9,
 ) -> SweepTables:
     """Writes the evaluation and planning tables of a sweep folder (module docstring).
 
@@ -621,12 +627,12 @@ def sweep_tables(
             :func:`jobs.tables.add_significance`; default: the task's best row).
         tasks: only the cells of these tasks (every table, the cost and the notes); e.g. one
             table per task of a sweep whose tasks were run on different machines.
+        success_rate: RL cells: the training success rate whose frames to reach the RL table
+            reports and tests (:mod:`jobs.rl_tables`).
 
     Raises:
         SweepError: if the folder holds no finished cell (of ``tasks``, where given).
     """
-    from jobs.tables import aggregate, load_results, plot, to_csv, to_markdown
-
     folder = Path(folder)
     records, excluded = finished_cells(folder)
     if not records:
@@ -638,6 +644,56 @@ def sweep_tables(
     out = folder / "tables" if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     variants = _variant_order(folder, records)
+    rl_records = [r for r in records if r.get("cell_kind") == "rl"]
+    world = [r for r in records if r.get("cell_kind") != "rl"]
+    text, written, rows, plan_rows, comparisons = [], {}, [], [], []
+    if world:
+        text, written, rows, plan_rows, comparisons = _world_model_tables(
+            world, out, variants, with_plot=with_plot, reference=reference)
+    rl = None
+    if rl_records:
+        from jobs.rl_tables import rl_tables
+
+        rl = rl_tables(rl_records, out, rate=success_rate, reference=reference,
+                       with_plot=with_plot, variants=variants)
+        written.update(rl.written)
+        text += ["\n" if text else "", rl.markdown]
+    from jobs.sweep import _FAILURES_FILE
+
+    costs = cost_rows(records, variants)
+    failures = folder / _FAILURES_FILE
+    failed = _load_json(failures).get("failed") if failures.is_file() else None
+    cost_md = cost_markdown(costs, failed)
+    written["cost_md"] = out / "cost.md"
+    written["cost_md"].write_text(cost_md)
+    notes = []
+    if excluded["stale"]:
+        notes.append(f"left out (settings changed, not redone yet): {', '.join(excluded['stale'])}")
+    if excluded["unfinished"]:
+        notes.append(f"not finished: {', '.join(excluded['unfinished'])}")
+    text += ["\n## Cost (stage seconds of the cells, one core each)\n", cost_md]
+    if notes:
+        text.append("\n" + "\n".join(f"- {n}" for n in notes) + "\n")
+    return SweepTables("".join(text), written, rows, plan_rows, excluded, costs, comparisons,
+                       rl_rows=rl.rows if rl else [], rl_tests=rl.tests if rl else [])
+
+
+def _world_model_tables(
+    records: list[dict[str, Any]],
+    out: Path,
+    variants: list[str],
+    *,
+    with_plot: bool,
+    reference: str | None,
+) -> tuple[list[str], dict[str, Path], list[EvalRow], list[Any], list[Comparison]]:
+    """The evaluation, comparison and planning tables of the world-model cells' ``records``.
+
+    Returns:
+        The Markdown parts, the files written, the evaluation rows, the planning rows and the
+        comparisons.
+    """
+    from jobs.tables import aggregate, load_results, plot, to_csv, to_markdown
+
     rows = evaluation_rows(records, variants)
     written = {"eval_md": out / "evaluation.md", "eval_csv": out / "evaluation.csv"}
     eval_md = evaluation_markdown(rows)
@@ -653,14 +709,6 @@ def sweep_tables(
     if comparisons:
         written["compare_md"] = out / "comparison.md"
         written["compare_md"].write_text(compare_md)
-    from jobs.sweep import _FAILURES_FILE
-
-    costs = cost_rows(records, variants)
-    failures = folder / _FAILURES_FILE
-    failed = _load_json(failures).get("failed") if failures.is_file() else None
-    cost_md = cost_markdown(costs, failed)
-    written["cost_md"] = out / "cost.md"
-    written["cost_md"].write_text(cost_md)
     text = [
         f"## Evaluation ({len(records)} cells; mean ± std [95% t-interval] over seeds)\n",
         eval_md,
@@ -682,15 +730,7 @@ def sweep_tables(
         if with_plot:
             written["plan_png"] = plot(plan_rows, out / "planning.png")
         text += ["\n## Planning (success rate over seeds; pooled 95% Wilson interval)\n", plan_md]
-    notes = []
-    if excluded["stale"]:
-        notes.append(f"left out (settings changed, not redone yet): {', '.join(excluded['stale'])}")
-    if excluded["unfinished"]:
-        notes.append(f"not finished: {', '.join(excluded['unfinished'])}")
-    text += ["\n## Cost (stage seconds of the cells, one core each)\n", cost_md]
-    if notes:
-        text.append("\n" + "\n".join(f"- {n}" for n in notes) + "\n")
-    return SweepTables("".join(text), written, rows, plan_rows, excluded, costs, comparisons)
+    return text, written, rows, plan_rows, comparisons
 
 
 def table_command(
@@ -700,9 +740,11 @@ def table_command(
     with_plot: bool = True,
     reference: str | None = None,
     tasks: Sequence[str] | None = None,
+    success_rate: float = 0.9,
 ) -> int:
     """``gatelord table SWEEP_FOLDER``: writes the tables, prints the Markdown, returns 0."""
-    tables = sweep_tables(folder, out_dir, with_plot=with_plot, reference=reference, tasks=tasks)
+    tables = sweep_tables(folder, out_dir, with_plot=with_plot, reference=reference, tasks=tasks,
+                          success_rate=success_rate)
     sys.stdout.write(tables.markdown)
     for path in tables.written.values():
         print(f"wrote {path}", file=sys.stderr)

@@ -13,6 +13,11 @@ Folder layout under the sweep folder ``OUT`` (``NAME`` = ``TASK-MODEL-VARIANT-sS
                                 file ``model.state.pt``
     OUT/logs/NAME.log           the cell's log, every attempt appended under a header line
 
+An RL cell (:class:`jobs.rl_sweep.RLCell`, ``NAME`` = ``ENV-MODEL-VARIANT-sSEED``) has the
+stages of :mod:`jobs.rl_sweep` instead: ``policy.pt`` and ``log.json`` (train; ``policy.pt``
+is also what an interrupted training resumes from) and ``eval.json`` (evaluate), under the same
+rules.
+
 Rules:
 
 * A cell is *done* when ``OUT/NAME/cell.json`` has the cell's current settings hash and every
@@ -118,10 +123,22 @@ def _is_done(folder: Path, hashes: dict[str, str | None]) -> bool:
         return False
     stages = record.get("stages", {})
     return all(
-        _stage_ok(folder, stages.get(name), hashes[name])
-        for name in STAGE_FILES
-        if hashes[name] is not None
+        _stage_ok(folder, stages.get(name), expected)
+        for name, expected in hashes.items()
+        if name != "cell" and expected is not None
     )
+
+
+def _stages_of(cell: Cell) -> tuple[dict[str, tuple[str, ...]], dict[str, Callable], Callable]:
+    """The stages of ``cell``'s kind: their files, their functions (in order), the summary.
+
+    The summary function makes the ``cell.json`` summary of the stage records.
+    """
+    if getattr(cell, "kind", None) == "rl":
+        from jobs import rl_sweep
+
+        return rl_sweep.STAGE_FILES, rl_sweep.STAGES, rl_sweep.summary
+    return STAGE_FILES, {"train": _train, "evaluate": _evaluate, "plan": _plan}, _summary
 
 
 def cell_status(cell: Cell, out: str | Path) -> str:
@@ -333,26 +350,28 @@ def _run_stages(
     on_progress: Callable[[str, dict[str, Any]], None] | None,
 ) -> dict[str, Any]:
     final = cell_dir(out, cell)
+    stage_files, runners, summarize = _stages_of(cell)
     state = read_json(work / _STAGES_FILE) or {}
     stages: dict[str, Any] = {
         name: record
         for name, record in (state.get("stages") or {}).items()
-        if name in STAGE_FILES and _stage_ok(work, record, hashes[name])
+        if name in stage_files and _stage_ok(work, record, hashes[name])
     }
     if "train" not in stages:  # later stages only count on top of the training they used
         stages = {}
     old = read_record(final)
     old_stages = old.get("stages", {}) if old else {}
 
+    model_file = stage_files["train"][0]  # what the later stages use
+
     def model_sha(records: dict[str, Any]) -> str | None:
-        return ((records.get("train") or {}).get("files") or {}).get("model.pt")
+        return ((records.get("train") or {}).get("files") or {}).get(model_file)
 
     def save() -> None:
         state["stages"] = stages
         write_json(work / _STAGES_FILE, state)
 
     save()
-    runners = {"train": _train, "evaluate": _evaluate, "plan": _plan}
     for name, run in runners.items():
         if hashes[name] is None or name in stages:
             continue
@@ -371,17 +390,18 @@ def _run_stages(
         t0 = time.perf_counter()
         logger.info("stage %s: starting", name)
         info = run(cell, work, final, on_progress)
-        files = {file: file_sha256(work / file) for file in STAGE_FILES[name]}
+        files = {file: file_sha256(work / file) for file in stage_files[name]}
         seconds = time.perf_counter() - t0
         stages[name] = {"hash": hashes[name], "files": files, "seconds": seconds, **info}
         save()
         logger.info("stage %s: done in %.1f s", name, seconds)
-    from world_models.train import resume_path
+    if stage_files is STAGE_FILES:
+        from world_models.train import resume_path
 
-    resume_path(work / "model.pt").unlink(missing_ok=True)
-    for name in STAGE_FILES:
+        resume_path(work / "model.pt").unlink(missing_ok=True)
+    for name in stage_files:
         if hashes[name] is None:  # e.g. an old plan.json of a cell that no longer plans
-            for file in STAGE_FILES[name]:
+            for file in stage_files[name]:
                 (work / file).unlink(missing_ok=True)
             stages.pop(name, None)
     record = {
@@ -391,7 +411,7 @@ def _run_stages(
         "resolved": cell.stage_settings(),
         "hashes": hashes,
         "stages": stages,
-        "summary": _summary(stages),
+        "summary": summarize(stages),
         "host": socket.gethostname(),
         "attempts": state.get("attempts"),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

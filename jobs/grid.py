@@ -13,6 +13,9 @@ dicts, the datasets' identities from their ``meta.json``, the evaluation and pla
 Each stage (train, evaluate, plan) has a hash of what determines its output, chained on the
 stages before it; :mod:`jobs.cell` uses them to skip finished cells and to redo exactly the
 stages whose settings changed.
+
+A grid that names environments (``envs``) instead of tasks is one of reinforcement-learning
+cells, :class:`jobs.rl_sweep.RLCell`, which run through the same machinery.
 """
 
 from __future__ import annotations
@@ -72,7 +75,7 @@ _ALIASES = {
 }
 _MODEL_FIXED = ("model_type", "obs_dim", "act_dim")
 _TRAIN_FIXED = ("seed", "num_threads")
-_GRID_KEYS = ("tasks", "models", "seeds", "out")
+_GRID_KEYS = ("tasks", "envs", "models", "seeds", "out")
 _RUN_KEYS = ("backend", "workers", "address", "retries", "reuse")
 _TOP_KEYS = ("grid", "data", "gen_data", "settings", "variants", "run")
 _VARIANT_GRID_KEYS = ("tasks", "models")
@@ -266,7 +269,8 @@ class SweepSpec:
     ``settings`` hold every cell's settings; ``overrides`` too, but they also beat the
     variants' (the command line's ``--epochs``, ``--schedule``, ``--plan-episodes``,
     ``--set``). ``variants`` map a name to its settings, which may include ``tasks`` and
-    ``models`` lists restricting the variant to part of the grid.
+    ``models`` lists restricting the variant to part of the grid. ``envs`` (instead of
+    ``tasks``) makes it a grid of RL cells (:mod:`jobs.rl_sweep`).
     """
 
     tasks: tuple[str, ...] | None = None
@@ -280,6 +284,7 @@ class SweepSpec:
     out: str | None = None
     run: dict[str, Any] = field(default_factory=dict)
     source: str = "command line"
+    envs: tuple[str, ...] | None = None
 
     def merged(self, cli: SweepSpec) -> SweepSpec:
         """This spec (a file) with the set fields of ``cli`` (the command line) on top."""
@@ -297,6 +302,7 @@ class SweepSpec:
             out=cli.out or self.out,
             run={**self.run, **{k: v for k, v in cli.run.items() if v is not None}},
             source=self.source if not cli.source else f"{self.source} + {cli.source}",
+            envs=cli.envs or self.envs,
         )
 
 
@@ -332,8 +338,8 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
         isinstance(reuse, list) and all(isinstance(v, str) for v in reuse)
     ):
         raise SweepError(f"{path} [run] reuse: expected a list of sweep folders, got {reuse!r}")
-    tasks, models = grid.get("tasks"), grid.get("models")
-    for name, value in (("tasks", tasks), ("models", models)):
+    tasks, models, envs = grid.get("tasks"), grid.get("models"), grid.get("envs")
+    for name, value in (("tasks", tasks), ("models", models), ("envs", envs)):
         if value is not None and not (
             isinstance(value, list) and all(isinstance(v, str) for v in value)
         ):
@@ -341,38 +347,43 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     out = grid.get("out")
     if out is not None and not isinstance(out, str):
         raise SweepError(f"{path} [grid] out: expected a folder, got {out!r}")
+    normalize, restrict = normalize_settings, _VARIANT_GRID_KEYS
+    if envs is not None:  # a grid of RL cells
+        from jobs.rl_sweep import VARIANT_GRID_KEYS, normalize_rl_settings
+
+        normalize, restrict = normalize_rl_settings, VARIANT_GRID_KEYS
     variants = {}
     for name, table in _table(doc, "variants", str(path)).items():
         where = f"{path} [variants.{name}]"
         if not isinstance(table, dict):
             raise SweepError(f"{where}: must be a table, got {table!r}")
-        variants[name] = _variant(name, table, where)
+        variants[name] = _variant(name, table, where, normalize, restrict)
     return SweepSpec(
         tasks=tuple(tasks) if tasks is not None else None,
         models=tuple(models) if models is not None else None,
         seeds=parse_seeds(grid["seeds"], f"{path} [grid] seeds") if "seeds" in grid else None,
         data=_path_map(doc["data"], f"{path} data") if "data" in doc else {},
         gen_data=_path_map(doc["gen_data"], f"{path} gen_data") if "gen_data" in doc else {},
-        settings=normalize_settings(_table(doc, "settings", str(path)), f"{path} [settings]"),
+        settings=normalize(_table(doc, "settings", str(path)), f"{path} [settings]"),
         variants=variants,
         out=out,
         run=dict(run),
         source=str(path),
+        envs=tuple(envs) if envs is not None else None,
     )
 
 
-def _variant(name: str, table: Mapping[str, Any], where: str) -> dict[str, Any]:
+def _variant(name: str, table: Mapping[str, Any], where: str, normalize=normalize_settings,
+             restrict_keys: tuple[str, ...] = _VARIANT_GRID_KEYS) -> dict[str, Any]:
     if not _VARIANT_NAME.fullmatch(name):
         raise SweepError(
             f"{where}: a variant name must be letters, digits and _.+- (it names folders)"
         )
-    restrict = {k: table[k] for k in _VARIANT_GRID_KEYS if k in table}
+    restrict = {k: table[k] for k in restrict_keys if k in table}
     for key, value in restrict.items():
         if not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
             raise SweepError(f"{where} {key}: expected a list of names, got {value!r}")
-    settings = normalize_settings(
-        {k: v for k, v in table.items() if k not in _VARIANT_GRID_KEYS}, where
-    )
+    settings = normalize({k: v for k, v in table.items() if k not in restrict_keys}, where)
     return {**settings, **{k: tuple(v) for k, v in restrict.items()}}
 
 
@@ -535,14 +546,23 @@ def _folder_for(task: str, paths: list[dict[str, str]]) -> str | None:
 def expand_grid(spec: SweepSpec) -> list[Cell]:
     """All cells of the grid, seed by seed (so the first seeds finish first), checked.
 
+    A grid with ``envs`` is one of RL cells (:func:`jobs.rl_sweep.expand_rl_grid`).
+
     Raises:
         SweepError: for a missing or unknown task, model type, seed list or dataset, a variant
             restricted to tasks / models outside the grid, or settings a config refuses
-            (naming the variant and the error).
+            (naming the variant and the error); for a grid with both tasks and envs.
     """
+    where = spec.source
+    if spec.envs:
+        if spec.tasks:
+            raise SweepError(f"{where}: a grid has world-model tasks or RL envs, not both (tasks "
+                             f"{list(spec.tasks)}, envs {list(spec.envs)})")  # fmt: skip
+        from jobs.rl_sweep import expand_rl_grid
+
+        return expand_rl_grid(spec)
     from world_models.config import MODEL_TYPES
 
-    where = spec.source
     tasks = _choices("task", spec.tasks or (), world_names(), f"{where}: tasks")
     models = _choices("model type", spec.models or (), MODEL_TYPES, f"{where}: models")
     if not spec.seeds:

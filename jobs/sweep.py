@@ -4,6 +4,8 @@ A grid is tasks x model types x seeds x named variants (:mod:`jobs.grid`); each 
 world model, scores it and, with ``plan_episodes`` > 0, plans with it, into
 ``OUT/TASK-MODEL-VARIANT-sSEED/`` (layout and resume rules: :mod:`jobs.cell`), calling the same
 jobs as the command line (:mod:`jobs.training`, :mod:`jobs.evaluation`, :mod:`jobs.planning`).
+A grid of environments x cell types x seeds x variants holds RL cells instead, which train and
+evaluate PPO agents (:mod:`jobs.rl_sweep`, :mod:`jobs.rl`) in the same way.
 :func:`run_sweep` runs the cells in-process one after another (``local``) or as Ray core tasks
 (``ray``: one CPU and one torch thread each, retried when a worker dies); errors a cell raises
 are logged, counted as failed and listed at the end, not retried. Ctrl-C and SIGTERM cancel the
@@ -364,6 +366,8 @@ def _run_locked(
 
     def on_progress(cell: Cell, stage: str, info: dict[str, Any]) -> None:
         where = f"epoch {info['epoch']}/{info['epochs']}" if "epoch" in info else stage
+        if "budget" in info:  # an RL cell's training
+            where = f"frames {info['frames']}/{info['budget']}"
         bar.set_postfix_str(f"{_counts(result, runner_state)} | {cell.name} {where}")
 
     def record(cell: Cell, outcome: dict[str, Any]) -> None:

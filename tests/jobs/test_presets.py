@@ -17,11 +17,15 @@ import environments.billiard_data as bd
 import environments.fetch_data as fd
 from environments.datasets import GenerateConfig, generate_dataset
 from jobs.grid import expand_grid, load_sweep_file, setting_keys
+from jobs.rl_sweep import rl_setting_keys
 from tests.environments.test_fetch_data import config as fetch_data_config
 
 SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 SEEDS = (0, 1, 2)
 RRC_MODELS = ("gatelord", "lstm", "gru", "elman")
+MINIGRID = ("MiniGrid-DoorKey-8x8-v0", "MiniGrid-RedBlueDoors-8x8-v0",
+            "MiniGrid-SimpleCrossingS9N3-v0", "MiniGrid-LavaCrossingS9N2-v0",
+            "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-MemoryS13Random-v0")  # B.7
 
 # preset -> (cells, {(task, model, variant), ...} per seed, seeds)
 EXPECTED = {
@@ -73,6 +77,12 @@ EXPECTED = {
         {("fetch", m, "base") for m in RRC_MODELS}
         | {("fetch", "gatelord", v) for v in ("lambda0", "lambda1e-3")},
         (0,),
+    ),
+    "minigrid": (
+        130,
+        {(env, m, "base") for env in MINIGRID for m in ("lstm", "gatelord")}
+        | {("MiniGrid-KeyCorridorS3R3-v0", "lstm", "lr5e-4")},
+        tuple(range(10)),
     ),
 }
 
@@ -147,9 +157,9 @@ def test_preset_expands_to_its_grid(name, expand):
 def test_preset_uses_only_known_keys_and_documents_itself(name):
     path = SWEEPS / f"{name}.toml"
     doc = tomllib.loads(path.read_text())
-    known = setting_keys()
+    known = rl_setting_keys() if "envs" in doc["grid"] else setting_keys()
     tables = [doc.get("settings", {}), *doc.get("variants", {}).values()]
-    used = {k.replace("-", "_") for t in tables for k in t} - {"tasks", "models"}
+    used = {k.replace("-", "_") for t in tables for k in t} - {"tasks", "envs", "models"}
     assert used <= set(known), sorted(used - set(known))
     assert doc["grid"]["out"] == f"runs/sweeps/{name}"  # one sweep folder per preset
     header = path.read_text().split("\n[")[0]
@@ -320,3 +330,19 @@ def test_fetch_presets_d7_d8(expand):
         seen.add((cell.model, cell.variant, train.gate_lambda))
     assert {(v, lam) for m, v, lam in seen if m == "gatelord"} == {
         ("base", 1e-4), ("lambda0", 0.0), ("lambda1e-3", 1e-3)}
+
+
+def test_minigrid_budgets_zero_shot_and_the_tuned_lstm(expand):
+    cells = expand("minigrid")
+    frames = {c.env: c.ppo_config().frames for c in cells}
+    assert set(frames) == set(MINIGRID) and all(2e6 <= f <= 5e6 for f in frames.values())
+    for cell in cells:
+        config = cell.ppo_config()
+        assert (config.env_id, config.cell, config.seed) == (cell.env, cell.model, cell.seed)
+        assert config.lr == (0.0005 if cell.variant == "lr5e-4" else 0.001)  # B.6, D.9
+        assert (config.num_envs, config.recurrence, config.max_grad_norm) == (16, 32, 0.1)
+        zero_shot = {"MiniGrid-DoorKey-8x8-v0": ["MiniGrid-DoorKey-16x16-v0"],  # D.10
+                     "MiniGrid-MemoryS13Random-v0": ["MiniGrid-MemoryS17Random-v0"]}
+        options = cell.eval_options()
+        assert options["envs"] == [cell.env, *zero_shot.get(cell.env, [])]
+        assert options["episodes"] == 100

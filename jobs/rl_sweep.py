@@ -1,0 +1,354 @@
+"""RL cells of ``gatelord sweep``: environments x cell types x seeds x named variants.
+
+A sweep grid whose ``[grid]`` names ``envs`` (gymnasium ids of MiniGrid environments) instead of
+``tasks`` is made of :class:`RLCell` s: each trains the PPO agent of :mod:`rl` with one
+recurrent cell (``models``: ``gatelord``, ``lstm``, ``gru``) on one environment and scores the
+final policy, into ``OUT/ENV-MODEL-VARIANT-sSEED/``, through the same machinery as the
+world-model cells (:mod:`jobs.cell`: partial folder, stage hashes, ``cell.json``;
+:mod:`jobs.sweep`: the local and Ray backends, one Ray task per cell). The stages:
+
+* ``train``: :func:`jobs.rl.train_rl` into ``policy.pt`` and ``log.json``; a killed cell resumes
+  from the partial folder's ``policy.pt`` (written every ``checkpoint_every`` updates).
+* ``evaluate``: :func:`jobs.rl.evaluate_rl` of ``policy.pt``, ``eval_episodes`` episodes on the
+  training environment and on every ``zero_shot`` environment (zero-shot transfer), into
+  ``eval.json``; none with ``eval_episodes = 0``.
+
+Setting keys (``[settings]``, ``[variants.NAME]``, ``--set``; :func:`rl_setting_keys`): the
+fields of :class:`rl.ppo.PPOConfig` but ``env_id``, ``cell`` and ``seed`` (``frames``, ``lr``,
+``num_envs``, ``max_steps``, ...), ``zero_shot``, ``eval_episodes``, ``eval_seed`` and
+``checkpoint_every``. Any value may be a table ``ENV_ID = value``: the value for that
+environment only (environments it does not name keep the default), e.g. a frames budget per
+environment. A variant's ``envs`` and ``models`` lists restrict it to part of the grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any, ClassVar
+
+from core.files import read_json, settings_hash, write_json
+from jobs.grid import DEFAULT_VARIANT, SweepError, _choices, _unknown
+
+__all__ = [
+    "STAGE_FILES",
+    "RLCell",
+    "expand_rl_grid",
+    "normalize_rl_settings",
+    "rl_setting_keys",
+    "summary",
+]
+
+STAGE_FILES = {"train": ("policy.pt", "log.json"), "evaluate": ("eval.json",)}
+"""The files each stage of an RL cell makes (and ``cell.json`` records with their SHA-256)."""
+_PPO_FIXED = ("env_id", "cell", "seed")
+_EXTRA_KEYS: dict[str, str] = {
+    "zero_shot": "environment id(s) the final policy is also evaluated on (zero-shot transfer)",
+    "eval_episodes": "evaluation episodes per environment (default 100; 0: no evaluation)",
+    "eval_seed": "episode k of an evaluation is seeded eval_seed + k (default 1000000)",
+    "checkpoint_every": "updates between checkpoints, what a killed cell resumes from "
+    "(default 10; not part of the settings hash)",
+}
+_EVAL_EPISODES, _EVAL_SEED, _CHECKPOINT_EVERY = 100, 1_000_000, 10
+_ENV_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
+VARIANT_GRID_KEYS = ("envs", "models")
+"""Keys of a ``[variants.NAME]`` table of an RL grid that restrict it to part of the grid."""
+
+
+@cache
+def _ppo_fields() -> dict[str, str]:
+    """PPOConfig field -> type string, the settable ones."""
+    from rl.ppo import PPOConfig
+
+    return {f.name: str(f.type) for f in dataclasses.fields(PPOConfig) if f.name not in _PPO_FIXED}
+
+
+def rl_setting_keys() -> dict[str, str]:
+    """Every key the settings of an RL grid accept -> help."""
+    keys = {k: f"PPOConfig.{k} ({t})" for k, t in _ppo_fields().items()}
+    return dict(sorted({**keys, **_EXTRA_KEYS}.items()))
+
+
+def _value(key: str, value: Any, where: str) -> Any:
+    """One setting value checked against its key's type (ints -> floats, whole floats -> ints)."""
+    kind = _ppo_fields().get(key)
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if key == "zero_shot":
+        values = [value] if isinstance(value, str) else value
+        if not isinstance(values, list | tuple) or not all(isinstance(v, str) for v in values):
+            raise SweepError(f"{where}: zero_shot must be an environment id or a list of them, "
+                             f"got {value!r}")  # fmt: skip
+        return tuple(values)
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise SweepError(f"{where}: {key} must be true or false, got {value!r}")
+        return value
+    if kind == "float":
+        if not number:
+            raise SweepError(f"{where}: {key} must be a number, got {value!r}")
+        return float(value)
+    # the int fields (frames, num_envs, ...; max_steps: int | None) and the extra int keys
+    if not number or value != int(value):
+        raise SweepError(f"{where}: {key} must be a whole number, got {value!r}")
+    value = int(value)
+    least = 0 if key == "eval_episodes" else None if key == "eval_seed" else 1
+    if least is not None and value < least:
+        raise SweepError(f"{where}: {key} must be >= {least}, got {value}")
+    return value
+
+
+def normalize_rl_settings(raw: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Checks the setting keys and values of an RL grid; returns them under canonical names.
+
+    ``-`` in keys reads as ``_``. A table value (``{ENV_ID: value}``) holds one value per
+    environment, each checked like a plain value.
+
+    Raises:
+        SweepError: naming ``where`` and the key, for an unknown key or a wrongly typed value.
+    """
+    known = rl_setting_keys()
+    out: dict[str, Any] = {}
+    bad = []
+    for key, value in raw.items():
+        name = key.replace("-", "_")
+        if name not in known:
+            bad.append(key)
+            continue
+        if name in out:
+            raise SweepError(f"{where}: {name} is set twice (through {key!r})")
+        if isinstance(value, dict):
+            out[name] = {env: _value(name, v, f"{where} {key}.{env}") for env, v in value.items()}
+        else:
+            out[name] = _value(name, value, where)
+    if bad:
+        raise _unknown("setting", bad, known, where)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class RLCell:
+    """One RL run of the grid: environment x cell type x variant x seed, its settings resolved.
+
+    ``settings`` are the canonical settings of this environment (shared, then the variant's,
+    then the command line's overrides; per-environment tables already picked).
+    """
+
+    env: str
+    model: str
+    variant: str
+    seed: int
+    settings: dict[str, Any]
+    kind: ClassVar[str] = "rl"
+    """What :mod:`jobs.cell` runs for this cell (world-model cells have no ``kind``)."""
+
+    @property
+    def task(self) -> str:
+        """The environment id (the row's first column in the tables)."""
+        return self.env
+
+    @property
+    def name(self) -> str:
+        """Folder name: ``ENV-MODEL-VARIANT-sSEED``."""
+        return f"{self.env}-{self.model}-{self.variant}-s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        """Row name in tables: the cell type, ``MODEL-VARIANT`` for a named variant."""
+        return self.model if self.variant == DEFAULT_VARIANT else f"{self.model}-{self.variant}"
+
+    @property
+    def checkpoint_every(self) -> int:
+        """Updates between checkpoints."""
+        return int(self.settings.get("checkpoint_every", _CHECKPOINT_EVERY))
+
+    def ppo_config(self):
+        """The :class:`rl.ppo.PPOConfig` this cell trains with."""
+        from rl.ppo import PPOConfig
+
+        fields = _ppo_fields()
+        values = {k: v for k, v in self.settings.items() if k in fields}
+        return PPOConfig(env_id=self.env, cell=self.model, seed=self.seed, **values)
+
+    def eval_options(self) -> dict[str, Any] | None:
+        """The evaluation stage's settings, None with ``eval_episodes = 0``."""
+        episodes = int(self.settings.get("eval_episodes", _EVAL_EPISODES))
+        if not episodes:
+            return None
+        envs = list(dict.fromkeys([self.env, *self.settings.get("zero_shot", ())]))
+        return {"envs": envs, "episodes": episodes,
+                "seed": int(self.settings.get("eval_seed", _EVAL_SEED)),
+                "max_steps": self.settings.get("max_steps")}  # fmt: skip
+
+    def stage_settings(self) -> dict[str, dict[str, Any] | None]:
+        """What determines each stage's output (the JSON-able record in ``cell.json``)."""
+        return {"train": {"kind": "rl", "ppo": self.ppo_config().to_dict()},
+                "evaluate": self.eval_options()}  # fmt: skip
+
+    def hashes(self) -> dict[str, str | None]:
+        """Hash per stage (the evaluation's chained on the training's) and of the whole cell."""
+        stages = self.stage_settings()
+        train = settings_hash(stages["train"])
+        out = {"train": train,
+               "evaluate": None if stages["evaluate"] is None
+               else settings_hash([train, stages["evaluate"]])}  # fmt: skip
+        out["cell"] = settings_hash(out)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able description (``sweep.json``, ``cell.json``)."""
+        return {
+            "name": self.name,
+            "cell_kind": self.kind,
+            "task": self.env,
+            "env": self.env,
+            "model": self.model,
+            "variant": self.variant,
+            "seed": self.seed,
+            "label": self.label,
+            "settings": {k: list(v) if isinstance(v, tuple) else v
+                         for k, v in self.settings.items()},
+        }  # fmt: skip
+
+
+def _for_env(settings: Mapping[str, Any], env: str) -> dict[str, Any]:
+    """The settings of one environment: table values picked (a table without it: unset)."""
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            if env in value:
+                out[key] = value[env]
+        else:
+            out[key] = value
+    return out
+
+
+def _check_env_ids(ids: list[str], where: str) -> None:
+    """Every id names a registered MiniGrid environment with an image view (folder-safe)."""
+    from rl.envs import make_env
+
+    for env_id in dict.fromkeys(ids):
+        if not _ENV_ID.fullmatch(env_id):
+            raise SweepError(f"{where}: {env_id!r} is not usable as a folder name")
+        try:
+            make_env(env_id).close()
+        except ValueError as err:
+            raise SweepError(f"{where}: {err}") from None
+
+
+def expand_rl_grid(spec) -> list[RLCell]:
+    """All RL cells of ``spec`` (a :class:`jobs.grid.SweepSpec` with ``envs``), seed by seed.
+
+    Raises:
+        SweepError: for an unknown environment, cell type or setting, datasets given, no seeds,
+            or settings :class:`rl.ppo.PPOConfig` refuses (naming the variant).
+    """
+    from rl.model import CELLS
+
+    where = spec.source
+    if spec.data or spec.gen_data:
+        raise SweepError(f"{where}: an RL grid (envs) trains on its environments; it takes no "
+                         f"data or gen_data")  # fmt: skip
+    envs = tuple(spec.envs)
+    if not envs or len(set(envs)) != len(envs):
+        raise SweepError(f"{where}: envs must name each environment once, got {list(envs)}")
+    models = _choices("cell type", spec.models or (), CELLS, f"{where}: models")
+    if not spec.seeds:
+        raise SweepError(f"{where}: no seeds (--seeds 0,1,2 or [grid] seeds = [0, 1, 2])")
+    variants = spec.variants or {DEFAULT_VARIANT: {}}
+    shared = normalize_rl_settings(spec.settings, f"{where}: settings")
+    overrides = normalize_rl_settings(spec.overrides, f"{where}: overrides")
+    plans: list[tuple[str, str, str, dict[str, Any]]] = []
+    named = list(envs)
+    for name, variant in variants.items():
+        vwhere = f"{where} variant {name!r}"
+        extra = [k for k in variant if k not in VARIANT_GRID_KEYS and k not in rl_setting_keys()]
+        if extra:
+            raise _unknown("setting", extra, rl_setting_keys(), vwhere)
+        v_envs = variant.get("envs", envs)
+        named += list(v_envs)
+        v_models = _choices("cell type", variant.get("models", models), CELLS,
+                            f"{vwhere}: models")  # fmt: skip
+        settings = {**shared, **{k: v for k, v in variant.items() if k not in VARIANT_GRID_KEYS},
+                    **overrides}  # fmt: skip
+        for value in settings.values():
+            if isinstance(value, dict):
+                named += list(value)
+        for env in (e for e in envs if e in v_envs):
+            resolved = _for_env(settings, env)
+            named += list(resolved.get("zero_shot", ()))
+            for model in (m for m in models if m in v_models):
+                plans.append((env, model, name, dict(sorted(resolved.items()))))
+    _check_env_ids(named, f"{where}: envs")
+    cells = []
+    for seed in spec.seeds:
+        for env, model, name, settings in plans:
+            cell = RLCell(env=env, model=model, variant=name, seed=seed, settings=settings)
+            if seed == spec.seeds[0]:
+                try:
+                    cell.ppo_config()
+                except (ValueError, TypeError) as err:
+                    raise SweepError(f"{where} variant {name!r} ({env}/{model}): {err}") from None
+            cells.append(cell)
+    return cells
+
+
+# --- the stages (run by jobs.cell) ----------------------------------------------------------
+def train_stage(cell: RLCell, work: Path, final: Path, on_progress) -> dict[str, Any]:
+    """:func:`jobs.rl.train_rl` into ``work``, resuming from ``work/policy.pt`` if it is there."""
+    from jobs.rl import RLTrainJob, train_rl
+
+    config = cell.ppo_config()
+
+    def on_update(row: dict[str, Any]) -> None:
+        if on_progress is not None:
+            on_progress("train", {**row, "budget": config.frames})
+
+    result = train_rl(RLTrainJob(out=work, ppo=config, checkpoint_every=cell.checkpoint_every),
+                      on_update=on_update)  # fmt: skip
+    keys = ("frames", "updates", "episodes", "success", "return", "fps", "resumed")
+    return {key: result[key] for key in keys}
+
+
+def evaluate_stage(cell: RLCell, work: Path, final: Path, on_progress) -> dict[str, Any]:
+    """:func:`jobs.rl.evaluate_rl` of ``work/policy.pt`` on each environment, into eval.json."""
+    from jobs.rl import RLEvaluateJob, evaluate_rl
+
+    options = cell.eval_options()
+    results = {}
+    for env in options["envs"]:
+        job = RLEvaluateJob(policy=work / "policy.pt", env_id=env, episodes=options["episodes"],
+                            seed=options["seed"], max_steps=options["max_steps"])  # fmt: skip
+        results[env] = evaluate_rl(job)
+    write_json(work / "eval.json", {
+        "kind": "rl-evaluation", "policy": str(final / "policy.pt"), "trained_on": cell.env,
+        "sweep_cell": {"name": cell.name, "variant": cell.variant, "label": cell.label},
+        "evaluations": results,
+    })  # fmt: skip
+    own = results[cell.env]
+    return {"eval_success": own["success_rate"], "eval_reward": own["mean_reward"],
+            "zero_shot": {env: r["success_rate"] for env, r in results.items()
+                          if env != cell.env}}  # fmt: skip
+
+
+STAGES = {"train": train_stage, "evaluate": evaluate_stage}
+"""Stage name -> ``run(cell, work, final, on_progress) -> info`` (in this order)."""
+
+
+def summary(stages: dict[str, Any]) -> dict[str, Any]:
+    """The ``cell.json`` summary of an RL cell's stage records."""
+    train, evaluate = stages.get("train") or {}, stages.get("evaluate") or {}
+    return {"frames": train.get("frames"), "success": train.get("success"),
+            "return": train.get("return"), "eval_success": evaluate.get("eval_success"),
+            "zero_shot": evaluate.get("zero_shot")}  # fmt: skip
+
+
+def read_log(folder: str | Path) -> dict[str, Any]:
+    """The ``log.json`` of a finished RL cell (``config``, ``history``)."""
+    log = read_json(Path(folder) / "log.json")
+    if not log or "history" not in log:
+        raise SweepError(f"{folder}: no training log (log.json)")
+    return log
