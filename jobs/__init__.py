@@ -25,6 +25,10 @@ Modules:
     :mod:`jobs.cell`       one cell: train -> evaluate -> plan into its own folder, resumable.
     :mod:`jobs.sweep`      ``gatelord sweep``: run the cells locally or as Ray tasks.
     :mod:`jobs.aggregate`  ``gatelord table SWEEP_FOLDER``: evaluation and planning tables.
+    :mod:`jobs.rl_sweep`   RL cells of a sweep (a grid of MiniGrid environments): their
+                           settings, hashes and stages (``rl train``, ``rl evaluate``).
+    :mod:`jobs.rl_tables`  the RL cells' tables: frames to a success rate, final success,
+                           zero-shot success, Mann-Whitney tests, learning curves.
     :mod:`jobs.fetch_policy`  ``gatelord fetch-policy``: distil the Fetch data policy from
                            the guided expert of :mod:`jobs.fetch_expert` (which is also a
                            data source of the Fetch datasets).

@@ -26,6 +26,11 @@
   the cells' ``plan.json`` files, one row per task x model x variant (row ``MODEL`` for the
   variant ``base``, else ``MODEL-VARIANT``); only when some cell planned.
 
+* ``rl.{md,csv}``, ``rl-tests.md``, ``learning-curves-ENV.png``: the tables of the RL cells
+  (:mod:`jobs.rl_tables`: frames to a success rate, final and zero-shot success, Mann-Whitney
+  tests between cell types, learning curves); only when the folder holds RL cells, which the
+  tables above leave out (``cost.md`` has both).
+
 A cell counts when it is finished (``OUT/NAME/cell.json``) and, where ``OUT/sweep.json``
 lists it, with the settings hash recorded there (the latest run's): results of settings that
 a later run changed but did not redo yet are left out and reported as stale.

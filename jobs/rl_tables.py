@@ -342,7 +342,7 @@ def rl_curves(rows: list[RLRow], out: Path) -> dict[str, Path]:
         curves = {}
         for row in (r for r in rows if r.env == env):
             for curve in learning_curves([Path(run.folder) for run in row.runs]).values():
-                curves[row.label] = curve
+                curves[f"{_short(env)} {row.label}"] = curve
         written[env] = plot_learning_curves(curves, out / f"learning-curves-{env}.png")
     return written
 
