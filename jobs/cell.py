@@ -258,12 +258,14 @@ def run_cell(
         cell: the cell (from :func:`jobs.grid.expand_grid`).
         out: the sweep folder.
         on_progress: called as ``on_progress(stage, info)``: ``("train", p)`` after every epoch
-            with the dict of :func:`world_models.train.train`'s ``progress``, and
+            with the dict of :func:`world_models.train.train`'s ``progress`` (an RL cell: after
+            every update with its ``log.json`` row and ``budget``, the frames to train), and
             ``(stage, {})`` when a stage starts.
 
     Returns:
         ``{name, status ("done", "skipped" or "failed"), log, seconds, attempt, error (failed),
-        summary (done: test_mse, gen_mse, best_epoch, success_rate)}``.
+        summary (done: test_mse, gen_mse, best_epoch, success_rate; an RL cell: frames,
+        success, return, eval_success, zero_shot)}``.
     """
     out = Path(out)
     hashes = cell.hashes()
