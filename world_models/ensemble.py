@@ -4,15 +4,21 @@ Symbols: K = members, N = candidates, H = horizon, D = obs_dim, A = act_dim, L =
 S = flat state size of a member's core.
 
 The members share one :class:`~world_models.config.ModelConfig` (they differ only in their
-weights). :meth:`Ensemble.rollout` runs all K members in one batched call: the members'
-parameters are stacked (``torch.func.stack_module_state``) and the reference path of one
-member is vectorised over them (``torch.func.vmap`` of ``torch.func.functional_call``). The
-fused fast paths (:mod:`world_models.gatel0rd`, :mod:`world_models.fused_rnn`) run compiled
-loops over preallocated buffers and cannot be vmapped, and PyTorch's own LSTM/GRU/RNN cells have
-no batching rule, so the vmapped model uses the reference path with the baseline cells written
-as their equations (:func:`world_models.fused_rnn.lstm_step` and its siblings, the same
-operations as PyTorch's cells). :meth:`Ensemble.rollout_loop` is the plain loop over members,
-each on its own configured path, that the batched call is tested against.
+weights). :meth:`Ensemble.rollout` runs all K members in one batched call, on one of two paths:
+
+- :meth:`Ensemble.rollout_fused`, the fast path (members with ``impl="fused"`` of GateL0RD,
+  GRU, LSTM or Elman): the members' fast-path weights stacked ``[K, ...]`` and the K rollouts
+  run in the single model's fused time loop, every product one batched product over the
+  members (:mod:`world_models.fused_ensemble`);
+- :meth:`Ensemble.rollout_vmap`, every other config (the Clockwork RNN, ``impl="reference"``):
+  the members' parameters stacked (``torch.func.stack_module_state``) and the reference path
+  of one member vectorised over them (``torch.func.vmap`` of ``torch.func.functional_call``).
+  PyTorch's own LSTM/GRU/RNN cells have no batching rule, so the vmapped model has the
+  baseline cells written as their equations (:func:`world_models.fused_rnn.lstm_step` and its
+  siblings, the same operations as PyTorch's cells).
+
+:meth:`Ensemble.rollout_loop` is the plain loop over members, each on its own configured path,
+that both are tested against.
 
 What the planner sees (the rollout protocol plus a members axis):
 
@@ -38,6 +44,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
+from world_models.fused_ensemble import StackedMembers, supports
 from world_models.fused_rnn import elman_step, gru_step, lstm_step
 from world_models.model import (
     ModelState,
@@ -157,13 +164,16 @@ class Ensemble(nn.Module):
     Args:
         members: the K :class:`~world_models.model.WorldModel` (eval mode is used for rollouts).
         sources: a name per member for error messages (e.g. its file). Default: ``member i``.
-        batched: :meth:`rollout` runs the members in one vmapped call (True) or as
-            :meth:`rollout_loop` (False); both give the same numbers (to float rounding).
+        batched: :meth:`rollout` runs the members in one batched call (True:
+            :meth:`rollout_fused` where the config has it, else :meth:`rollout_vmap`) or as
+            :meth:`rollout_loop` (False); all give the same numbers (to float rounding).
 
     Attributes:
         members: the members (an ``nn.ModuleList``).
         config: the members' shared config.
         batched: as the argument.
+        fused: whether :meth:`rollout_fused` is available (members' config: ``impl="fused"``,
+            GateL0RD, GRU, LSTM or Elman).
 
     Raises:
         ValueError: for no members or members whose configs differ (naming field and sources).
@@ -184,6 +194,9 @@ class Ensemble(nn.Module):
         self._shell = (_Call(_vmappable(members[0])),)  # a tuple: not a registered submodule
         self._stacked: tuple[tuple, dict, dict] | None = None
         self.batched = bool(batched)
+        self.fused = supports(self.config)
+        # a tuple: the members are registered once, as self.members
+        self._fused = (StackedMembers(self.members),) if self.fused else None
 
     @property
     def size(self) -> int:
@@ -251,6 +264,10 @@ class Ensemble(nn.Module):
                 state: EnsembleState | None = None) -> EnsembleRollout:
         """Predicts H steps of every member for N candidates in one batched call.
 
+        :meth:`rollout_fused` where :attr:`fused`, else :meth:`rollout_vmap` (or
+        :meth:`rollout_loop` with ``batched=False``). Runs without gradients and without gate
+        noise (eval semantics, whatever the mode).
+
         Args:
             o_t: ``[D]`` or ``[N, D]`` current observation.
             action_seqs: ``[N, H, A]`` candidate actions.
@@ -260,14 +277,52 @@ class Ensemble(nn.Module):
             An :class:`EnsembleRollout`: ``obs`` ``[N, H, D]`` the member mean, ``members``
             the per-member :class:`~world_models.model.Rollout` ``[K, N, H, *]``.
         """
-        cfg = self.config
-        n = check_rollout_inputs(cfg, o_t, action_seqs)
+        if not self.batched:
+            return self.rollout_loop(o_t, action_seqs, state)
+        if self.fused:
+            return self.rollout_fused(o_t, action_seqs, state)
+        return self.rollout_vmap(o_t, action_seqs, state)
+
+    def _check_state(self, o_t: Tensor, action_seqs: Tensor,
+                     state: EnsembleState | None) -> int:
+        n = check_rollout_inputs(self.config, o_t, action_seqs)
         if state is not None and state.h is not None:
             _check("rollout", "state.h", state.h, f"[K={self.size}, 1 or N={n}, S]",
                    state.h.ndim == 3 and state.h.shape[0] == self.size
                    and state.h.shape[1] in (1, n))
-        if not self.batched:
-            return self.rollout_loop(o_t, action_seqs, state)
+        return n
+
+    def rollout_fused(self, o_t: Tensor, action_seqs: Tensor,
+                      state: EnsembleState | None = None) -> EnsembleRollout:
+        """:meth:`rollout` on the members' fast path, all K in one fused time loop.
+
+        While the f_init window is open (T < k: ``state`` is ``None`` or has no ``h``) every
+        member first completes it on its own (:meth:`WorldModel.rollout` does the same), then
+        the K rollouts run as one.
+
+        Raises:
+            ValueError: where :attr:`fused` is false (naming model type and impl).
+        """
+        if not self.fused:
+            raise ValueError(f"Ensemble.rollout_fused: no batched fast path for model_type "
+                             f"{self.config.model_type!r} with impl {self.config.impl!r}")
+        n, cfg = self._check_state(o_t, action_seqs, state), self.config
+        o_t = o_t.reshape(-1, cfg.obs_dim).expand(n, -1)
+        if state is not None and state.h is not None:
+            h0 = state.h.expand(-1, n, -1)
+        else:
+            window = ModelState(None, 0, o_t[:, None], o_t.new_zeros(n, 0, cfg.act_dim)) if (
+                state is None) else state.member(0)
+            with torch.inference_mode():
+                h0 = torch.stack([m._open_window(window, action_seqs) for m in self.members])
+        obs, latent, gates = self._fused[0].rollout(h0, o_t, action_seqs)
+        return EnsembleRollout(obs.mean(0), latent[0], None if gates is None else gates[0],
+                               Rollout(obs, latent, gates))
+
+    def rollout_vmap(self, o_t: Tensor, action_seqs: Tensor,
+                     state: EnsembleState | None = None) -> EnsembleRollout:
+        """:meth:`rollout` as one vmapped call of the reference path over the stacked members."""
+        self._check_state(o_t, action_seqs, state)
         if state is None:
             h, t, obs_w, act_w = None, 0, None, None
         else:

@@ -219,6 +219,72 @@ void rnn_backward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Te
   }
 }
 
+// ---- K members at once (members_forward_steps / members_rnn_forward_steps in fused_steps.py):
+// views [K, W, N], weights [K, out, in], baddbmm_ where the single-model loops have addmm_.
+void members_forward_steps(int64_t gate, bool output_gate, const Tensor& obs0, const Tensor& w1o,
+                           Steps& pre_w, const Tensor& wx, Steps& gr_w, const Tensor& wh,
+                           const Tensor& cw, Layers& pre_v, Steps& xin_v, Layers& gr_v,
+                           Steps& s_v, Steps& r_v, Steps& lam_v, Steps& h_v, Steps& hz_v,
+                           Steps& po_v, Steps& p_v, Steps& q_v, Steps& y_v, Steps& pred_v) {
+  const auto steps = static_cast<int64_t>(lam_v.size());
+  Tensor h = h_v[0], e = obs0, x, z, y;
+  for (int64_t t = 0; t < steps; ++t) {
+    if (t > 0) e = pred_v[t - 1];
+    x = pre_v[0][t].baddbmm_(w1o, e).tanh_();
+    for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].baddbmm_(pre_w[l], x).tanh_();
+    xin_v[t].baddbmm_(wx, x);
+    z = gr_v[0][t];
+    for (size_t l = 0; l < gr_w.size(); ++l) z = gr_v[l + 1][t].baddbmm_(gr_w[l], z.tanh_());
+    Tensor lam = lam_v[t];
+    if (gate == kRetanh) {
+      z.tanh_();
+      at::clamp_min_out(lam, s_v[t], 0);
+    } else {
+      r_v[t].tanh_();
+      if (gate == kSigmoid) {
+        at::sigmoid_out(lam, s_v[t]);
+      } else {
+        lam.copy_(s_v[t] > 0);
+      }
+    }
+    h = at::lerp_out(h_v[t + 1], h, r_v[t], lam);
+    hz_v[t].baddbmm_(wh, h);
+    Tensor po = po_v[t].tanh_();
+    y = output_gate ? at::addcmul_out(y_v[t], p_v[t], p_v[t], q_v[t]) : po;
+    pred_v[t].add_(e).baddbmm_(cw, y);
+  }
+}
+
+void members_rnn_forward_steps(int64_t kind, const Tensor& obs0, const Tensor& w1o, Steps& pre_w,
+                               Steps& wx, Steps& wh, const Tensor& cw, Layers& pre_v,
+                               Cells& cell_v, Steps& pred_v) {
+  const auto steps = static_cast<int64_t>(cell_v[0][kPx].size());
+  Tensor x, e = obs0;
+  for (int64_t t = 0; t < steps; ++t) {
+    if (t > 0) e = pred_v[t - 1];
+    x = pre_v[0][t].baddbmm_(w1o, e).tanh_();
+    for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].baddbmm_(pre_w[l], x).tanh_();
+    for (size_t layer = 0; layer < cell_v.size(); ++layer) {
+      Layers& v = cell_v[layer];
+      v[kPx][t].baddbmm_(wx[layer], x);
+      v[kPh][t].baddbmm_(wh[layer], v[kHid][t]);
+      if (kind == kGru) {
+        v[kRz][t].sigmoid_();
+        Tensor n = v[kNew][t].addcmul_(v[kR][t], v[kHn][t]).tanh_();
+        x = at::lerp_out(v[kHid][t + 1], n, v[kHid][t], v[kZ][t]);
+      } else if (kind == kLstm) {
+        v[kSig][t].sigmoid_();
+        Tensor g = v[kCand][t].tanh_();
+        Tensor c = at::mul_out(v[kC][t + 1], v[kGateI][t], g).addcmul_(v[kGateF][t], v[kC][t]);
+        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], at::tanh_out(v[kTc][t], c));
+      } else {
+        x = v[kPh][t].tanh_();
+      }
+    }
+    pred_v[t].add_(e).baddbmm_(cw, x);
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -226,4 +292,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward_steps", &backward_steps, "GateL0RD fast path: the backward time loop");
   m.def("rnn_forward_steps", &rnn_forward_steps, "baselines' fast path: the forward time loop");
   m.def("rnn_backward_steps", &rnn_backward_steps, "baselines' fast path: the backward loop");
+  m.def("members_forward_steps", &members_forward_steps,
+        "GateL0RD fast path: the rollout loop of K members at once");
+  m.def("members_rnn_forward_steps", &members_rnn_forward_steps,
+        "baselines' fast path: the rollout loop of K members at once");
 }

@@ -222,6 +222,74 @@ def rnn_backward_steps(kind: int, feed: int, keep: Tensor, cw_t: Tensor, wh_t: l
                              do_v, d_oin)
 
 
+
+# K members at once (:mod:`world_models.fused_ensemble`): a rollout's loops with the own
+# predictions fed back after step 0 ("own"), on per-step views ``[K, W, N]`` (member k's
+# columns of a ``[W, K N]`` buffer) and weights stacked ``[K, out, in]``; every product is one
+# ``baddbmm_`` over the members where the single-model loop has an ``addmm_``, the elementwise
+# operations are the same (on all members' columns at once).
+def members_forward_steps(gate: int, output_gate: bool, obs0: Tensor, w1o: Tensor,
+                          pre_w: list[Tensor], wx: Tensor, gr_w: list[Tensor], wh: Tensor,
+                          cw: Tensor, pre_v, xin_v, gr_v, s_v, r_v, lam_v, h_v, hz_v, po_v, p_v,
+                          q_v, y_v, pred_v) -> None:
+    """GateL0RD's forward loop (:func:`forward_steps` with ``feed == OWN``) for K members."""
+    addcmul, lerp = torch.addcmul, torch.lerp
+    h, e = h_v[0], obs0
+    for t in range(len(lam_v)):
+        if t > 0:
+            e = pred_v[t - 1]
+        x = pre_v[0][t].baddbmm_(w1o, e).tanh_()
+        for layer, w_l in enumerate(pre_w):
+            x = pre_v[layer + 1][t].baddbmm_(w_l, x).tanh_()
+        xin_v[t].baddbmm_(wx, x)
+        z = gr_v[0][t]
+        for layer, w_l in enumerate(gr_w):
+            z = gr_v[layer + 1][t].baddbmm_(w_l, z.tanh_())
+        if gate == RETANH:
+            z.tanh_()
+            lam = torch.clamp_min(s_v[t], 0, out=lam_v[t])
+        else:
+            r_v[t].tanh_()
+            if gate == SIGMOID:
+                lam = torch.sigmoid(s_v[t], out=lam_v[t])
+            else:  # HEAVISIDE
+                lam = lam_v[t].copy_(s_v[t] > 0)
+        h = lerp(h, r_v[t], lam, out=h_v[t + 1])
+        hz_v[t].baddbmm_(wh, h)
+        po = po_v[t].tanh_()
+        y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if output_gate else po
+        pred_v[t].add_(e).baddbmm_(cw, y)
+
+
+def members_rnn_forward_steps(kind: int, obs0: Tensor, w1o: Tensor, pre_w: list[Tensor],
+                              wx: list[Tensor], wh: list[Tensor], cw: Tensor, pre_v, cell_v,
+                              pred_v) -> None:
+    """The baselines' forward loop (:func:`rnn_forward_steps`, ``feed == OWN``), K members."""
+    lerp, mul = torch.lerp, torch.mul
+    e = obs0
+    for t in range(len(cell_v[0][PX])):
+        if t > 0:
+            e = pred_v[t - 1]
+        x = pre_v[0][t].baddbmm_(w1o, e).tanh_()
+        for layer, w_l in enumerate(pre_w):
+            x = pre_v[layer + 1][t].baddbmm_(w_l, x).tanh_()
+        for layer, v in enumerate(cell_v):
+            v[PX][t].baddbmm_(wx[layer], x)
+            v[PH][t].baddbmm_(wh[layer], v[HID][t])
+            if kind == GRU:
+                v[RZ][t].sigmoid_()
+                n = v[NEW][t].addcmul_(v[R][t], v[HN][t]).tanh_()
+                x = lerp(n, v[HID][t], v[Z][t], out=v[HID][t + 1])
+            elif kind == LSTM:
+                v[SIG][t].sigmoid_()
+                g = v[CAND][t].tanh_()
+                c = mul(v[GATE_I][t], g, out=v[C][t + 1]).addcmul_(v[GATE_F][t], v[C][t])
+                x = mul(v[GATE_O][t], torch.tanh(c, out=v[TC][t]), out=v[HID][t + 1])
+            else:  # ELMAN
+                x = v[PH][t].tanh_()
+        pred_v[t].add_(e).baddbmm_(cw, x)
+
+
 _native: ModuleType | None = None
 _native_error: Exception | None = None
 _chosen: str | None = None  # set by use()

@@ -1,4 +1,5 @@
-"""The ensemble's batched rollout against the loop over members, for every model type."""
+"""The ensemble's batched rollouts (fused, vmapped) against the loop over members, every model
+type."""
 
 from __future__ import annotations
 
@@ -47,18 +48,21 @@ def test_batched_rollout_matches_the_loop(world, model_type, steps):
             assert state.h.shape[:2] == (3, 1)
             for i, m in enumerate(ens.members):
                 torch.testing.assert_close(state.h[i], m.observe(obs, act).h, atol=0, rtol=0)
-    pred = ens.rollout(o_t, seqs, state)
     ref = ens.rollout_loop(o_t, seqs, state_loop)
-    assert pred.members.obs.shape == (3, 7, 5, cfg.obs_dim)
-    assert pred.obs.shape == (7, 5, cfg.obs_dim)
-    torch.testing.assert_close(pred.members.obs, ref.members.obs, atol=ATOL, rtol=0)
-    torch.testing.assert_close(pred.members.latent, ref.members.latent, atol=ATOL, rtol=0)
-    torch.testing.assert_close(pred.obs, ref.members.obs.mean(0), atol=ATOL, rtol=0)
-    assert (pred.members.gates is None) == (model_type != "gatelord")
-    if model_type == "gatelord":
-        torch.testing.assert_close(pred.members.gates, ref.members.gates, atol=ATOL, rtol=0)
-    # the members really differ, so a member mix-up would be seen
-    assert (pred.members.obs[0] - pred.members.obs[1]).abs().max() > 1e-3
+    assert ens.fused == (model_type != "crnn")
+    paths = [ens.rollout, ens.rollout_vmap] + ([ens.rollout_fused] if ens.fused else [])
+    for path in paths:
+        pred = path(o_t, seqs, state)
+        assert pred.members.obs.shape == (3, 7, 5, cfg.obs_dim)
+        assert pred.obs.shape == (7, 5, cfg.obs_dim)
+        torch.testing.assert_close(pred.members.obs, ref.members.obs, atol=ATOL, rtol=0)
+        torch.testing.assert_close(pred.members.latent, ref.members.latent, atol=ATOL, rtol=0)
+        torch.testing.assert_close(pred.obs, ref.members.obs.mean(0), atol=ATOL, rtol=0)
+        assert (pred.members.gates is None) == (model_type != "gatelord")
+        if model_type == "gatelord":
+            torch.testing.assert_close(pred.members.gates, ref.members.gates, atol=ATOL, rtol=0)
+        # the members really differ, so a member mix-up would be seen
+        assert (pred.members.obs[0] - pred.members.obs[1]).abs().max() > 1e-3
 
 
 def test_members_are_the_single_models():
