@@ -1,19 +1,21 @@
 """Ensemble speed: K members' rollout against one model's, in one process, 1 thread.
 
-Times, for GateL0RD at RRC planning sizes (N = 256 candidates, H = 50, RRC model sizes,
-untrained weights: speed does not depend on them), from a state that ``observe`` filtered from
-a 10-step history:
+Times, at planning sizes (N = 256 candidates, the task's horizon and model sizes, untrained
+weights: speed does not depend on them), from a state that ``observe`` filtered from a 10-step
+history:
 
 * ``single``: one model's rollout (its fused path);
-* ``batched``: the ensemble's rollout, all K members in one vmapped call (``Ensemble.rollout``);
-* ``loop``: the same as a Python loop over the members, each on its fused path
-  (``Ensemble.rollout_loop``);
+* ``fused``: the ensemble's rollout, all K members in one fused time loop over their stacked
+  weights (``Ensemble.rollout_fused``, what ``Ensemble.rollout`` runs for fused members);
+* ``loop``: a Python loop over the members, each on its fused path (``Ensemble.rollout_loop``);
+* ``vmap``: all K members in one ``torch.func.vmap`` call of the reference path
+  (``Ensemble.rollout_vmap``);
 * ``single K*N``: one model's rollout of K * N candidates (its fused path): what any batched
   path costs at least if the rollout's time grows with the candidates times the widths;
 
 and one iCEM MPC step (3 iterations, ``observe`` + ``plan``, mean member cost) with the single
-model, the batched and the looped ensemble, and with the ``fixed`` cost (each candidate on its
-own member only, ``Ensemble.rollout_assigned``). Calls are interleaved round by round and the
+model and the ensemble on each path, and with the ``fixed`` cost (each candidate on its own
+member only, ``Ensemble.rollout_assigned``). Calls are interleaved round by round and the
 median per call is printed with the ratios to ``single``.
 
 Usage: python benchmarks/bench_ensemble.py [--members 3] [--rounds 20] [--cpu-time]
@@ -59,39 +61,39 @@ def main() -> None:
     for seed in range(args.members):
         torch.manual_seed(seed)
         members.append(build_model(config).eval())
-    batched, looped = Ensemble(members), Ensemble(members, batched=False)
+    ens = Ensemble(members)
     g = torch.Generator().manual_seed(0)
     obs = torch.rand(11, task.obs_dim, generator=g)
     act = torch.rand(10, task.act_dim, generator=g) * 2 - 1
     seqs = torch.rand(args.population, task.horizon, task.act_dim, generator=g) * 2 - 1
-    single_state, ens_state = members[0].observe(obs, act), batched.observe(obs, act)
+    single_state, ens_state = members[0].observe(obs, act), ens.observe(obs, act)
     o_t = obs[-1]
     wide = seqs.repeat(args.members, 1, 1)
+    paths = {"fused": ens.rollout_fused, "loop": ens.rollout_loop, "vmap": ens.rollout_vmap}
 
-    def mpc_step(model, state_of, fixed=False):
+    def mpc_step(model, rollout=None, fixed=False):
         opt = make_optimizer("icem", horizon=task.horizon, action_low=-torch.ones(task.act_dim),
                              action_high=torch.ones(task.act_dim), num_samples=args.population,
                              generator=torch.Generator().manual_seed(0))
+        rollout = rollout or model.rollout
 
         def step():
             with torch.no_grad():
-                state = state_of(model)
+                state = model.observe(obs, act)
                 if fixed:  # one member per candidate (Ensemble.rollout_assigned)
                     opt.plan(lambda s: task.cost(model.rollout_assigned(
                         o_t, s, state, torch.arange(s.shape[0]) % model.size).obs))
                 else:
-                    opt.plan(lambda s: member_cost(task.cost, model.rollout(o_t, s, state)))
+                    opt.plan(lambda s: member_cost(task.cost, rollout(o_t, s, state)))
         return step
 
     calls = {
         "rollout single": lambda: members[0].rollout(o_t, seqs, single_state),
-        "rollout batched": lambda: batched.rollout(o_t, seqs, ens_state),
-        "rollout loop": lambda: batched.rollout_loop(o_t, seqs, ens_state),
+        **{f"rollout {name}": (lambda f=f: f(o_t, seqs, ens_state)) for name, f in paths.items()},
         "rollout single K*N": lambda: members[0].rollout(o_t, wide, single_state),
-        "MPC step single": mpc_step(members[0], lambda m: m.observe(obs, act)),
-        "MPC step batched": mpc_step(batched, lambda m: m.observe(obs, act)),
-        "MPC step loop": mpc_step(looped, lambda m: m.observe(obs, act)),
-        "MPC step fixed": mpc_step(looped, lambda m: m.observe(obs, act), fixed=True),
+        "MPC step single": mpc_step(members[0]),
+        **{f"MPC step {name}": mpc_step(ens, f) for name, f in paths.items()},
+        "MPC step fixed": mpc_step(ens, fixed=True),
     }
     timers = {name: _timer(fn, clock) for name, fn in calls.items()}
     for t in timers.values():  # warm-up
@@ -106,13 +108,13 @@ def main() -> None:
           f"({'CPU' if args.cpu_time else 'wall'} time)")
     for kind in ("rollout", "MPC step"):
         base = med[f"{kind} single"]
-        for variant in ("single", "batched", "loop", "single K*N", "fixed"):
+        for variant in ("single", "fused", "loop", "vmap", "single K*N", "fixed"):
             if f"{kind} {variant}" not in med:
                 continue
             ms = med[f"{kind} {variant}"]
             print(f"  {kind + ' ' + variant:18s} {ms:8.2f} ms   x{ms / base:5.2f} of single")
-        print(f"  {kind}: batched / loop = {med[f'{kind} batched'] / med[f'{kind} loop']:.2f}")
-
+        print(f"  {kind}: fused / loop = {med[f'{kind} fused'] / med[f'{kind} loop']:.2f}, "
+              f"fused / vmap = {med[f'{kind} fused'] / med[f'{kind} vmap']:.2f}")
 
 if __name__ == "__main__":
     main()

@@ -22,13 +22,21 @@ et al. 2011; the data-collection loop of PETS and iCEM's own experiments). Per r
    sampling continuing the model's own decay (``TrainConfig.ss_offset``: at p_min for the
    trained checkpoints here).
 
+An ensemble checkpoint (:func:`world_models.checkpoint.save_ensemble`) is refined like a model:
+the ensemble plans the collection episodes (the planner's default member-cost aggregation), and
+every member is fine-tuned, from its own weights and with its own training settings, on the
+same sequences; the round's model is the ensemble of the fine-tuned members.
+
 Files, all under ``work`` (default: ``OUT`` without its suffix + ``-refine``): per round
 ``round{r}/settings.json``, ``round{r}/planner.npz`` (the replayed sequences, the dataset's
 split format),
-``round{r}/model.pt`` (+ resume file and ``metrics.jsonl``) and ``refine.json`` (per round:
-successes of the collection episodes, sequences, validation MSE, seconds). The last round's
-model is copied to ``OUT``. A rerun skips finished rounds and resumes an interrupted
-fine-tuning, so Ctrl-C loses at most the episodes of the round being collected; more
+``round{r}/model.pt`` (+ resume file and ``metrics.jsonl``; for an ensemble, every member's in
+``round{r}/member{i}/`` and ``model.pt`` the ensemble file of them) and ``refine.json`` (per
+round: successes of the collection episodes, sequences, validation MSE, seconds; for an
+ensemble the members' mean validation MSE, their latest best epoch and ``members``: each one's
+``val_mse`` and ``best_epoch``). The last round's model is copied to ``OUT``. A rerun skips
+finished rounds and resumes an interrupted fine-tuning, so Ctrl-C loses at most the episodes
+of the round being collected; more
 ``rounds`` continue from the last one; a round made with other settings (start checkpoint,
 data, episodes, seeds, epochs, planner) is an error that names them.
 
@@ -54,8 +62,9 @@ from environments.datasets import TASKS, load_dataset, replay
 from jobs.planning import build_optimizer, planner_overrides
 from planner import run_episode
 from tasks.base import get_task
-from world_models.checkpoint import load_checkpoint
+from world_models.checkpoint import ENSEMBLE_KIND, load_checkpoint, save_ensemble
 from world_models.data import SequenceData
+from world_models.ensemble import Ensemble
 from world_models.train import TrainConfig, default_train_config, is_complete, resume_path, train
 
 logger = logging.getLogger(__name__)
@@ -181,7 +190,8 @@ def refine(
 
     Args:
         task_name: ``rrc`` or ``shepherd``.
-        checkpoint: the model to start from (trained on ``data``).
+        checkpoint: the model to start from (trained on ``data``), or an ensemble file (every
+            member refined, see the module docstring).
         data: the dataset folder the model was trained on (its train and val splits).
         out: where the refined checkpoint goes.
         config: the rounds' settings.
@@ -207,15 +217,15 @@ def refine(
     task = get_task(task_name)
     model, meta = load_checkpoint(checkpoint, task=task_name, obs_dim=task.obs_dim,
                                   act_dim=task.act_dim)  # fmt: skip
-    if meta.get("kind") == "ensemble":
-        sources = ", ".join(m["source"] for m in meta["members"])
-        raise ValueError(f"refine: {checkpoint} is an ensemble; refine its members ({sources}) "
-                         f"one by one and combine them with `gatelord ensemble`")
     meta_data, splits = load_dataset(data, ("train", "val"))
     if meta_data["task"] != task_name:
         raise ValueError(f"refine: {data} holds {meta_data['task']!r} data, not {task_name!r}")
     steps = splits["train"]["actions"].shape[1]
-    train_config = _finetune_config(task_name, model, meta, config)
+    if meta.get("kind") == ENSEMBLE_KIND:  # each member goes on with its own settings
+        train_configs = [_finetune_config(task_name, member, info, config)
+                         for member, info in zip(model.members, meta["members"], strict=True)]
+    else:
+        train_configs = [_finetune_config(task_name, model, meta, config)]
     overrides = planner_overrides("icem", population, iterations, None, task.planner_defaults)
     summary: dict[str, Any] = {
         "task": task_name, "checkpoint": str(checkpoint), "data": str(data),
@@ -251,22 +261,17 @@ def refine(
                     sum(successes), len(successes), len(arrays["obs"]))  # fmt: skip
         train_arr, val_arr = _round_splits(splits, collected, config)
         round_out = folder / "model.pt"
-        if not is_complete(round_out):
-            model, _ = load_checkpoint(current, task=task_name)
-            model.train()
-            train(
-                model, SequenceData.from_arrays(train_arr), SequenceData.from_arrays(val_arr),
-                train_config, out=round_out, task=task_name,
-                resume=round_out.exists() and resume_path(round_out).exists(),
-                progress=None if on_epoch is None else (lambda p, r=r: on_epoch(r, p)),
+        if not _round_done(round_out):
+            _finetune(
+                current, round_out, train_arr, val_arr, train_configs, task_name,
+                None if on_epoch is None else (lambda p, r=r: on_epoch(r, p)),
             )  # fmt: skip
-        trained = load_checkpoint(round_out)[1]["summary"]
         summary["rounds"].append({
             "round": r, "plan_seed": config.seed + r, "episodes": len(successes),
             "successes": sum(successes), "success_rate": sum(successes) / len(successes),
             "sequences": len(arrays["obs"]), "train_sequences": len(train_arr["obs"]),
-            "val_sequences": len(val_arr["obs"]), "best_epoch": trained["best_epoch"],
-            "val_mse": trained["val_mse"], "seconds": time.perf_counter() - start,
+            "val_sequences": len(val_arr["obs"]), **_trained(round_out),
+            "seconds": time.perf_counter() - start,
         })  # fmt: skip
         current = round_out
         write_json(work / "refine.json", summary)
@@ -275,6 +280,59 @@ def refine(
     summary["out"] = str(out)
     write_json(work / "refine.json", summary)
     return summary
+
+
+def _round_done(round_out: Path) -> bool:
+    """Whether a round's model is complete (an ensemble file is written once all members are)."""
+    if not round_out.exists():
+        return False
+    return load_checkpoint(round_out)[1].get("kind") == ENSEMBLE_KIND or is_complete(round_out)
+
+
+def _finetune(
+    current: Path,
+    round_out: Path,
+    train_arr: dict[str, np.ndarray],
+    val_arr: dict[str, np.ndarray],
+    train_configs: list[TrainConfig],
+    task_name: str,
+    progress: Callable[[dict[str, Any]], None] | None,
+) -> None:
+    """Fine-tunes the model at ``current`` into ``round_out``; an ensemble member by member.
+
+    Member i of an ensemble trains into ``member{i}/model.pt`` beside ``round_out`` (its own
+    resume file and metrics there; a complete one is kept), then ``round_out`` becomes the
+    ensemble file of the fine-tuned members.
+    """
+    model, _ = load_checkpoint(current, task=task_name)
+    train_data, val_data = SequenceData.from_arrays(train_arr), SequenceData.from_arrays(val_arr)
+    ensemble = isinstance(model, Ensemble)
+    if ensemble:
+        jobs = [(member, round_out.parent / f"member{i}" / "model.pt")
+                for i, member in enumerate(model.members)]
+    else:
+        jobs = [(model, round_out)]
+    for (member, out), train_config in zip(jobs, train_configs, strict=True):
+        if ensemble and is_complete(out):
+            continue
+        member.train()
+        train(
+            member, train_data, val_data, train_config, out=out, task=task_name,
+            resume=out.exists() and resume_path(out).exists(), progress=progress,
+        )  # fmt: skip
+    if ensemble:
+        save_ensemble(round_out, [out for _, out in jobs])
+
+
+def _trained(round_out: Path) -> dict[str, Any]:
+    """A round's ``best_epoch`` and ``val_mse``; for an ensemble also ``members`` (each's)."""
+    meta = load_checkpoint(round_out)[1]
+    if meta.get("kind") != ENSEMBLE_KIND:
+        return {"best_epoch": meta["summary"]["best_epoch"], "val_mse": meta["summary"]["val_mse"]}
+    members = [{"best_epoch": m["summary"]["best_epoch"], "val_mse": m["summary"]["val_mse"]}
+               for m in meta["members"]]  # fmt: skip
+    return {"best_epoch": max(m["best_epoch"] for m in members),
+            "val_mse": sum(m["val_mse"] for m in members) / len(members), "members": members}
 
 
 def _finetune_config(task: str, model, meta: dict, config: RefineConfig) -> TrainConfig:

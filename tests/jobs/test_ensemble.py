@@ -144,15 +144,6 @@ def test_evaluate_scores_the_member_mean_and_each_member(tmp_path, rrc_data):
     assert len(set([*own, by_hand])) == 3
 
 
-def test_refine_refuses_an_ensemble_naming_its_members(tmp_path, rrc_data):
-    from jobs.refine import refine
-
-    ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=(
-        "checkpoints/rrc-gatelord.pt", "checkpoints/rrc-gatelord.pt")))["out"]
-    with pytest.raises(ValueError, match=r"is an ensemble; refine its members \(checkpoints"):
-        refine("rrc", ens, rrc_data["time"], tmp_path / "out.pt")
-
-
 def test_the_plan_verb_takes_the_aggregation_flags(tmp_path, capsys):
     ens = build_ensemble(EnsembleJob(out=tmp_path / "e.pt", members=tuple(CELLS[:2])))["out"]
     out = tmp_path / "r.json"

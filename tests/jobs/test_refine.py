@@ -161,3 +161,69 @@ def test_cli_refine_prints_the_rounds(tmp_path, checkpoint, rrc_data, capsys):
                str(rrc_data["time"]), "--out", str(out)]  # fmt: skip
     assert main(missing) == 2
     assert "none.pt" in capsys.readouterr().err
+
+
+def test_refine_an_ensemble_fine_tunes_every_member_into_an_ensemble(tmp_path, rrc_data, capsys):
+    from jobs.refine import _round_splits
+    from world_models.checkpoint import save_ensemble
+    from world_models.data import SequenceData
+    from world_models.ensemble import Ensemble
+    from world_models.train import TrainConfig, default_train_config, train
+
+    files = []
+    for i in range(2):  # members with their own training settings (seed, lr)
+        stored = dataclasses.replace(default_train_config("rrc", "gatelord"), seed=10 + i,
+                                     lr=0.004 + 0.002 * i).to_dict()
+        files.append(save_checkpoint(tmp_path / f"m{i}.pt", tiny_rrc_model(seed=i), task="rrc",
+                                     summary={"seed": 10 + i, "train_config": stored,
+                                              "epochs": 5}))  # fmt: skip
+    start = save_ensemble(tmp_path / "ens.pt", files)
+    out, work = tmp_path / "refined.pt", tmp_path / "work"
+    config = RefineConfig(rounds=2, episodes=2, epochs=2, elites=1, base_val=8)
+    summary = refine("rrc", start, rrc_data["time"], out, config, work=work, **BUDGET)
+    model, meta = load_checkpoint(out, task="rrc")
+    assert isinstance(model, Ensemble) and model.size == 2 and meta["summary"]["seeds"] == [10, 11]
+    assert [m["source"] for m in meta["members"]] == [
+        str(work / "round2" / f"member{i}" / "model.pt") for i in range(2)]
+    for r in summary["rounds"]:
+        assert len(r["members"]) == 2
+        assert r["val_mse"] == pytest.approx(sum(m["val_mse"] for m in r["members"]) / 2)
+        assert r["best_epoch"] == max(m["best_epoch"] for m in r["members"])
+    # round 1's member i is member i of the start fine-tuned with its own settings, by hand
+    splits = {"train": dict(np.load(rrc_data["time"] / "train.npz")),
+              "val": dict(np.load(rrc_data["time"] / "val.npz"))}
+    collected = [dict(np.load(work / "round1" / "planner.npz"))]
+    collected[0].pop("episode_success")
+    train_arr, val_arr = _round_splits(splits, collected, config)
+    starts = load_checkpoint(start)[0].members
+    for i in range(2):
+        got = load_checkpoint(work / "round1" / f"member{i}" / "model.pt")[1]["summary"]
+        cfg = TrainConfig.from_dict(got["train_config"])
+        assert (cfg.seed, cfg.lr, cfg.ss_offset, cfg.epochs) == (10 + i, 0.004 + 0.002 * i, 5, 2)
+        member = starts[i].train()
+        train(member, SequenceData.from_arrays(train_arr), SequenceData.from_arrays(val_arr),
+              cfg, out=tmp_path / f"by-hand{i}" / "model.pt", task="rrc")  # fmt: skip
+        by_hand = load_checkpoint(tmp_path / f"by-hand{i}" / "model.pt")[0].state_dict()
+        refined = load_checkpoint(work / "round1" / f"member{i}" / "model.pt")[0].state_dict()
+        assert all(torch.equal(by_hand[k], v) for k, v in refined.items())
+    # round 2 goes on from round 1's members; the members stay distinct
+    last = [m.state_dict() for m in model.members]
+    first = [load_checkpoint(work / "round1" / f"member{i}" / "model.pt")[0].state_dict()
+             for i in range(2)]  # fmt: skip
+    for a, b in ((last[0], first[0]), (last[0], last[1])):
+        assert any(not torch.equal(a[k], b[k]) for k in a)
+
+    stamps = {p: p.stat().st_mtime_ns for p in work.rglob("*") if p.is_file()}
+    (work / "round2" / "model.pt").unlink()  # the ensemble file again, from the kept members
+    again = refine("rrc", start, rrc_data["time"], out, config, work=work, **BUDGET)
+    assert again["rounds"] == [{**r, "seconds": a["seconds"]}
+                               for r, a in zip(summary["rounds"], again["rounds"], strict=True)]
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items()
+               if p.name != "refine.json" and p != work / "round2" / "model.pt")
+    argv = ["-q", "refine", "--task", "rrc", "--model", str(start), "--data",
+            str(rrc_data["time"]), "--out", str(tmp_path / "cli.pt"), "--rounds", "1",
+            "--episodes", "2", "--epochs", "1", "--population", "16", "--iterations", "1"]
+    assert main(argv) == 0
+    assert "round 1: collection " in capsys.readouterr().out
+    assert isinstance(load_checkpoint(tmp_path / "cli.pt")[0], Ensemble)
+    assert (tmp_path / "cli-refine" / "round1" / "member1" / "model.pt").exists()
