@@ -530,6 +530,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if scores.get("latent"):
             line += f"; latent dims changed {scores['latent'].get('dims_changed')}"
         print(line)
+    for member in result.get("members", []):  # an ensemble: the lines above are its mean's
+        mses = ", ".join(f"{name} MSE {mse:.3e}" for name, mse in member["mse"].items())
+        print(f"  member {member['source']} (seed {member['seed']}): {mses}")
     return 0
 
 
