@@ -116,9 +116,7 @@ def env_seeds(plan_seed: int, episodes: int) -> list[int]:
             would plan the next plan seed's episodes).
     """
     if not 1 <= episodes <= EPISODES_PER_SEED:
-        raise ValueError(
-            f"episodes must be 1 to {EPISODES_PER_SEED} per plan seed, got {episodes}"
-        )
+        raise ValueError(f"episodes must be 1 to {EPISODES_PER_SEED} per plan seed, got {episodes}")
     return [plan_seed * EPISODES_PER_SEED + i for i in range(episodes)]
 
 

@@ -47,6 +47,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "REGIMES",
+    "Selector",
     "TrainConfig",
     "TrainResult",
     "clip_and_step",
@@ -295,6 +296,28 @@ class TrainResult:
     """Path of the resume file."""
     metrics_path: Path
     """Path of ``metrics.jsonl``."""
+    selection: dict[str, Any] | None = None
+    """With a :class:`Selector`: the checkpoint summary's ``selection`` entry, else None."""
+
+
+@dataclass(frozen=True)
+class Selector:
+    """Keeps the checkpoint that a score of the model ranks best, instead of the lowest val MSE.
+
+    :func:`train` calls ``score(model, epochs_done)`` at every evaluation, after validation,
+    with the model in eval mode. It returns None (this evaluation is no candidate) or a dict
+    with a float ``"score"`` (higher is better) and any other JSON-able fields; the dict, with
+    the seconds it took as ``"seconds"``, becomes the history record's ``"selection"``. The
+    checkpoint kept at ``out`` is the candidate with the highest score, a tie going to the
+    lower validation MSE, and the earlier epoch after that (before the first candidate, the
+    first evaluation's weights are kept). The global torch RNG state is restored after each
+    call, so scoring never changes the weights that training goes on to reach.
+    """
+
+    score: Callable[[torch.nn.Module, int], dict[str, Any] | None]
+    """The scoring function: ``(model, epochs_done) -> {"score": float, ...} | None``."""
+    settings: dict[str, Any]
+    """What defines the score (JSON-able); a run resumes only with the same settings."""
 
 
 def snapshot_path(out: Path, epochs: int) -> Path:
@@ -429,6 +452,7 @@ def train(
     resume: bool = False,
     progress: Callable[[dict[str, Any]], None] | None = None,
     gen_data: SequenceData | None = None,
+    selector: Selector | None = None,
 ) -> TrainResult:
     """Trains ``model`` in place and keeps its best-validation checkpoint at ``out``.
 
@@ -451,13 +475,19 @@ def train(
             gate_open_rate, teacher_prob, epoch_s}; the scores are the latest evaluation's
             (None before the first).
         gen_data: optional generalisation split, scored like ``val_data`` as ``gen_mse``.
+        selector: choose the kept checkpoint by its score instead of the validation MSE
+            (:class:`Selector`); the checkpoint's summary and the result then carry
+            ``selection``: ``{epoch, score, ..., rounds, select_s, train_s, select_fraction}``
+            (the kept candidate's fields, the scoring rounds, seconds spent scoring and
+            training, and their ratio).
 
     Returns:
         The history and the best checkpoint's epoch and validation MSE.
 
     Raises:
         FileNotFoundError: if ``resume`` is set and there is no resume file.
-        ValueError: if the resume file belongs to another task, model or config.
+        ValueError: if the resume file belongs to another task, model or config, or was
+            written with other selection settings (or with / without a selector).
         FloatingPointError: if the training loss becomes non-finite.
     """
     out = Path(out)
@@ -470,8 +500,21 @@ def train(
     history: list[dict[str, Any]] = []
     legs: list[dict[str, Any]] = []
     best_val, best_epoch, start, train_s, wall_s = math.inf, 0, 0, 0.0, 0.0
+    best_key: list[float] | None = None  # with a selector: [score, -val_mse] of the kept one
+    select_s = 0.0
     if resume:
         state = _load_state(state_path, config, task, model)
+        saved = state.get("selection")
+        if (saved is None) != (selector is None) or (
+            saved is not None and saved["settings"] != selector.settings
+        ):
+            raise ValueError(
+                f"train: cannot resume {state_path} with other selection settings "
+                f"({None if saved is None else saved['settings']} -> "
+                f"{None if selector is None else selector.settings})"
+            )
+        if saved is not None:
+            best_key, select_s = saved["best_key"], saved["select_s"]
         model.load_state_dict(state["model_state"])
         optimizer.load_state_dict(state["optimizer_state"])
         batch_gen.set_state(state["batch_rng"])
@@ -505,23 +548,69 @@ def train(
             "history_len": len(history),
             "history": history,
             "legs": legs,
+            **({} if selector is None else {"selection": selection_summary(best)}),
         }
 
+    def selection_summary(best: dict[str, Any]) -> dict[str, Any]:
+        chosen = {k: v for k, v in best.get("selection", {}).items() if k != "seconds"}
+        rounds = sum(1 for h in history if "selection" in h)
+        return {
+            "epoch": best_epoch if best_key is not None else None, **chosen, "rounds": rounds,
+            "select_s": select_s, "train_s": train_s,
+            "select_fraction": select_s / train_s if train_s else None,
+            "settings": selector.settings,
+        }  # fmt: skip
+
+    def score(epoch_done: int) -> dict[str, Any] | None:
+        nonlocal select_s, wall_s
+        t_select = time.perf_counter()
+        rng, mode = torch.get_rng_state(), model.training
+        model.eval()
+        try:
+            result = selector.score(model, epoch_done)
+        finally:
+            torch.set_rng_state(rng)
+            model.train(mode)
+        seconds = time.perf_counter() - t_select
+        select_s += seconds
+        wall_s += seconds
+        if result is None:
+            return None
+        if not isinstance(result.get("score"), int | float):
+            raise ValueError(f"train: the selector's score must be a number, got {result!r}")
+        logger.info(
+            "selection at epoch %d: score %s in %.1f s (%.1f s scoring vs %.1f s training)",
+            epoch_done, result["score"], seconds, select_s, train_s,
+        )  # fmt: skip
+        return {**result, "seconds": seconds}
+
     def evaluate_and_save(epoch_done: int, loss: float, mse: float, p: float, window: list[float]):
-        nonlocal best_val, best_epoch, wall_s
+        nonlocal best_val, best_epoch, best_key, wall_s
         t_eval = time.perf_counter()
         val_mse, gate_rate = _validate(model, val_data)
         gen_mse, _ = _validate(model, gen_data)
         wall_s += time.perf_counter() - t_eval
+        chosen = None if selector is None else score(epoch_done)
         record = {
             "epoch": epoch_done, "wall_s": wall_s, "train_s": train_s, "train_loss": loss,
             "train_mse": mse, "val_mse": val_mse, "gen_mse": gen_mse,
             "gate_open_rate": gate_rate, "teacher_prob": p, "epoch_s": sum(window) / len(window),
         }  # fmt: skip
+        if chosen is not None:
+            record["selection"] = chosen
         history.append(record)
-        improved = math.isfinite(val_mse) and val_mse < best_val
-        if improved or best_epoch == 0:  # a non-finite first score is kept, then replaced
-            best_val = val_mse if improved else best_val
+        if selector is None:
+            improved = math.isfinite(val_mse) and val_mse < best_val
+            keep = improved or best_epoch == 0  # a non-finite first score is kept, then replaced
+        else:  # the highest score, then the lowest finite val MSE, then the earliest epoch
+            key = None
+            if chosen is not None:
+                key = [float(chosen["score"]), -val_mse if math.isfinite(val_mse) else -math.inf]
+            improved = key is not None and (best_key is None or key > best_key)
+            best_key = key if improved else best_key
+            keep = improved or best_epoch == 0
+        if keep:
+            best_val = val_mse if improved or selector is not None else best_val
             best_epoch = epoch_done
             save_checkpoint(out, model, task=task, summary=summary(epoch_done))
         state = {
@@ -533,6 +622,10 @@ def train(
             "history": history, "best_val_mse": best_val, "best_epoch": best_epoch,
             "train_s": train_s, "wall_s": wall_s, "legs": legs,
         }  # fmt: skip
+        if selector is not None:
+            state["selection"] = {
+                "settings": selector.settings, "best_key": best_key, "select_s": select_s,
+            }  # fmt: skip
         write_torch(state_path, state)
         _write_metrics(metrics_path, history)
         if epoch_done in config.snapshots:
@@ -589,10 +682,18 @@ def train(
     per_epoch = train_s / max(done, 1)
     logger.info("trained %d epochs, %.2f s/epoch; best val_mse %.4g at epoch %d -> %s",
                 done, per_epoch, best_val, best_epoch, out)  # fmt: skip
+    selection = None
+    if selector is not None:
+        selection = selection_summary(next((h for h in history if h["epoch"] == best_epoch), {}))
+        logger.info(
+            "selected epoch %s (score %s); %.1f s scoring in %d rounds, %.1f s training (%.1f%%)",
+            selection["epoch"], selection.get("score"), select_s, selection["rounds"], train_s,
+            100 * (selection["select_fraction"] or 0.0),
+        )  # fmt: skip
     return TrainResult(
         history=history, best_epoch=best_epoch, best_val_mse=best_val, epochs_completed=done,
         seconds_per_epoch=per_epoch, checkpoint=out, state_path=state_path,
-        metrics_path=metrics_path,
+        metrics_path=metrics_path, selection=selection,
     )  # fmt: skip
 
 
