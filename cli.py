@@ -406,7 +406,52 @@ def _add_train_parser(sub: Any) -> None:
     p.add_argument("--val-size", type=_positive_int, default=None, help="use the first N")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    _add_selection_arguments(p)
     p.set_defaults(func=cmd_train)
+
+
+def _add_selection_arguments(p: argparse.ArgumentParser) -> None:
+    """``gatelord train``'s options of checkpoint selection for planning (jobs.selection)."""
+    from core.seeds import SELECTION_SEED, seed_range
+    from jobs.selection import DEFAULT_EPISODES
+
+    span = seed_range("selection")
+    g = p.add_argument_group(
+        "selection for planning",
+        "keep the checkpoint that plans a fixed set of validation episodes best (most "
+        "successes; a tie goes to the lower validation MSE) instead of the lowest validation "
+        "MSE; the episodes' env seeds are SEED * 1000 + i, disjoint from every seed of reported "
+        "numbers (docs/planning.md, 'Seed ranges')",
+    )
+    g.add_argument("--select-plan-every", type=_positive_int, default=None, metavar="N",
+                   help="plan the validation episodes every N epochs (a multiple of the "
+                   "evaluation interval) and after the last one")  # fmt: skip
+    g.add_argument("--select-episodes", type=_positive_int, default=None,
+                   metavar="K", help=f"episodes per round (default {DEFAULT_EPISODES})")
+    g.add_argument("--select-seed", type=int, default=None,
+                   help=f"plan seed of the episodes, {span.first}-{span.last} (default "
+                   f"{SELECTION_SEED}: env seeds {SELECTION_SEED * 1000} + i)")  # fmt: skip
+    g.add_argument("--select-population", type=_positive_int, default=None,
+                   help="iCEM candidates per iteration (default: the task's)")
+    g.add_argument("--select-iterations", type=_positive_int, default=None,
+                   help="iCEM iterations (default: the task's, 3)")
+    g.add_argument("--select-horizon", type=_positive_int, default=None,
+                   help="planning horizon (default: the task's)")
+
+
+def _selection(args: argparse.Namespace):
+    """The :class:`~jobs.selection.PlanSelection` of the train options, None without it."""
+    from jobs.selection import PlanSelection
+
+    names = ("episodes", "seed", "population", "iterations", "horizon")
+    values = {name: getattr(args, f"select_{name}") for name in names}
+    given = {name: value for name, value in values.items() if value is not None}
+    if args.select_plan_every is None:
+        if given:
+            flags = ", ".join(f"--select-{n}" for n in given)
+            raise UserError(f"{flags}: only with --select-plan-every N")
+        return None
+    return PlanSelection(every=args.select_plan_every, **given)
 
 
 def _train_job(args: argparse.Namespace):
@@ -430,6 +475,7 @@ def _train_job(args: argparse.Namespace):
         schedule=args.schedule, regime=args.regime, seed=args.seed,
         model_overrides=model_overrides, train_overrides=train_overrides,
         train_size=args.train_size, val_size=args.val_size, resume=args.resume,
+        select=_selection(args),
     )  # fmt: skip
 
 
@@ -458,6 +504,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"best checkpoint {result['checkpoint']}: epoch {result['best_epoch']}, val MSE "
         f"{result['val_mse']:.3e}, {result['seconds_per_epoch']:.2f} s/epoch"
     )
+    selection = result.get("selection")
+    if selection is not None:
+        print(
+            f"selected for planning: {selection.get('successes')}/{selection.get('episodes')} "
+            f"episodes; {selection['rounds']} rounds, {selection['select_s']:.1f} s planning vs "
+            f"{selection['train_s']:.1f} s training"
+        )
     return 0
 
 

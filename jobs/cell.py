@@ -425,12 +425,12 @@ def _train(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:
         world=cell.task, model=cell.model, data=cell.data, gen_data=cell.gen_data,
         out=work / "model.pt", seed=cell.seed, model_config=cell.model_config(),
         train_config=cell.train_config(), train_size=cell.settings.get("train_size"),
-        val_size=cell.settings.get("val_size"), resume="auto",
+        val_size=cell.settings.get("val_size"), resume="auto", select=cell.selection(),
     )  # fmt: skip
     result = train(job, progress=progress)
     os.chmod(job.out, 0o644)
-    keys = ("best_epoch", "val_mse", "epochs", "seconds_per_epoch", "resumed")
-    return {key: result[key] for key in keys}
+    keys = ("best_epoch", "val_mse", "epochs", "seconds_per_epoch", "resumed", "selection")
+    return {key: result[key] for key in keys if key in result}
 
 
 def _evaluate(cell: Cell, work: Path, final: Path, on_progress) -> dict[str, Any]:

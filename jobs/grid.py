@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from core.files import settings_hash
-from core.worlds import get_world, world_names
+from core.worlds import get_world, planning_world_names, world_names
 
 __all__ = [
     "DEFAULT_VARIANT",
@@ -62,8 +62,16 @@ _CELL_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "horizon": (int, "planning horizon"),
     "iterations": (int, "planner iterations"),
     "elites": (int, "planner elites"),
+    "select_plan_every": (int, "keep the checkpoint that plans best, planning every N epochs"),
+    "select_episodes": (int, "selection for planning: episodes per round (default 10)"),
+    "select_seed": (int, "selection for planning: plan seed, 10000-19999 (default 10000)"),
+    "select_population": (int, "selection for planning: iCEM population"),
+    "select_iterations": (int, "selection for planning: iCEM iterations"),
+    "select_horizon": (int, "selection for planning: planning horizon"),
 }
-_POSITIVE = {"train_size", "val_size", "eval_size", "population", "horizon", "iterations", "elites"}
+_POSITIVE = {"train_size", "val_size", "eval_size", "population", "horizon", "iterations", "elites",
+             "select_plan_every", "select_episodes", "select_population", "select_iterations",
+             "select_horizon"}  # fmt: skip
 # Command-line style names of `gatelord train` options -> (ModelConfig field, inverted).
 _ALIASES = {
     "no_init": ("use_init", True),
@@ -472,8 +480,18 @@ class Cell:
             "label": self.label,
         }
 
+    def selection(self):
+        """The cell's :class:`~jobs.selection.PlanSelection` (None: it does not select)."""
+        from jobs.selection import PlanSelection
+
+        return PlanSelection.from_settings(self.settings)
+
     def stage_settings(self) -> dict[str, dict[str, Any] | None]:
-        """What determines each stage's output (the JSON-able record in ``cell.json``)."""
+        """What determines each stage's output (the JSON-able record in ``cell.json``).
+
+        The training's includes ``selection`` only for a cell that selects for planning, so
+        the hashes of every other cell are those of cells made before the option existed.
+        """
         train_config = self.train_config().to_dict()
         train_config.pop("num_threads")
         train = {
@@ -487,6 +505,9 @@ class Cell:
             "model_config": self.model_config().to_dict(),
             "train_config": train_config,
         }
+        selection = self.selection()
+        if selection is not None:
+            train["selection"] = selection.to_dict()
         evaluate = {
             "gen_data": self.gen_id,
             "eval_size": self.settings.get("eval_size"),
@@ -606,9 +627,15 @@ def _check_cell(cell: Cell, where: str) -> None:
     """Builds the cell's configs once so that a bad value fails before anything runs."""
     try:
         cell.model_config()
-        cell.train_config()
+        train_config = cell.train_config()
+        selection = cell.selection()
+        if selection is not None and selection.every % train_config.eval_every:
+            raise ValueError(f"select_plan_every ({selection.every}) must be a multiple of "
+                             f"eval_every ({train_config.eval_every})")  # fmt: skip
     except ValueError as err:
         raise SweepError(f"{where}: {err}") from None
+    if selection is not None and cell.task not in planning_world_names():
+        raise SweepError(f"{where}: select_plan_every: {cell.task!r} has no planning task")
     options = cell.plan_options()
     if options is not None:
         from planner import OPTIMIZERS

@@ -6,6 +6,8 @@ model and training configs of the world (:func:`world_models.config.default_mode
 :func:`world_models.train.default_train_config`) unless the job gives them, seeds torch with
 the job's seed, builds the model and trains it with :func:`world_models.train.train`, which
 keeps the best checkpoint at ``out`` and writes ``metrics.jsonl`` and a resume file beside it.
+With ``select`` (a :class:`jobs.selection.PlanSelection`) the kept checkpoint is the one that
+plans a fixed set of validation episodes best instead (:func:`jobs.selection.planning_selector`).
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ class TrainJob:
         resume: True: continue an interrupted run from its resume file (an error without
             one); False: start over; ``"auto"``: continue when a resume file exists and start
             over when it cannot be resumed (another run's, damaged) before any epoch ran.
+        select: keep the checkpoint that plans best (:class:`jobs.selection.PlanSelection`)
+            instead of the one of lowest validation MSE; None: the lowest validation MSE.
     """
 
     world: str
@@ -66,6 +70,7 @@ class TrainJob:
     train_size: int | None = None
     val_size: int | None = None
     resume: bool | Literal["auto"] = False
+    select: Any = None
 
 
 def resolve_configs(job: TrainJob, dataset: str | None) -> tuple[Any, Any]:
@@ -112,7 +117,9 @@ def train(
         seconds_per_epoch, resumed, history, model_config, train_config}``: the checkpoint
         and ``metrics.jsonl`` paths, the best checkpoint's epoch and validation MSE, the epochs
         trained in total (across resumes), whether the run continued from a resume file, the
-        evaluation records and both configs as dicts.
+        evaluation records and both configs as dicts; with ``select`` also ``selection``, the
+        checkpoint summary's record of it (:func:`world_models.train.train`: the selected
+        epoch, its successes, the rounds, seconds planning and training).
 
     Raises:
         ValueError: bad settings or data of another world (before any training).
@@ -131,6 +138,11 @@ def train(
         gen_data = load_sequences(job.gen_data, "val", job.world, job.val_size)[0]
     dataset = meta.get("dataset")
     model_config, train_config = resolve_configs(job, dataset)
+    selector = None
+    if job.select is not None:
+        from jobs.selection import planning_selector
+
+        selector = planning_selector(job.select, job.world, train_config, model_config)
     out = Path(job.out)
     logger.info(
         "training %s on %s (%s) -> %s; %s", job.model, job.data,
@@ -148,7 +160,7 @@ def train(
         model = build_model(model_config)
         return fit_model(
             model, train_data, val_data, train_config, out=out, task=job.world,
-            resume=resume, progress=on_epoch, gen_data=gen_data,
+            resume=resume, progress=on_epoch, gen_data=gen_data, selector=selector,
         )  # fmt: skip
 
     resume = resume_path(out).is_file() if job.resume == "auto" else bool(job.resume)
@@ -161,6 +173,7 @@ def train(
         logger.debug("resume error:\n%s", traceback.format_exc())
         resume_path(out).unlink(missing_ok=True)
         result = fit(False)
+    selection = {} if result.selection is None else {"selection": result.selection}
     return {
         "world": job.world,
         "model": model_config.model_type,
@@ -175,4 +188,5 @@ def train(
         "history": result.history,
         "model_config": model_config.to_dict(),
         "train_config": train_config.to_dict(),
+        **selection,
     }
