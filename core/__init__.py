@@ -7,6 +7,7 @@
 - :mod:`core.locks`: an exclusive lock on an output folder (sweeps, datasets, shard stores).
 - :mod:`core.cluster`: starting or joining a Ray cluster with single-threaded workers.
 - :mod:`core.noise`: colored (power-law) noise, shared by the data generators and the planner.
+- :mod:`core.seeds`: the env-seed ranges of planning episodes (reported ones, selection's).
 
 Nothing here imports torch, gymnasium or MuJoCo at module level.
 """

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from core.files import settings_hash
+from core.seeds import seed_range
 from core.worlds import get_world, planning_world_names, world_names
 
 __all__ = [
@@ -637,6 +638,11 @@ def _check_cell(cell: Cell, where: str) -> None:
     if selection is not None and cell.task not in planning_world_names():
         raise SweepError(f"{where}: select_plan_every: {cell.task!r} has no planning task")
     options = cell.plan_options()
+    if options is not None and options["seed"] in seed_range("selection"):
+        span = seed_range("selection")
+        raise SweepError(f"{where}: plan_seed {options['seed']} is in the selection range "
+                         f"{span.first}-{span.last}, whose episodes choose checkpoints; report "
+                         f"on others (docs/planning.md, 'Seed ranges')")  # fmt: skip
     if options is not None:
         from planner import OPTIMIZERS
 

@@ -167,6 +167,7 @@ def test_sweep_setting_select_plan_every(tmp_path, rrc_data):
         ({"select_episodes": 2}, "select_episodes set without select_plan_every"),
         ({"select_plan_every": 2}, r"multiple of eval_every \(5\)"),
         ({"select_plan_every": 1, "eval_every": 1, "select_seed": 400}, "10000-19999"),
+        ({"plan_episodes": 2, "plan_seed": 10_000}, "plan_seed 10000 is in the selection range"),
     ):
         with pytest.raises(SweepError, match=msg):
             make_cells(rrc_data, **bad)
