@@ -9,6 +9,8 @@ generalisation set; the best-validation weights are kept as a checkpoint at ``ou
 file beside it lets an interrupted run continue bit for bit. Bit for bit holds on one machine
 type: another CPU makes MKL and PyTorch choose other kernels, whose results differ in the last
 bits, so the summary records the machine of every leg of a run (``legs``, :func:`machine`).
+A :class:`Selector` keeps the checkpoint that another score ranks best instead (the planning
+success of validation episodes: :mod:`jobs.selection` builds one) without changing the training.
 
 Files written next to ``out`` (all replaced atomically, so an interrupt never leaves them
 half-written):
