@@ -81,6 +81,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
+from core.seeds import env_seeds
 from environments.oracle import make_oracle
 from jobs.planning import (
     build_optimizer,
@@ -612,7 +613,7 @@ def diagnose_task(
     else:
         model = make_model(env)
         model_info = {"model": model_spec, "checkpoint": None, "checkpoint_sha256": None}
-    seeds = [seed * 1000 + i for i in range(episodes)]
+    seeds = env_seeds(seed, episodes)
     recorder = None
     if rerun is not None:
         from jobs.recording import EpisodeRecorder

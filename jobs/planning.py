@@ -19,6 +19,7 @@ import torch
 
 from core import files
 from core.files import file_sha256
+from core.seeds import env_seeds
 from environments.oracle import make_oracle
 from planner import ENSEMBLE_COSTS, OPTIMIZERS, make_optimizer, run_episode, summarize
 from tasks.base import Task, get_task
@@ -201,7 +202,7 @@ def plan_task(
     env = task.make_env(planning=True)
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     model, model_info = load_planning_model(model_spec, task, env)
-    seeds = [seed * 1000 + i for i in range(episodes)]
+    seeds = env_seeds(seed, episodes)
     recorder = None
     if rerun is not None:
         from jobs.recording import EpisodeRecorder

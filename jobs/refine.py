@@ -58,6 +58,7 @@ import numpy as np
 import torch
 
 from core.files import atomic_write, file_sha256, write_json, write_npz
+from core.seeds import env_seeds
 from environments.datasets import TASKS, load_dataset, replay
 from jobs.planning import build_optimizer, planner_overrides
 from planner import run_episode
@@ -142,8 +143,7 @@ def collect_round(
     act_dim = task.act_dim
     parts: list[dict[str, torch.Tensor]] = []
     successes: list[bool] = []
-    for i in range(episodes):
-        env_seed = seed * 1000 + i
+    for i, env_seed in enumerate(env_seeds(seed, episodes)):
         env.reset(seed=env_seed)
         start = env.unwrapped.get_state()
         intended: list[torch.Tensor] = []  # [T, A] each
