@@ -155,6 +155,28 @@ def value_loss(value: Tensor, old_value: Tensor, returns: Tensor, clip: float) -
     return torch.max((value - returns).square(), (clipped - returns).square()).mean()
 
 
+def normalized_logits(logits: Tensor) -> Tensor:
+    """``torch.distributions.Categorical(logits=logits).logits``: ``logits - logsumexp``."""
+    return logits - logits.logsumexp(dim=-1, keepdim=True)
+
+
+def sample_actions(logits: Tensor) -> Tensor:
+    """``Categorical(logits=logits).sample()`` for ``[B, A]`` logits: the same draws."""
+    return torch.multinomial(torch.softmax(normalized_logits(logits), dim=-1), 1, True)[:, 0]
+
+
+def entropy_and_log_prob(logits: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+    """``Categorical(logits=logits)``'s ``entropy()`` and ``log_prob(action)``, ``[B]`` each.
+
+    The distribution's operations in its order (so the same numbers and the same gradients,
+    summed in the same order), without building it.
+    """
+    log_p = normalized_logits(logits)
+    clamped = torch.clamp(log_p, min=torch.finfo(log_p.dtype).min)
+    entropy = -(clamped * torch.softmax(log_p, dim=-1)).sum(-1)
+    return entropy, log_p.gather(-1, action.long()[:, None])[:, 0]
+
+
 def chunk_starts(frames: int, steps_per_env: int, recurrence: int, shifted: bool,
                  generator: torch.Generator | None = None) -> Tensor:
     """Start indexes of the BPTT chunks in the environment-major frame order, shuffled.
@@ -232,7 +254,8 @@ class PPO:
         self.obs = torch.as_tensor(obs)
         self.memory = torch.zeros(n, self.model.memory_size)
         self.mask = torch.ones(n)
-        self._ep_return, self._ep_frames, self._ep_gates = (torch.zeros(n) for _ in range(3))
+        self._ep_return = np.zeros(n, np.float32)  # accumulated in float32, as the rewards
+        self._ep_frames, self._ep_gates = np.zeros(n, np.int64), np.zeros(n, np.int64)
 
     @property
     def frames(self) -> int:
@@ -257,7 +280,7 @@ class PPO:
         mask, action, log_prob, value, reward, done = (torch.empty(steps, n) for _ in range(6))
         for t in range(steps):
             logits, value[t], new_memory, gates = model(self.obs, self.memory * self.mask[:, None])
-            action[t] = torch.distributions.Categorical(logits=logits).sample()
+            action[t] = sample_actions(logits)
             log_prob[t] = logits.gather(1, action[t, :, None].long())[:, 0]
             obs[t], memory[t], mask[t] = self.obs, self.memory, self.mask
             next_obs, rew, term, trunc, info = self.envs.step(action[t].long().numpy())
@@ -279,18 +302,17 @@ class PPO:
                        flat(value), flat(adv), flat(value + adv), flat(reward), flat(done))
 
     def _log(self, reward: np.ndarray, ended: np.ndarray, gates: Tensor | None) -> None:
-        self._ep_return += torch.as_tensor(reward, dtype=torch.float32)
+        self._ep_return += reward.astype(np.float32)
         self._ep_frames += 1
         if gates is not None:
-            self._ep_gates += (gates > 0).sum(1).float()
+            self._ep_gates += (gates > 0).sum(1).numpy()
         for i in np.flatnonzero(ended):
             self.episodes.append({"return": float(self._ep_return[i]),
                                   "frames": int(self._ep_frames[i]),
                                   "gate_openings": float(self._ep_gates[i])})
-        keep = torch.as_tensor(~ended, dtype=torch.float32)
-        self._ep_return *= keep
-        self._ep_frames *= keep
-        self._ep_gates *= keep
+        self._ep_return[ended] = 0.0
+        self._ep_frames[ended] = 0
+        self._ep_gates[ended] = 0
 
     def loss(self, exps: Rollout, starts: Tensor) -> tuple[Tensor, dict]:
         """The loss of one batch of chunks starting at ``starts`` (module doc); updates memories.
@@ -305,10 +327,9 @@ class PPO:
         exps.memory[idx[1:]] = memories[:-1].detach()  # for the later passes
         logits, value = model.heads(ys.flatten(0, 1))
         flat = idx.flatten()
-        dist = torch.distributions.Categorical(logits=logits)
-        entropy = dist.entropy().mean()
-        p_loss = policy_loss(dist.log_prob(exps.action[flat]), exps.log_prob[flat],
-                             exps.advantage[flat], cfg.clip_eps)
+        entropy, log_prob = entropy_and_log_prob(logits, exps.action[flat])
+        entropy = entropy.mean()
+        p_loss = policy_loss(log_prob, exps.log_prob[flat], exps.advantage[flat], cfg.clip_eps)
         v_loss = value_loss(value, exps.value[flat], exps.returns[flat], cfg.clip_eps)
         loss = p_loss - cfg.entropy_coef * entropy + cfg.value_loss_coef * v_loss
         parts = {"policy_loss": p_loss.item(), "value_loss": v_loss.item(),
