@@ -1155,9 +1155,14 @@ def _add_rl_parser(sub: Any) -> None:
     e.add_argument("--seed", type=int, default=1_000_000, help="episode k is seeded seed + k")
     e.add_argument("--argmax", action="store_true", help="most likely action, not sampled")
     e.add_argument("--json", type=Path, default=None, help="also write the results here")
-    e.add_argument("--gif", type=Path, default=None,
-                   help="also write the first --gif-episodes episodes as an animated GIF")
-    e.add_argument("--gif-episodes", type=_positive_int, default=3, help="episodes in the GIF")
+    e.add_argument("--video", "--gif", dest="video", type=Path, default=None,
+                   help="also write the first --video-episodes episodes as a video: an "
+                   "animated GIF (.gif) or an MP4 (.mp4, needs the video extra)")
+    e.add_argument("--rerun", type=Path, default=None,
+                   help="also write the first --video-episodes episodes as a Rerun recording "
+                   "(.rrd: frames, the agent's view, actions, rewards, GateL0RD's gates)")
+    e.add_argument("--video-episodes", "--gif-episodes", dest="video_episodes",
+                   type=_positive_int, default=3, help="episodes in the video and recording")
     e.set_defaults(func=cmd_rl_evaluate)
     c = rl_sub.add_parser("plot", help="learning curves of training runs (mean +/- std)")
     c.add_argument("runs", nargs="+", type=Path, help="training folders (grouped by env, cell)")
@@ -1194,18 +1199,24 @@ def cmd_rl_evaluate(args: argparse.Namespace) -> int:
     from jobs.rl import RLEvaluateJob, evaluate_rl
 
     _set_threads(1)
+    if args.video is not None:
+        from jobs.rl import check_video_path
+
+        check_video_path(args.video)  # before the evaluation
     result = evaluate_rl(RLEvaluateJob(policy=args.policy, env_id=args.env,
                                        episodes=args.episodes, seed=args.seed,
                                        argmax=args.argmax))
     if args.json is not None:
         write_json(args.json, result)
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}, indent=2))
-    if args.gif is not None:
+    if args.video is not None or args.rerun is not None:
         from jobs.rl import record_episodes
 
-        gif = record_episodes(args.policy, args.gif, env_id=args.env,
-                              episodes=args.gif_episodes, seed=args.seed, argmax=args.argmax)
-        logger.info("wrote %s (%d frames)", gif["path"], gif["frames"])
+        rec = record_episodes(args.policy, args.video, rerun=args.rerun, env_id=args.env,
+                              episodes=args.video_episodes, seed=args.seed, argmax=args.argmax)
+        for path in (rec["path"], rec["rerun"]):
+            if path is not None:
+                logger.info("wrote %s (%d frames)", path, rec["frames"])
     return 0
 
 def cmd_rl_plot(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ into success and reward curves against frames (mean and std over seeds, per env 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -283,44 +284,208 @@ def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+def check_video_path(path: Path) -> Path:
+    """``path`` if it names a GIF or an MP4 (and MP4 can be written here); else ValueError."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"a video must be a .gif or an .mp4 file, got {path}")
+    if suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError("an MP4 needs imageio-ffmpeg: pip install -e '.[video]'") from None
+    return path
+
+
+class _Video:
+    """Frames to an animated GIF (Pillow, written at the end) or an MP4 (imageio-ffmpeg)."""
+
+    def __init__(self, path: Path, fps: int) -> None:
+        self.path, self.fps, self.frames = check_video_path(path), fps, 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._images: list = []
+        self._writer = None
+        if self.path.suffix.lower() == ".mp4":
+            import imageio.v2 as imageio
+
+            # frames are multiples of 32 pixels (MiniGrid's tiles): no resizing to 16
+            self._writer = imageio.get_writer(self.path, format="FFMPEG", mode="I", fps=fps,
+                                              codec="libx264", macro_block_size=16)
+
+    def add(self, image: np.ndarray) -> None:
+        self.frames += 1
+        if self._writer is not None:
+            self._writer.append_data(image)
+        else:
+            from PIL import Image
+
+            self._images.append(Image.fromarray(image))
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+        elif self._images:
+            self._images[0].save(self.path, save_all=True, append_images=self._images[1:],
+                                 duration=1000 // self.fps, loop=0)
+
+
+class RLEpisodeRecorder:
+    """Episodes of a MiniGrid policy in a Rerun recording (``.rrd``).
+
+    Per episode ``k``, under ``episode_{k:03d}/`` on the time line ``step`` (the environment
+    step in the episode; ``env_step`` counts across episodes):
+
+    * ``env/frame`` - the whole grid as rendered (``render_mode="rgb_array"``, the agent's view
+      highlighted), after every step and at the start;
+    * ``agent/view`` - the agent's egocentric view as the model sees it, rendered;
+    * ``agent/action`` - the action taken at the step (its index, and its name as a text log
+      ``agent/action_name``), ``agent/value`` - the critic's V of the observation it acted on;
+    * ``env/reward`` and ``env/return`` - the step's reward and the return so far;
+    * GateL0RD: ``agent/gates_open`` - the number of gate units with Lambda_t > 0 at the step,
+      and ``agent/gates`` - Lambda_t of every unit, as a bar chart;
+    * ``outcome`` - the return and length, and ``seed``.
+
+    Args:
+        path: the ``.rrd`` file to write.
+        application_id: Rerun application id shown in the viewer.
+    """
+
+    def __init__(self, path: Path, application_id: str = "gatelord-rl") -> None:
+        os.environ.setdefault("RERUN_DISABLE_ANALYTICS", "1")
+        import rerun as rr
+
+        self._rr, self.path = rr, Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(application_id)
+        self.rec.save(str(self.path))
+        self._root, self._env_step = "episode_000", 0
+
+    def _time(self, step: int) -> None:
+        self.rec.set_time("step", sequence=step)
+        self.rec.set_time("env_step", sequence=self._env_step)
+
+    def start_episode(self, index: int, seed: int, env_id: str, frame: np.ndarray,
+                      view: np.ndarray) -> None:
+        """The first frame and view of episode ``index``."""
+        self._root = f"episode_{index:03d}"
+        self.rec.log(f"{self._root}/seed", self._rr.TextDocument(f"{env_id}, seed {seed}"),
+                     static=True)
+        self._time(0)
+        self._images(frame, view)
+
+    def _images(self, frame: np.ndarray, view: np.ndarray) -> None:
+        self.rec.log(f"{self._root}/env/frame", self._rr.Image(frame))
+        self.rec.log(f"{self._root}/agent/view", self._rr.Image(view))
+
+    def log_step(self, step: int, *, action: int, action_name: str, value: float,
+                 reward: float, total: float, gates: np.ndarray | None, frame: np.ndarray,
+                 view: np.ndarray) -> None:
+        """Step ``step`` (1, 2, ...): the action on the previous observation, its outcome."""
+        rr, root = self._rr, self._root
+        self._env_step += 1
+        self._time(step)
+        self.rec.log(f"{root}/agent/action", rr.Scalars(float(action)))
+        self.rec.log(f"{root}/agent/action_name", rr.TextLog(action_name))
+        self.rec.log(f"{root}/agent/value", rr.Scalars(value))
+        self.rec.log(f"{root}/env/reward", rr.Scalars(reward))
+        self.rec.log(f"{root}/env/return", rr.Scalars(total))
+        if gates is not None:
+            self.rec.log(f"{root}/agent/gates_open", rr.Scalars(float((gates > 0).sum())))
+            self.rec.log(f"{root}/agent/gates", rr.BarChart(gates.astype(np.float32)))
+        self._images(frame, view)
+
+    def end_episode(self, total: float, length: int) -> None:
+        """The outcome of the episode."""
+        self.rec.log(f"{self._root}/outcome", self._rr.TextDocument(
+            f"return {total:.3f} after {length} steps, success {total > 0}"), static=True)
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self.rec.flush()
+        self.rec.disconnect()
+
+
 @torch.no_grad()
-def record_episodes(policy: Path, path: Path, *, env_id: str | None = None, episodes: int = 3,
-                    seed: int = 1_000_000, argmax: bool = False, fps: int = 8,
-                    max_steps: int | None = None) -> dict:
-    """Writes ``episodes`` episodes of the policy as one animated GIF (full-grid renders).
+def record_episodes(policy: Path, path: Path | None = None, *, rerun: Path | None = None,
+                    env_id: str | None = None, episodes: int = 3, seed: int = 1_000_000,
+                    argmax: bool = False, fps: int = 8, max_steps: int | None = None) -> dict:
+    """Writes ``episodes`` episodes of the policy as a video and/or a Rerun recording.
+
+    Args:
+        policy: a training folder or its ``policy.pt``.
+        path: the video: an animated GIF (``.gif``) or an MP4 (``.mp4``, through imageio's
+            ffmpeg plugin, the ``video`` extra) of the full-grid renders; ``None``: none.
+        rerun: a Rerun recording (``.rrd``, :class:`RLEpisodeRecorder`); ``None``: none.
+        env_id: environment; ``None``: the one the policy was trained on.
+        episodes: number of episodes.
+        seed: episode k is seeded ``seed + k``; the action sampling is seeded ``seed``.
+        argmax: take the most likely action instead of sampling.
+        fps: frames per second of the video.
+        max_steps: time limit; ``None``: MiniGrid's own.
 
     Episode k is seeded ``seed + k`` and the actions are drawn as in :func:`evaluate_rl` with
     one environment (so the episodes match ``evaluate_rl(..., parallel=1)``).
 
     Returns:
-        ``{"path", "env_id", "frames", "returns", "lengths"}``.
+        ``{"path", "rerun", "env_id", "frames", "returns", "lengths"}`` (``frames``: images per
+        stream, the lengths plus one first image per episode).
     """
-    from PIL import Image
-
+    if path is None and rerun is None:
+        raise ValueError("record_episodes: give a video path, a Rerun path or both")
     data = read_policy(_policy_file(Path(policy)))
     model = model_from(data)
     env_id = env_id or data["config"]["env_id"]
+    video = _Video(Path(path), fps) if path is not None else None
     env = make_env(env_id, render_mode="rgb_array", max_steps=max_steps)
+    base = env.unwrapped
+    recorder = RLEpisodeRecorder(Path(rerun)) if rerun is not None else None
     gen = torch.Generator().manual_seed(seed)
-    images, returns, lengths = [], [], []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
-        memory, total, done = torch.zeros(1, model.memory_size), 0.0, False
-        images.append(env.render())
-        while not done:
-            logits, _, memory, _ = model(torch.as_tensor(obs[None]), memory)
-            action = (logits.argmax(1) if argmax
-                      else torch.multinomial(logits.exp(), 1, generator=gen)[:, 0])
-            obs, reward, term, trunc, _ = env.step(int(action[0]))
-            total += float(reward)
-            done = term or trunc
-            images.append(env.render())
-        returns.append(total)
-        lengths.append(len(images) - sum(lengths) - k - 1)
-    env.close()
-    frames = [Image.fromarray(image) for image in images]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
-    return {"path": str(path), "env_id": env_id, "frames": len(frames), "returns": returns,
-            "lengths": lengths}
+    returns, lengths, frames = [], [], 0
+
+    def images() -> tuple[np.ndarray, np.ndarray | None]:
+        frame = env.render()
+        if video is not None:
+            video.add(frame)
+        return frame, (base.get_pov_render(tile_size=32) if recorder is not None else None)
+
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            memory, total, length, done = torch.zeros(1, model.memory_size), 0.0, 0, False
+            frame, view = images()
+            frames += 1
+            if recorder is not None:
+                recorder.start_episode(k, seed + k, env_id, frame, view)
+            while not done:
+                logits, value, memory, gates = model(torch.as_tensor(obs[None]), memory)
+                action = (logits.argmax(1) if argmax
+                          else torch.multinomial(logits.exp(), 1, generator=gen)[:, 0])
+                obs, reward, term, trunc, _ = env.step(int(action[0]))
+                total += float(reward)
+                length += 1
+                done = term or trunc
+                frame, view = images()
+                frames += 1
+                if recorder is not None:
+                    recorder.log_step(length, action=int(action[0]),
+                                      action_name=base.actions(int(action[0])).name,
+                                      value=float(value[0]), reward=float(reward), total=total,
+                                      gates=None if gates is None else gates[0].numpy(),
+                                      frame=frame, view=view)
+            if recorder is not None:
+                recorder.end_episode(total, length)
+            returns.append(total)
+            lengths.append(length)
+    finally:
+        env.close()
+        if video is not None:
+            video.close()
+        if recorder is not None:
+            recorder.close()
+    return {"path": None if path is None else str(path),
+            "rerun": None if rerun is None else str(rerun), "env_id": env_id, "frames": frames,
+            "returns": returns, "lengths": lengths}

@@ -131,3 +131,62 @@ def test_learns_doorkey_5x5_from_scratch(tmp_path, cell):
 
 
 FRAMES_5X5 = 200_000
+
+
+def _read_rrd(path) -> dict[str, list]:
+    """Entity path -> its rows as (step, value) (value: the scalar, or None for other data)."""
+    import rerun.chunk as rc
+
+    entities: dict[str, list] = {}
+    for chunk in rc.RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        steps = (batch.column("step").to_pylist() if "step" in names
+                 else [None] * chunk.num_rows)
+        values = (batch.column("Scalars:scalars").to_pylist() if "Scalars:scalars" in names
+                  else [None] * chunk.num_rows)
+        entities.setdefault(chunk.entity_path, []).extend(
+            (step, None if value is None else value[0])
+            for step, value in zip(steps, values, strict=True))
+    return entities
+
+
+def test_episodes_as_mp4_and_rerun_recording(tmp_path, capsys):
+    import imageio.v2 as imageio
+
+    out = tmp_path / "gl"
+    train_rl(RLTrainJob(out=out, ppo=ppo_config(cell="gatelord", num_envs=2, frames=256)))
+    one = evaluate_rl(RLEvaluateJob(policy=out, episodes=2, parallel=1, max_steps=7))
+    rec = record_episodes(out, tmp_path / "ep.mp4", rerun=tmp_path / "ep.rrd", episodes=2,
+                          max_steps=7)
+    assert rec["returns"] == one["returns"] and rec["lengths"] == [7, 7]
+    assert rec["frames"] == 16  # 7 steps + the first frame, twice
+    with imageio.get_reader(tmp_path / "ep.mp4", format="FFMPEG") as reader:
+        assert reader.count_frames() == rec["frames"]
+        frame = reader.get_data(0)
+    assert frame.shape == (160, 160, 3)  # DoorKey-5x5 at MiniGrid's 32-pixel tiles
+    entities = _read_rrd(tmp_path / "ep.rrd")
+    for k, length in enumerate(rec["lengths"]):
+        root = f"/episode_{k:03d}"
+        assert [s for s, _ in entities[f"{root}/env/frame"]] == list(range(length + 1))
+        assert len(entities[f"{root}/agent/view"]) == length + 1
+        for name in ("agent/action", "agent/value", "env/reward", "env/return",
+                     "agent/gates_open", "agent/gates", "agent/action_name"):
+            assert [s for s, _ in entities[f"{root}/{name}"]] == list(range(1, length + 1))
+        assert all(0 <= a <= 6 for _, a in entities[f"{root}/agent/action"])
+        assert all(0 <= g <= 64 for _, g in entities[f"{root}/agent/gates_open"])
+        assert entities[f"{root}/env/return"][-1][1] == pytest.approx(rec["returns"][k])
+        assert f"{root}/outcome" in entities and f"{root}/seed" in entities
+    # an LSTM policy has no gates to log; a GIF through --video; a bad suffix is refused early
+    lstm = tmp_path / "lstm"
+    train_rl(RLTrainJob(out=lstm, ppo=ppo_config(cell="lstm", num_envs=2, frames=256)))
+    assert main(["rl", "evaluate", "--policy", str(lstm), "--episodes", "1", "--video",
+                 str(tmp_path / "v.gif"), "--rerun", str(tmp_path / "v.rrd"),
+                 "--video-episodes", "1"]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "v.gif").stat().st_size > 0
+    entities = _read_rrd(tmp_path / "v.rrd")
+    assert "/episode_000/env/frame" in entities and "/episode_000/agent/gates_open" not in entities
+    assert "/episode_001/env/frame" not in entities
+    assert main(["rl", "evaluate", "--policy", str(lstm), "--video", str(tmp_path / "v.avi")]) == 2
+    assert ".gif or an .mp4" in capsys.readouterr().err
