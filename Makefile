@@ -27,7 +27,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q torch==2.13.0 $(TORCH_PIP_ARGS)
-	$(VENV)/bin/pip install -q -e '.[dev,scale,fast]'
+	$(VENV)/bin/pip install -q -e '.[dev,scale,fast,video,bench]'
 	$(PY) -c "from world_models import fused_steps; print('fast-path loops:', fused_steps.backend())"
 	touch $(STAMP)
 
