@@ -11,8 +11,6 @@ the paper's experiments); the environment steps about twice as fast.
 
 from __future__ import annotations
 
-import types
-
 import gymnasium as gym
 import numpy as np
 
@@ -84,9 +82,15 @@ def fast_view(env) -> np.ndarray:
     return np.frombuffer(bytearray(codes), dtype=np.uint8).reshape(size, size, 3)
 
 
-def _gen_obs(self) -> dict:
-    """``MiniGridEnv.gen_obs`` with :func:`fast_view`."""
-    return {"image": fast_view(self), "direction": self.agent_dir, "mission": self.mission}
+class _FastGenObs:
+    """``MiniGridEnv.gen_obs`` with :func:`fast_view`, for one environment (picklable)."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def __call__(self) -> dict:
+        env = self.env
+        return {"image": fast_view(env), "direction": env.agent_dir, "mission": env.mission}
 
 
 def use_fast_view(env: gym.Env) -> bool:
@@ -102,7 +106,7 @@ def use_fast_view(env: gym.Env) -> bool:
     if not isinstance(base, MiniGridEnv) or kind.gen_obs is not MiniGridEnv.gen_obs or (
             kind.gen_obs_grid is not MiniGridEnv.gen_obs_grid):
         return False
-    base.gen_obs = types.MethodType(_gen_obs, base)
+    base.gen_obs = _FastGenObs(base)
     return True
 
 

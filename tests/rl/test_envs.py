@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -81,6 +83,9 @@ def test_make_env_uses_the_fast_view_and_keeps_the_observations():
         assert (ra, ta, ua) == (rb, tb, ub)
         if ta or ua:
             (a, _), (b, _) = fast.reset(), stock.reset()
+    copied = pickle.loads(pickle.dumps(fast))  # the patched environment still pickles
+    assert copied.unwrapped.gen_obs.env is copied.unwrapped
+    np.testing.assert_array_equal(copied.step(2)[0], fast.step(2)[0])
     vec = make_vector_env("MiniGrid-DoorKey-5x5-v0", 2)
     assert all("gen_obs" in vars(env.unwrapped) for env in vec.envs)
     vec.close()
