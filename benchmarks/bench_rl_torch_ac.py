@@ -329,12 +329,12 @@ def main() -> None:
     torch.set_num_threads(1)
     pin_cores(args.cores)
     cfg = PPOConfig(env_id=args.env, max_steps=args.max_steps)
+    if torch_ac is None and args.crosscheck:
+        sys.exit("--crosscheck needs torch-ac: pip install -e '.[bench]'")
     if torch_ac is None:
         print("torch-ac is not installed (pip install -e '.[bench]'): timing our loops only")
     with reaped_children():
         if args.crosscheck:
-            if torch_ac is None:
-                sys.exit("--crosscheck needs torch-ac")
             check = dataclasses.replace(
                 cfg, cell=args.crosscheck_cell, bootstrap_truncation=args.bootstrap_truncation)
             if check.cell == "gatelord":  # torch-ac has no L0 term; noise is drawn differently
