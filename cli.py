@@ -22,6 +22,7 @@ from core.locks import FolderLocked
 from core.worlds import get_world, planning_world_names, world_names
 from jobs.argtypes import count as _count
 from jobs.argtypes import names as _names
+from jobs.argtypes import positive_float as _positive_float
 from jobs.argtypes import positive_int as _positive_int
 
 logger = logging.getLogger("gatelord")
@@ -1224,6 +1225,11 @@ def _add_rl_parser(sub: Any) -> None:
     t.add_argument("--out", type=Path, required=True, help="output folder (policy.pt, log.json)")
     t.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     t.add_argument("--envs", type=_positive_int, default=None, help="parallel envs (16)")
+    t.add_argument("--adam-eps", type=_positive_float, default=None,
+                   help="Adam's epsilon (default 1e-4, supplement B.6; torch-ac and "
+                        "rl-starter-files use 1e-8)")
+    t.add_argument("--max-grad-norm", type=_positive_float, default=None,
+                   help="gradient-norm clip (default 0.1, supplement B.6)")
     t.add_argument("--checkpoint-every", type=_positive_int, default=10,
                    help="updates between checkpoints")
     t.set_defaults(func=cmd_rl_train)
@@ -1255,7 +1261,8 @@ def cmd_rl_train(args: argparse.Namespace) -> int:
 
     _set_threads(1)
     config = ppo_config(env_id=args.env, cell=args.cell, frames=args.frames, seed=args.seed,
-                        lr=args.lr, num_envs=args.envs)
+                        lr=args.lr, num_envs=args.envs, adam_eps=args.adam_eps,
+                        max_grad_norm=args.max_grad_norm)
     bar = _progress_bar(config.frames, f"rl {config.cell} {config.env_id}", unit="frame")
 
     def on_update(row: dict) -> None:

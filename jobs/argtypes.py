@@ -24,6 +24,17 @@ def positive_int(text: str) -> int:
     return _integer(text, 1, "a positive integer")
 
 
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
+    return value
+
+
 def count(text: str) -> int:
     """An integer >= 0."""
     return _integer(text, 0, "an integer >= 0")

@@ -190,3 +190,18 @@ def test_episodes_as_mp4_and_rerun_recording(tmp_path, capsys):
     assert "/episode_001/env/frame" not in entities
     assert main(["rl", "evaluate", "--policy", str(lstm), "--video", str(tmp_path / "v.avi")]) == 2
     assert ".gif or an .mp4" in capsys.readouterr().err
+
+
+def test_adam_eps_and_grad_clip_flags_reach_the_run(tmp_path):
+    out = tmp_path / "run"
+    assert _train(out, "--frames", "512", "--cell", "lstm", "--adam-eps", "1e-8",
+                  "--max-grad-norm", "0.5") == 0
+    config = json.loads((out / "log.json").read_text())["config"]
+    assert config["adam_eps"] == 1e-8 and config["max_grad_norm"] == 0.5
+
+
+@pytest.mark.parametrize("value", ["0", "-1e-8", "inf", "abc"])
+def test_a_non_positive_adam_eps_is_refused(tmp_path, capsys, value):
+    with pytest.raises(SystemExit):
+        _train(tmp_path / "run", f"--adam-eps={value}")
+    assert "expected a positive number" in capsys.readouterr().err
