@@ -559,6 +559,11 @@ def _add_plan_parser(sub: Any) -> None:
     )
     _add_ensemble_cost_options(p)
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--sim-workers", type=_positive_int, default=None,
+        help="--model oracle on fetch: threads of the MuJoCo rollouts (default min(2, CPUs)); "
+        "the results are bit-identical for any number",
+    )  # fmt: skip
     p.set_defaults(func=cmd_plan)
 
 
@@ -584,6 +589,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         seed=args.seed, population=args.population, horizon=args.horizon,
         iterations=args.iterations, elites=args.elites, label=args.label, json=args.json,
         rerun=args.rerun, ensemble_cost=args.ensemble_cost, kappa=args.kappa,
+        sim_workers=args.sim_workers,
     )  # fmt: skip
     bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
     wins = [0, 0]

@@ -20,6 +20,10 @@ leaves one substep behind, and a forward pass overwrites them. The env's ``get_s
 actions [N, 4])`` / ``observe(state) -> [N, 11]`` protocol of the torch simulators on them
 (``gatelord diagnose`` replays plans with it).
 
+:meth:`FetchSimulator.rollout` spreads the candidates over ``workers`` threads (default
+:func:`default_workers`): ``mj_step`` releases the GIL, each worker has its own ``MjData``, and
+the candidates go in contiguous blocks, so the result is bit-identical for any worker count.
+
 Symbols: N = candidate action sequences, H = horizon.
 """
 
@@ -28,7 +32,9 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import weakref
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
 from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the renderer
@@ -49,6 +55,30 @@ GRIPPER_ROTATION = (1.0, 0.0, 1.0, 0.0)  # fixed quaternion delta, as _set_actio
 SUCCESS_DISTANCE = 0.05
 OBS_BOUND = 10.0  # metres; far beyond the table (the object cannot get that far in an episode)
 OBS_PARTS = {"gripper": (0, 3), "object": (3, 6), "relative": (6, 9), "fingers": (9, 11)}
+MAX_DEFAULT_WORKERS = 2
+
+
+def default_workers() -> int:
+    """Rollout threads of a :class:`FetchSimulator` by default: ``min(2, usable CPUs)``.
+
+    Two threads roll out nearly twice as fast as one where two cores are free, and cost next to
+    nothing where they are not (the threads wait in ``mj_step``, not on each other); pass
+    ``workers`` explicitly for more, or 1 for no threads. The results do not depend on it.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_DEFAULT_WORKERS, cpus))
+
+
+def check_workers(workers: int | None) -> int:
+    """``workers`` as a positive int (None: :func:`default_workers`); ValueError otherwise."""
+    if workers is None:
+        return default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return int(workers)
 
 
 class FetchIds(NamedTuple):
@@ -223,17 +253,46 @@ class FetchSimulator:
     A state is a ``mujoco.MjData`` (:meth:`FetchPickAndPlacePOEnv.get_state`); :meth:`step`
     and :meth:`observe` are the batched simulator protocol of the torch simulators (a batch is
     a sequence of ``MjData``), :meth:`rollout` the fast path of the oracle (numpy, many
-    candidates from one state).
+    candidates from one state), spread over ``workers`` threads.
+
+    The threads (``workers - 1`` in a ``ThreadPoolExecutor``; the calling thread takes the
+    first block) start at the first rollout of two or more candidates and stop at
+    :meth:`close`, on leaving a ``with`` block, or when the simulator is garbage-collected.
 
     Args:
         model: the env's ``MjModel`` (shared, read-only).
+        workers: rollout threads, one ``MjData`` each (None: :func:`default_workers`; 1: no
+            threads). The results are bit-identical for every value.
     """
 
-    def __init__(self, model: mujoco.MjModel):
+    def __init__(self, model: mujoco.MjModel, workers: int | None = None):
         self.model = model
         self.ids = FetchIds.of(model)
-        self._scratch = mujoco.MjData(model)
+        self.workers = check_workers(workers)
+        self._datas = [mujoco.MjData(model) for _ in range(self.workers)]
+        self._pool: ThreadPoolExecutor | None = None
+        self._finalizer: weakref.finalize | None = None
         self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+
+    def _executor(self) -> ThreadPoolExecutor:
+        """The worker threads (started on first use, stopped with the simulator)."""
+        if self._pool is None:
+            pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="fetch-sim")
+            self._pool = pool
+            self._finalizer = weakref.finalize(self, pool.shutdown, wait=True)
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the worker threads (idempotent; a later rollout starts them again)."""
+        if self._finalizer is not None:
+            self._finalizer()
+        self._pool = self._finalizer = None
+
+    def __enter__(self) -> FetchSimulator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def snapshot(self, data: mujoco.MjData) -> mujoco.MjData:
         """An exact copy of ``data`` (:func:`copy_data`)."""
@@ -283,6 +342,11 @@ class FetchSimulator:
         Every candidate starts from ``state``, which is left unchanged. With ``return_states``
         the result is ``(obs, states)``, ``states [N, H, 25]`` the :func:`full_state` after each
         step (``info["state"]`` of the env); the observations are the same either way.
+
+        The N candidates are split into ``min(workers, N)`` contiguous blocks, one per worker
+        thread and ``MjData``; every candidate runs the same steps as with one worker, so the
+        result is bit-identical to the serial rollout. One rollout at a time per simulator
+        (the workers' ``MjData`` are its own).
         """
         actions = np.asarray(actions)
         if actions.ndim != 3 or actions.shape[-1] != ACT_DIM:
@@ -292,15 +356,44 @@ class FetchSimulator:
         n, h = actions.shape[:2]
         out = np.empty((n, h, OBS_DIM))
         states = np.empty((n, h, STATE_DIM)) if return_states else None
-        d, m, ids = self._scratch, self.model, self.ids
-        for i in range(n):
-            mujoco.mj_copyData(d, m, state)
-            for t in range(h):
-                step(m, d, ids, actions[i, t])
-                observe(d, ids, out[i, t])
-                if states is not None:
-                    full_state(m, d, ids, states[i, t])
+        blocks = max(1, min(self.workers, n))
+        bounds = [k * n // blocks for k in range(blocks + 1)]
+        m, ids, datas, args = self.model, self.ids, self._datas, (state, actions, out, states)
+        futures = [
+            self._executor().submit(_rollout_block, m, ids, datas[k], *bounds[k : k + 2], *args)
+            for k in range(1, blocks)
+        ]
+        try:
+            _rollout_block(m, ids, datas[0], 0, bounds[1], *args)
+        finally:  # never return (or raise) while a worker still writes into its MjData
+            wait(futures)
+        for future in futures:
+            future.result()
         return (out, states) if return_states else out
+
+
+def _rollout_block(
+    m: mujoco.MjModel,
+    ids: FetchIds,
+    d: mujoco.MjData,
+    start: int,
+    stop: int,
+    state: mujoco.MjData,
+    actions: np.ndarray,
+    out: np.ndarray,
+    states: np.ndarray | None,
+) -> None:
+    """Candidates ``start .. stop - 1`` of :meth:`FetchSimulator.rollout` on the worker's ``d``.
+
+    A module function, so that no work item keeps the simulator (and its pool) alive.
+    """
+    for i in range(start, stop):
+        mujoco.mj_copyData(d, m, state)
+        for t in range(actions.shape[1]):
+            step(m, d, ids, actions[i, t])
+            observe(d, ids, out[i, t])
+            if states is not None:
+                full_state(m, d, ids, states[i, t])
 
 
 class FetchRollout(NamedTuple):
@@ -321,18 +414,27 @@ class FetchOracle:
     """Ground-truth world model of a live ``FetchPickAndPlacePO-v0`` env.
 
     ``observe`` snapshots the env's MuJoCo data (the history is not needed); ``rollout``
-    simulates every candidate from that snapshot.
+    simulates every candidate from that snapshot (:meth:`FetchSimulator.rollout`).
+
+    Args:
+        env: a ``FetchPickAndPlacePO-v0`` env (wrappers allowed).
+        workers: rollout threads of its :class:`FetchSimulator` (None: :func:`default_workers`);
+            the predictions are bit-identical for every value.
     """
 
     model_type = "oracle"
 
-    def __init__(self, env: gym.Env):
+    def __init__(self, env: gym.Env, workers: int | None = None):
         base = env.unwrapped
         if not isinstance(base, FetchPickAndPlacePOEnv):
             raise TypeError(f"FetchOracle needs FetchPickAndPlacePO-v0, got {type(base).__name__}")
         self._env = base
-        self.sim = FetchSimulator(base.mj_model)
+        self.sim = FetchSimulator(base.mj_model, workers=workers)
         self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+
+    def close(self) -> None:
+        """Stop the simulator's worker threads (:meth:`FetchSimulator.close`)."""
+        self.sim.close()
 
     def observe(self, obs_hist: torch.Tensor, act_hist: torch.Tensor) -> mujoco.MjData:
         """A copy of the env's current MuJoCo data."""
@@ -414,9 +516,9 @@ class FetchPickAndPlacePOEnv(gym.Env):
         """``[3]`` the episode's goal position (metres)."""
         return self._inner.goal.copy()
 
-    def oracle(self) -> FetchOracle:
-        """The ground-truth world model of this env."""
-        return FetchOracle(self)
+    def oracle(self, workers: int | None = None) -> FetchOracle:
+        """The ground-truth world model of this env, rolling out on ``workers`` threads."""
+        return FetchOracle(self, workers=workers)
 
     def get_state(self) -> mujoco.MjData:
         """The full simulator state now: an exact copy of the MuJoCo data (``mj_copyData``).

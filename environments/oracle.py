@@ -97,13 +97,26 @@ class OracleModel:
         return RRCState(o[:, :2].clone(), robot, torch.zeros(1, dtype=torch.bool))
 
 
-def make_oracle(env: gym.Env):
+def make_oracle(env: gym.Env, workers: int | None = None):
     """The ground-truth world model of ``env``.
 
     That is the env's own ``oracle()`` (MuJoCo worlds such as Fetch) or an
     :class:`OracleModel` on its batched torch simulator (RRC, Shepherd).
+
+    Args:
+        env: the env (wrappers allowed).
+        workers: rollout threads of a MuJoCo oracle (``oracle(workers=...)``; None: its
+            default). The torch simulators are batched and take no threads.
+
+    Raises:
+        ValueError: ``workers`` given for an env without a MuJoCo oracle.
     """
     base = env.unwrapped
     if hasattr(base, "oracle"):
-        return base.oracle()
+        return base.oracle() if workers is None else base.oracle(workers=workers)
+    if workers is not None:
+        raise ValueError(
+            f"simulator workers apply to MuJoCo oracles (fetch); {type(base).__name__} "
+            "rolls out as one torch batch"
+        )
     return OracleModel(env)

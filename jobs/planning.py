@@ -30,8 +30,12 @@ MODEL_KEYWORDS = ("oracle", "random")
 PLANNER_CHOICES = tuple(sorted(OPTIMIZERS))
 
 
-def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]]:
+def load_planning_model(
+    spec: str, task: Task, env, sim_workers: int | None = None
+) -> tuple[Any, dict[str, Any]]:
     """The model for ``spec``: ``oracle``, ``random`` or a checkpoint path.
+
+    ``sim_workers`` goes to a MuJoCo oracle (:func:`environments.oracle.make_oracle`).
 
     Returns:
         (model implementing the rollout protocol, description dict for the results). An
@@ -39,7 +43,8 @@ def load_planning_model(spec: str, task: Task, env) -> tuple[Any, dict[str, Any]
         "member_seeds": [...]}``.
     """
     if spec in MODEL_KEYWORDS:
-        return make_oracle(env), {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
+        oracle = make_oracle(env, workers=sim_workers)
+        return oracle, {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
     path = Path(spec)
     if not path.exists():
         raise ValueError(
@@ -158,6 +163,7 @@ def plan_task(
     label: str | None = None,
     ensemble_cost: str = "mean",
     kappa: float = 1.0,
+    sim_workers: int | None = None,
 ) -> dict[str, Any]:
     """Plan ``episodes`` episodes of a task and return the results dict.
 
@@ -180,6 +186,8 @@ def plan_task(
             (``planner.member_cost``: ``mean``, ``pessimistic``, ``fixed``); recorded in the
             results' ``ensemble`` entry.
         kappa: the std weight of ``pessimistic``.
+        sim_workers: rollout threads of the MuJoCo oracle (``fetch`` with ``oracle``; None: its
+            default); the results are bit-identical for every value.
 
     Raises:
         ValueError: bad settings, before any episode runs.
@@ -193,6 +201,8 @@ def plan_task(
     if horizon < 2:
         raise ValueError(f"horizon must be >= 2, got {horizon}")
     check_ensemble_cost(ensemble_cost, kappa)
+    if sim_workers is not None and model_spec != "oracle":
+        raise ValueError(f"sim_workers applies to the oracle, not to model {model_spec!r}")
     if model_spec == "random":
         planner = "random"
     overrides = {} if planner == "random" else planner_overrides(
@@ -200,7 +210,7 @@ def plan_task(
     )
     env = task.make_env(planning=True)
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
-    model, model_info = load_planning_model(model_spec, task, env)
+    model, model_info = load_planning_model(model_spec, task, env, sim_workers)
     seeds = [seed * 1000 + i for i in range(episodes)]
     recorder = None
     if rerun is not None:
@@ -267,6 +277,7 @@ class PlanJob:
         rerun: write a Rerun recording of every episode to this ``.rrd`` file.
         ensemble_cost: for an ensemble file: ``mean``, ``pessimistic`` or ``fixed``.
         kappa: the std weight of ``pessimistic``.
+        sim_workers: rollout threads of the MuJoCo oracle (None: its default).
     """
 
     task: str
@@ -283,6 +294,7 @@ class PlanJob:
     rerun: str | Path | None = None
     ensemble_cost: str = "mean"
     kappa: float = 1.0
+    sim_workers: int | None = None
 
 
 def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[str, Any]:
@@ -296,7 +308,7 @@ def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[
         job.task, str(job.model), planner=job.planner, episodes=job.episodes, seed=job.seed,
         population=job.population, horizon=job.horizon, iterations=job.iterations,
         elites=job.elites, rerun=job.rerun, on_episode=on_episode, label=job.label,
-        ensemble_cost=job.ensemble_cost, kappa=job.kappa,
+        ensemble_cost=job.ensemble_cost, kappa=job.kappa, sim_workers=job.sim_workers,
     )  # fmt: skip
     if job.json:
         logger.info("results written to %s", files.write_json(job.json, results))
