@@ -1,15 +1,25 @@
-"""Fetch ground-truth speed: ``env.step`` vs the oracle's stripped step, 1 thread, one process.
+"""Fetch ground-truth speed: ``env.step`` vs the oracle's stripped step, and its rollout threads.
 
 The oracle (``environments.fetch.FetchSimulator``) restores a copy of the MuJoCo data with
 ``mujoco.mj_copyData``, sets ctrl and mocap as gymnasium-robotics' ``_set_action`` does and
 runs ``mj_step`` x 20; it skips the env's observation dict, info and reward. Both are timed on
-the same random actions (CPU time, so a busy neighbour on the shared cores does not count);
-also printed: one iCEM planning step at the task's budget (40 x 3 iterations, horizon 30).
+the same random actions with one worker (CPU time, so a busy neighbour on the shared cores does
+not count); also printed: one iCEM planning step at the task's budget (40 x 3 iterations,
+horizon 30) on the serial oracle.
 
-Usage: python benchmarks/bench_fetch_sim.py [--steps 2000] [--plan-steps 3]
+Threads: the same iCEM MPC steps (one episode, seed 1) planned by two identically seeded
+optimizers, on a serial oracle and on one with ``--workers`` rollout threads, in this one process
+and in wall-clock time (CPU time adds the threads up and hides the gain); the order of the two
+alternates from step to step. Printed: the median ms of each, their ratio (serial / threaded),
+the threaded runs' CPU / wall time (the parallelism the OS granted them), the load average
+before and after, and that both planned the same actions bit for bit.
+
+Usage: python benchmarks/bench_fetch_sim.py [--steps 2000] [--plan-steps 3] [--workers 2]
+    [--ratio-steps 3]
 """
 
 import argparse
+import os
 import time
 
 import gymnasium as gym
@@ -17,7 +27,7 @@ import numpy as np
 import torch
 
 import environments  # noqa: F401
-from environments.fetch import FetchSimulator
+from environments.fetch import FetchSimulator, default_workers
 from planner import make_optimizer
 from tasks import get_task
 
@@ -26,6 +36,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--plan-steps", type=int, default=3)
+    p.add_argument("--workers", type=int, default=max(2, default_workers()))
+    p.add_argument("--ratio-steps", type=int, default=3)
     args = p.parse_args()
     torch.set_num_threads(1)
     clock = time.process_time
@@ -38,7 +50,7 @@ def main() -> None:
             env.reset(seed=i)
         env.step(a)
     env_rate = args.steps / (clock() - start)
-    sim = FetchSimulator(env.unwrapped.mj_model)
+    sim = FetchSimulator(env.unwrapped.mj_model, workers=1)
     state = sim.snapshot(env.unwrapped.mj_data)
     seqs = actions.reshape(-1, 50, 4)
     start = clock()
@@ -52,20 +64,63 @@ def main() -> None:
     task = get_task("fetch")
     obs, info = env.reset(seed=1)
     bound = task.for_episode(info)
-    oracle = env.unwrapped.oracle()
-    opt = make_optimizer(
+    oracle, opt = env.unwrapped.oracle(workers=1), icem(task)
+    times = []
+    for _ in range(args.plan_steps):
+        start = clock()
+        result = plan_step(oracle, opt, bound)
+        times.append(clock() - start)
+        env.step(result.action.numpy())
+    print(f"iCEM step (40 x 3, H 30) on the oracle: {1e3 * np.median(times):.0f} ms")
+    threads(env, task, args.workers, args.ratio_steps)
+
+
+def icem(task):
+    """iCEM at the task's budget, seeded with 0."""
+    return make_optimizer(
         "icem", horizon=task.horizon, action_low=torch.full((4,), -1.0),
         action_high=torch.ones(4), generator=torch.Generator().manual_seed(0),
         **task.planner_defaults,
     )  # fmt: skip
-    times = []
-    for _ in range(args.plan_steps):
-        start = clock()
-        state = oracle.observe(None, None)
-        result = opt.plan(lambda s, st=state: bound.cost(oracle.rollout(None, s, st).obs))
-        times.append(clock() - start)
-        env.step(result.action.numpy())
-    print(f"iCEM step (40 x 3, H 30) on the oracle: {1e3 * np.median(times):.0f} ms")
+
+
+def plan_step(oracle, opt, bound):
+    """One MPC planning step from the env's present (iCEM's ``PlanResult``)."""
+    state = oracle.observe(None, None)
+    return opt.plan(lambda s, st=state: bound.cost(oracle.rollout(None, s, st).obs))
+
+
+def threads(env, task, workers: int, steps: int) -> None:
+    """Serial vs threaded oracle on the same MPC steps, wall clock (see the module docstring)."""
+    load = os.getloadavg()
+    obs, info = env.reset(seed=1)
+    bound = task.for_episode(info)
+    serial = (env.unwrapped.oracle(workers=1), icem(task))
+    threaded = (env.unwrapped.oracle(workers=workers), icem(task))
+    wall = {id(serial): [], id(threaded): []}
+    cpu = []
+    same = True
+    for t in range(steps):
+        results = {}
+        for pair in (serial, threaded) if t % 2 == 0 else (threaded, serial):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            results[id(pair)] = plan_step(*pair, bound)
+            wall[id(pair)].append(time.perf_counter() - start)
+            if pair is threaded:
+                cpu.append((time.process_time() - start_cpu) / wall[id(pair)][-1])
+        a, b = results[id(serial)], results[id(threaded)]
+        same &= torch.equal(a.action, b.action) and torch.equal(a.best_seq, b.best_seq)
+        env.step(a.action.numpy())
+    threaded[0].close()
+    ms_serial, ms_threaded = (1e3 * np.median(wall[id(p)]) for p in (serial, threaded))
+    print(
+        f"iCEM step wall clock, {steps} MPC steps: serial {ms_serial:.0f} ms, {workers} workers "
+        f"{ms_threaded:.0f} ms, serial / threaded = {ms_serial / ms_threaded:.2f}x"
+    )
+    print(
+        f"  threaded CPU / wall {np.median(cpu):.2f}; identical plans: {same}; load average "
+        f"before {load[0]:.2f}, after {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)"
+    )
 
 
 if __name__ == "__main__":
