@@ -11,8 +11,9 @@ Threads: the same iCEM MPC steps (one episode, seed 1) planned by two identicall
 optimizers, on a serial oracle and on one with ``--workers`` rollout threads, in this one process
 and in wall-clock time (CPU time adds the threads up and hides the gain); the order of the two
 alternates from step to step. Printed: the median ms of each, their ratio (serial / threaded),
-the threaded runs' CPU / wall time (the parallelism the OS granted them), the load average
-before and after, and that both planned the same actions bit for bit.
+each one's CPU / wall time (the cores the OS granted it), their total CPU times' ratio (the
+threads' overhead: 1 = none), the load average before and after, and that both planned the same
+actions bit for bit.
 
 Usage: python benchmarks/bench_fetch_sim.py [--steps 2000] [--plan-steps 3] [--workers 2]
     [--ratio-steps 3]
@@ -98,7 +99,7 @@ def threads(env, task, workers: int, steps: int) -> None:
     serial = (env.unwrapped.oracle(workers=1), icem(task))
     threaded = (env.unwrapped.oracle(workers=workers), icem(task))
     wall = {id(serial): [], id(threaded): []}
-    cpu = []
+    cpu = {id(serial): [], id(threaded): []}
     same = True
     for t in range(steps):
         results = {}
@@ -106,20 +107,25 @@ def threads(env, task, workers: int, steps: int) -> None:
             start, start_cpu = time.perf_counter(), time.process_time()
             results[id(pair)] = plan_step(*pair, bound)
             wall[id(pair)].append(time.perf_counter() - start)
-            if pair is threaded:
-                cpu.append((time.process_time() - start_cpu) / wall[id(pair)][-1])
+            cpu[id(pair)].append(time.process_time() - start_cpu)
         a, b = results[id(serial)], results[id(threaded)]
         same &= torch.equal(a.action, b.action) and torch.equal(a.best_seq, b.best_seq)
         env.step(a.action.numpy())
     threaded[0].close()
     ms_serial, ms_threaded = (1e3 * np.median(wall[id(p)]) for p in (serial, threaded))
+    share = [np.median(np.divide(cpu[id(p)], wall[id(p)])) for p in (serial, threaded)]
+    work = np.sum(cpu[id(serial)]) / np.sum(cpu[id(threaded)])
     print(
         f"iCEM step wall clock, {steps} MPC steps: serial {ms_serial:.0f} ms, {workers} workers "
         f"{ms_threaded:.0f} ms, serial / threaded = {ms_serial / ms_threaded:.2f}x"
     )
     print(
-        f"  threaded CPU / wall {np.median(cpu):.2f}; identical plans: {same}; load average "
-        f"before {load[0]:.2f}, after {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)"
+        f"  CPU / wall: serial {share[0]:.2f}, threaded {share[1]:.2f} (the cores the OS granted); "
+        f"CPU time serial / threaded {work:.2f}"
+    )
+    print(
+        f"  identical plans: {same}; load average before {load[0]:.2f}, after "
+        f"{os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)"
     )
 
 
