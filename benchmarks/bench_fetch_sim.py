@@ -5,7 +5,8 @@ The oracle (``environments.fetch.FetchSimulator``) restores a copy of the MuJoCo
 runs ``mj_step`` x 20; it skips the env's observation dict, info and reward. Both are timed on
 the same random actions with one worker (CPU time, so a busy neighbour on the shared cores does
 not count); also printed: one iCEM planning step at the task's budget (40 x 3 iterations,
-horizon 30) on the serial oracle.
+horizon 30) on the serial oracle, and whether ``mj_step`` releases the GIL (the main thread
+runs on during a long ``mj_step`` call in another thread).
 
 Threads: the same iCEM MPC steps (one episode, seed 1) planned by two identically seeded
 optimizers, on a serial oracle and on one with ``--workers`` rollout threads, in this one process
@@ -21,9 +22,11 @@ Usage: python benchmarks/bench_fetch_sim.py [--steps 2000] [--plan-steps 3] [--w
 
 import argparse
 import os
+import threading
 import time
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 
@@ -73,6 +76,7 @@ def main() -> None:
         times.append(clock() - start)
         env.step(result.action.numpy())
     print(f"iCEM step (40 x 3, H 30) on the oracle: {1e3 * np.median(times):.0f} ms")
+    gil_check(sim, state)
     threads(env, task, args.workers, args.ratio_steps)
 
 
@@ -89,6 +93,31 @@ def plan_step(oracle, opt, bound):
     """One MPC planning step from the env's present (iCEM's ``PlanResult``)."""
     state = oracle.observe(None, None)
     return opt.plan(lambda s, st=state: bound.cost(oracle.rollout(None, s, st).obs))
+
+
+def gil_check(sim: FetchSimulator, state, substeps: int = 2000) -> None:
+    """Whether ``mj_step`` releases the GIL: this thread's longest pause during one long call."""
+    data = sim.snapshot(state)
+    done = threading.Event()
+    took = []
+
+    def call():
+        start = time.perf_counter()
+        mujoco.mj_step(sim.model, data, nstep=substeps)
+        took.append(time.perf_counter() - start)
+        done.set()
+
+    worker = threading.Thread(target=call)
+    last, pause, loops = time.perf_counter(), 0.0, 0
+    worker.start()
+    while not done.is_set():
+        now = time.perf_counter()
+        pause, last, loops = max(pause, now - last), now, loops + 1
+    worker.join()
+    print(
+        f"GIL: one mj_step(nstep={substeps}) call of {1e3 * took[0]:.0f} ms in a thread; "
+        f"meanwhile this thread looped {loops} times, longest pause {1e3 * pause:.0f} ms"
+    )
 
 
 def threads(env, task, workers: int, steps: int) -> None:
