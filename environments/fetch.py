@@ -271,14 +271,21 @@ class FetchSimulator:
         self.workers = check_workers(workers)
         self._datas = [mujoco.MjData(model) for _ in range(self.workers)]
         self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = -1
         self._finalizer: weakref.finalize | None = None
         self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
 
     def _executor(self) -> ThreadPoolExecutor:
-        """The worker threads (started on first use, stopped with the simulator)."""
+        """The worker threads (started on first use, stopped with the simulator).
+
+        A forked child has none of its parent's threads: it starts a pool of its own.
+        """
+        if self._pool is not None and self._pool_pid != os.getpid():
+            self._finalizer.detach()
+            self._pool = self._finalizer = None
         if self._pool is None:
             pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="fetch-sim")
-            self._pool = pool
+            self._pool, self._pool_pid = pool, os.getpid()
             self._finalizer = weakref.finalize(self, pool.shutdown, wait=True)
         return self._pool
 

@@ -166,3 +166,28 @@ def test_plan_job_passes_sim_workers_to_the_oracle():
                   iterations=1, elites=2, sim_workers=3)  # fmt: skip
     plan(job, on_episode=lambda record: seen.append({t.name for t in _sim_threads()}))
     assert len(seen[0]) == 2  # the oracle's pool: 3 workers, the caller one of them
+
+
+def test_a_forked_child_starts_its_own_pool(env):
+    """The parent's pool threads do not exist after ``fork``: the child's rollout must not wait
+    for them."""
+    import os
+    import time
+
+    state = _mid_episode_state(env, seed=5)
+    actions = np.random.default_rng(5).uniform(-1, 1, (4, 3, 4))
+    sim = FetchSimulator(env.unwrapped.mj_model, workers=2)
+    expected = sim.rollout(state, actions)  # the parent's pool is running now
+    pid = os.fork()
+    if pid == 0:  # the child: exit code 0 if its threaded rollout is the parent's
+        ok = np.array_equal(sim.rollout(state, actions), expected)
+        os._exit(0 if ok else 1)
+    deadline = time.monotonic() + 60
+    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if done[0] == 0:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's rollout hung")
+    assert os.waitstatus_to_exitcode(done[1]) == 0
+    sim.close()
