@@ -61,9 +61,10 @@ MAX_DEFAULT_WORKERS = 2
 def default_workers() -> int:
     """Rollout threads of a :class:`FetchSimulator` by default: ``min(2, usable CPUs)``.
 
-    Two threads roll out nearly twice as fast as one where two cores are free, and cost next to
-    nothing where they are not (the threads wait in ``mj_step``, not on each other); pass
-    ``workers`` explicitly for more, or 1 for no threads. The results do not depend on it.
+    The threads hold the GIL only for the few numpy lines around each ``mj_step``, so two of
+    them approach twice the speed of one where two cores are free, and add no CPU time where
+    the cores are busy; pass ``workers`` for more, or 1 for no threads. The results do not
+    depend on it.
     """
     try:
         cpus = len(os.sched_getaffinity(0))
