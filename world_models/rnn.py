@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-_POOL_KEYS, _POOL_PER_KEY = 4, 2
+_POOL_KEYS, _POOL_PER_KEY = 6, 2  # shapes kept (an MPC step with recording uses 5), per shape
 
 
 def feed_mode(own: Tensor | bool | None, obs: Tensor) -> tuple[str, Tensor | None, Tensor]:
@@ -40,7 +40,9 @@ class WorkspacePool:
     """Free workspaces of a core's fast path by call shape.
 
     A workspace in use belongs to its forward until its backward has run; copies and pickles of
-    a model start with an empty pool.
+    a model start with an empty pool. At most ``_POOL_KEYS`` shapes are kept: a new shape evicts
+    the least recently returned one (an MPC step rolls out a few fixed population sizes and
+    filters a history that grows by one step, so the rollout shapes stay).
     """
 
     def __init__(self) -> None:
@@ -71,9 +73,12 @@ class WorkspacePool:
     def give(self, key: tuple, ws) -> None:
         """Returns ``ws`` (made for ``key``) to the pool."""
         with self._lock:
-            if key not in self._free and len(self._free) >= _POOL_KEYS:
-                self._free.clear()  # many shapes (evaluation batches, say): start over
-            free = self._free.setdefault(key, [])
+            free = self._free.pop(key, None)
+            if free is None:
+                free = []
+                if len(self._free) >= _POOL_KEYS:  # evict the least recently returned shape
+                    del self._free[next(iter(self._free))]
+            self._free[key] = free  # last in order: the most recently returned
             if len(free) < _POOL_PER_KEY:
                 free.append(ws)
 
