@@ -27,7 +27,12 @@ layout in one place. Two things differ from calling ``colorednoise`` directly:
 Randomness comes only from the passed ``torch.Generator``: one 63-bit seed is drawn from it per
 call and seeds a fresh ``numpy.random.Generator`` for ``colorednoise``.
 
-Backends: ``"colorednoise"`` (default) calls the library on the CPU in float64.
+Backends: ``"colorednoise"`` (default) gives the library's numbers on the CPU in float64. It does
+not call the library but :func:`_powerlaw_fast`, the same computation with the per-call set-up
+cached per ``(beta, horizon)`` and the two Gaussian draws made as one: the same draws from the
+same generator and the same float64 operations in the same order, so the output is the
+library's bit for bit (tests/core/test_noise.py checks it against :func:`powerlaw_series`, the
+library call, which stays the reference) in about 60% of its time.
 ``"torch"`` performs the same spectral synthesis (same amplitudes, same real zero-frequency and
 Nyquist terms, same normalisation) with ``torch.randn`` and ``torch.fft.irfft`` on the
 generator's device; it gives samples with the same distribution (not the same numbers) and is
@@ -52,6 +57,7 @@ __all__ = ["NOISE_BACKENDS", "colored_noise", "powerlaw_series"]
 
 _SEED_HIGH = 2**63 - 1  # exclusive upper bound of the numpy seed drawn from the torch generator
 NOISE_BACKENDS = ("colorednoise", "torch")
+_SQRT2 = np.sqrt(2)  # numpy's, as in the library
 
 
 def powerlaw_series(
@@ -130,12 +136,69 @@ def colored_noise(
         return _torch_colored_noise(float(beta), num_samples, horizon, act_dim, generator, dtype)
     seed = int(torch.randint(0, _SEED_HIGH, (1,), generator=generator, device=generator.device))
     rng = np.random.default_rng(seed)
+    out = np.empty((num_samples, horizon, act_dim), dtype=np.float32)  # [N, H, A]
     if horizon == 1:
-        series = rng.standard_normal((num_samples, act_dim, 1))
-    else:  # [N, A, H], time last
-        series = powerlaw_series(beta, (num_samples, act_dim, horizon), rng, unit_variance=True)
-    out = np.ascontiguousarray(series.transpose(0, 2, 1), dtype=np.float32)  # [N, H, A]
+        out[:] = rng.standard_normal((num_samples, act_dim, 1)).transpose(0, 2, 1)
+    else:  # [N, A, H], time last: powerlaw_series(..., unit_variance=True), bit for bit
+        series = _powerlaw_fast(float(beta), (num_samples, act_dim, horizon), rng)
+        factor = _unit_marginal_factor(float(beta), horizon)
+        np.multiply(series.transpose(0, 2, 1), factor, out=out, casting="same_kind")  # in f64
     return torch.from_numpy(out).to(device=generator.device, dtype=dtype)
+
+
+@functools.lru_cache(maxsize=64)
+def _library_scales(beta: float, horizon: int) -> tuple[np.ndarray, float]:
+    """The amplitudes ``[n // 2 + 1]`` and ``sigma`` of ``powerlaw_psd_gaussian`` (fmin 0).
+
+    The library's own lines, so that the float64 values are its values exactly.
+    """
+    samples = horizon
+    f = np.fft.rfftfreq(samples)
+    fmin = 1.0 / samples
+    s_scale = f
+    ix = np.sum(s_scale < fmin)
+    if ix and ix < len(s_scale):
+        s_scale[:ix] = s_scale[ix]
+    s_scale = s_scale ** (-beta / 2.0)
+    w = s_scale[1:].copy()
+    w[-1] *= (1 + (samples % 2)) / 2.0
+    sigma = 2 * np.sqrt(np.sum(w**2)) / samples
+    s_scale.setflags(write=False)
+    return s_scale, float(sigma)
+
+
+def _powerlaw_fast(beta: float, size: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """``colorednoise.powerlaw_psd_gaussian(beta, size, random_state=rng)``, bit for bit.
+
+    The library draws ``sr = rng.normal(scale=s)`` and then ``si = rng.normal(scale=s)`` (each
+    entry ``0 + s_k z``), fixes the real zero-frequency (and even-length Nyquist) terms and
+    divides the inverse rfft by ``sigma``. Here the two draws are one ``standard_normal`` call
+    of twice the size (the same numbers in the same order), scaled in place, and the set-up is
+    cached (:func:`_library_scales`); every float64 operation is the library's.
+
+    Args:
+        beta: spectral exponent ``>= 0``.
+        size: the shape, time on the last axis (length ``>= 2``).
+        rng: the generator drawn from; it is left in the library's state.
+
+    Returns:
+        float64 array of shape ``size``.
+    """
+    samples = size[-1]
+    s_scale, sigma = _library_scales(beta, samples)
+    freqs = s_scale.shape[0]
+    draws = rng.standard_normal((2, *size[:-1], freqs))  # [sr; si]
+    draws *= s_scale
+    sr, si = draws[0], draws[1]
+    if not samples % 2:  # even length: the Nyquist coefficient is real
+        si[..., -1] = 0
+        sr[..., -1] *= _SQRT2
+    si[..., 0] = 0  # the zero-frequency coefficient is real
+    sr[..., 0] *= _SQRT2
+    coef = np.empty(sr.shape, dtype=np.complex128)
+    coef.real, coef.imag = sr, si  # sr + 1j * si
+    series = np.fft.irfft(coef, n=samples, axis=-1)
+    return np.divide(series, sigma, out=series)
 
 
 def _torch_colored_noise(
@@ -196,6 +259,7 @@ def _spectrum(beta: float, horizon: int) -> tuple[np.ndarray, float]:
     return amps, float(1.0 / np.sqrt(var))
 
 
+@functools.lru_cache(maxsize=64)
 def _unit_marginal_factor(beta: float, horizon: int) -> float:
     """Factor that turns ``powerlaw_psd_gaussian`` output into unit marginal variance.
 

@@ -126,3 +126,30 @@ def test_planner_re_exports_the_core_sampler():
     import planner.noise
 
     assert planner.noise.colored_noise is colored_noise is planner.colored_noise
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0, 2.5, 3.0])
+@pytest.mark.parametrize("size", [(64, 2, 50), (5, 3, 51), (1, 1, 2), (4, 3), (2, 2, 2, 9)])
+def test_fast_path_is_the_library_draw_bit_for_bit(beta, size):
+    from core.noise import _powerlaw_fast
+
+    for seed in range(3):
+        fast, ref = np.random.default_rng(seed), np.random.default_rng(seed)
+        np.testing.assert_array_equal(_powerlaw_fast(beta, size, fast), _library(beta, size, ref))
+        assert fast.bit_generator.state == ref.bit_generator.state
+
+
+@pytest.mark.parametrize(("beta", "horizon"), [(3.0, 50), (3.0, 100), (2.0, 7), (0.0, 2)])
+def test_colorednoise_backend_keeps_the_library_numbers(beta, horizon):
+    """The default backend as it was: seed, library draw, unit variance, ``[N, H, A]``."""
+    from core.noise import _unit_marginal_factor
+
+    g = _gen(5)
+    got = [colored_noise(beta, 33, horizon, 3, g) for _ in range(2)]
+    g = _gen(5)
+    for sample in got:
+        seed = int(torch.randint(0, 2**63 - 1, (1,), generator=g))
+        series = _library(beta, (33, 3, horizon), np.random.default_rng(seed))
+        series *= _unit_marginal_factor(beta, horizon)
+        expected = np.ascontiguousarray(series.transpose(0, 2, 1), dtype=np.float32)
+        assert torch.equal(sample, torch.from_numpy(expected))
