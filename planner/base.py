@@ -103,6 +103,9 @@ class Optimizer(abc.ABC):
         self.generator = generator
         self.center = (low + high) / 2  # [A]
         self.half_width = (high - low) / 2  # [A]
+        # the same bounds in every dim: clip with scalars (the same numbers, a faster kernel)
+        uniform = bool((low == low[0]).all() and (high == high[0]).all())
+        self._scalar_bounds = (float(low[0]), float(high[0])) if uniform else None
 
     @property
     def act_dim(self) -> int:
@@ -147,8 +150,21 @@ class Optimizer(abc.ABC):
     # ----------------------------------------------------------------- helpers for subclasses
 
     def _clip(self, seqs: torch.Tensor) -> torch.Tensor:
-        """Clip ``[..., A]`` actions into the bounds."""
+        """Clip ``[..., A]`` actions into the bounds.
+
+        Bounds that are the same in every dim clip with two scalars: the same numbers as the
+        reference ``clamp(seqs, action_low, action_high)``, whose kernel is much slower for a
+        small last dim (tests/planner/test_optimizers.py checks that both agree).
+        """
+        if self._scalar_bounds is not None:
+            return torch.clamp(seqs, *self._scalar_bounds)
         return torch.clamp(seqs, self.action_low, self.action_high)
+
+    def _clip_(self, seqs: torch.Tensor) -> torch.Tensor:
+        """:meth:`_clip` in place."""
+        if self._scalar_bounds is not None:
+            return seqs.clamp_(*self._scalar_bounds)
+        return seqs.clamp_(self.action_low, self.action_high)
 
     def _uniform(self, num: int) -> torch.Tensor:
         """Uniform samples ``[num, H, A]`` within the bounds."""
@@ -175,7 +191,8 @@ class Optimizer(abc.ABC):
                 f"for action_seqs of shape {tuple(seqs.shape)}, got {tuple(costs.shape)}"
             )
         costs = costs.to(device=self.device, dtype=self.dtype)
-        return torch.where(torch.isfinite(costs), costs, torch.full_like(costs, float("inf")))
+        inf = float("inf")
+        return costs.nan_to_num(nan=inf, posinf=inf, neginf=inf)
 
 
 class _BestTracker:

@@ -222,9 +222,7 @@ class ICEM(Optimizer):
                 dtype=self.dtype,
                 backend=cfg.noise_backend,
             ).to(self.device)  # [N_i, H, A]
-            parts = [
-                torch.addcmul(self._mean, std, noise).clamp_(self.action_low, self.action_high)
-            ]
+            parts = [self._clip_(torch.addcmul(self._mean, std, noise))]
             if carried is not None:
                 parts.append(carried)  # [K, H, A]
             if proposals is not None and i == 0:

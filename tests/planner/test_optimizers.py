@@ -382,3 +382,43 @@ def test_make_optimizer():
         build("mppi")
     with pytest.raises(ValueError, match=r"unknown ICEMConfig field\(s\) \['beta'\]"):
         build("icem", beta=2.0)
+
+
+# ------------------------------------------------------------- (h) fast paths = reference paths
+
+
+def _bits(x):
+    return x.contiguous().view(torch.int32 if x.dtype == torch.float32 else torch.int64)
+
+
+@pytest.mark.parametrize(("low", "high"), [(-1.0, 1.0), (0.0, 1.0), (-1.0, -0.0), (-2.5, 0.5)])
+@pytest.mark.parametrize("act_dim", [1, 2, 3])
+def test_scalar_bound_clipping_is_the_reference_clamp(low, high, act_dim):
+    opt = build("icem", low=torch.full((act_dim,), low), high=torch.full((act_dim,), high))
+    assert opt._scalar_bounds == (low, high)
+    x = torch.randn(37, 6, act_dim, generator=torch.Generator().manual_seed(1)) * 2
+    x.view(-1)[:6] = torch.tensor([0.0, -0.0, float("nan"), float("inf"), -float("inf"), high])
+    ref = torch.clamp(x, opt.action_low, opt.action_high)
+    assert torch.equal(_bits(opt._clip(x)), _bits(ref))
+    assert torch.equal(_bits(opt._clip_(x.clone())), _bits(ref))
+
+
+def test_bounds_that_differ_per_dim_clip_with_the_tensors():
+    assert build("icem")._scalar_bounds is None  # LOW, HIGH differ per dim
+
+
+@pytest.mark.parametrize("kind", ["icem", "cem", "random_shooting", "random"])
+def test_plans_with_scalar_clipping_equal_the_reference_plans(kind):
+    """Uniform bounds take the scalar clip; forcing the tensor clip gives the same bits."""
+    low, high = -torch.ones(2), torch.ones(2)
+    target = torch.tensor([0.9, -1.3])  # outside the box: many samples are clipped
+    results = []
+    for reference in (False, True):
+        opt = build(kind, low=low, high=high, num_samples=64)
+        if reference:
+            opt._scalar_bounds = None
+        opt.reset(seed=3)
+        results.append([opt.plan(quadratic(target)) for _ in range(4)])
+    for fast, ref in zip(*results, strict=True):
+        for a, b in zip(fast, ref, strict=True):
+            assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b or a != a
