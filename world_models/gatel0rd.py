@@ -406,8 +406,10 @@ def _param_grads(spec: _Spec, w: _Weights, ws: _Workspace, act: Tensor) -> list[
     return out
 
 
-def _from_fm(x: Tensor) -> Tensor:
-    return _fm(x).clone(memory_format=torch.contiguous_format)  # [T, W, B] -> new [T, B, W]
+def _from_fm(x: Tensor, batch_first: bool = False) -> Tensor:
+    """``[T, W, B]`` -> new ``[T, B, W]``, or new ``[B, T, W]`` with ``batch_first``."""
+    view = x.permute(2, 0, 1) if batch_first else _fm(x)
+    return view.clone(memory_format=torch.contiguous_format)
 
 
 class _Sequence(torch.autograd.Function):
@@ -443,7 +445,7 @@ class _Sequence(torch.autograd.Function):
 
 def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: float,
                  h0: Tensor, obs: Tensor, act: Tensor, own: Tensor | bool | None,
-                 noise: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+                 noise: Tensor | None, batch_first: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Fast path of the unrolled model, time-major; equivalent to the loop in the module doc.
 
     Args:
@@ -458,9 +460,12 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
         own: ``None``: always feed ``obs``; ``True``: feed the own prediction after step 0;
             bool ``[T, B, 1]``: feed the own prediction where True (never at t = 0).
         noise: ``[T, B, H]`` gate noise epsilon, or ``None``.
+        batch_first: return the outputs batch-first, ``[B, T, *]`` (each one copy out of the
+            workspace; the same numbers).
 
     Returns:
-        pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``.
+        pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``
+        (contiguous; ``[B, T, *]`` with ``batch_first``).
     """
     cell = core.cell
     feed, keep, obs = feed_mode(own, obs)
@@ -468,12 +473,15 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
                  len(f_pre.linears), cell.gate_layers)
     params = _flat_params(f_pre, cell, f_post)
     if torch.is_grad_enabled() and (h0.requires_grad or any(p.requires_grad for p in params)):
-        return _Sequence.apply(spec, core._pool, obs, keep, act, h0, noise, *params)
+        outputs = _Sequence.apply(spec, core._pool, obs, keep, act, h0, noise, *params)
+        if batch_first:
+            return tuple(x.transpose(0, 1).contiguous() for x in outputs)
+        return outputs
     with torch.inference_mode():
         w = _weights(spec, params, obs.shape[-1])
         key, ws = core._pool.take_for(spec, params, obs, act, _Workspace)
         _forward(spec, w, ws, obs, keep, act, h0, noise)
     # copies: the workspace goes back to the pool (and these are normal tensors out here)
-    outputs = _from_fm(ws.pred), _from_fm(ws.h[1:]), _from_fm(ws.lam)
+    outputs = tuple(_from_fm(x, batch_first) for x in (ws.pred, ws.h[1:], ws.lam))
     core._pool.give(key, ws)
     return outputs

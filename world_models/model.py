@@ -264,6 +264,9 @@ class WorldModel(nn.Module):
     @contextlib.contextmanager
     def _eval_semantics(self) -> Iterator[None]:
         """Eval mode (no gate noise) for the duration, whatever the caller's mode."""
+        if not any(module.training for module in self.modules()):  # eval mode already
+            yield
+            return
         was_training = self.training
         self.train(False)
         try:
@@ -319,11 +322,20 @@ class WorldModel(nn.Module):
         if state.h is not None:
             _check("rollout", "state.h", state.h, f"[1 or N={n}, {self.core.state_size}]",
                    state.h.ndim == 2 and state.h.shape[0] in (1, n))
-        with torch.inference_mode(), self._eval_semantics():
-            h = state.h.expand(n, -1) if state.h is not None else self._open_window(
-                state, action_seqs)
-            pred, latent, gates, _ = self._unroll(h, o_t[None], action_seqs.transpose(0, 1),
-                                                  True, state.t, None)
+        fused_gatelord = cfg.impl == "fused" and isinstance(self.core, GateL0RDCore)
+        with self._eval_semantics():
+            with torch.inference_mode():
+                h = state.h.expand(n, -1) if state.h is not None else self._open_window(
+                    state, action_seqs)
+                if not fused_gatelord:
+                    pred, latent, gates, _ = self._unroll(
+                        h, o_t[None], action_seqs.transpose(0, 1), True, state.t, None)
+            if fused_gatelord:  # one batch-first copy of each output out of the workspace
+                with torch.no_grad():
+                    return Rollout(*fused_unroll(self.core, self.f_pre, self.f_post,
+                                                 cfg.residual_scale, h, o_t[None],
+                                                 action_seqs.transpose(0, 1), True, None,
+                                                 batch_first=True))
         def batch_first(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.transpose(0, 1).clone(
                 memory_format=torch.contiguous_format)

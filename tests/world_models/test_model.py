@@ -143,6 +143,24 @@ def test_rollout_ignores_training_mode_and_keeps_it(model_type, impl):
     torch.testing.assert_close(a.obs, b.obs, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("k", [1, 2])
+@pytest.mark.parametrize("observed", [0, 4])
+def test_fused_gatelord_rollout_is_the_time_major_unroll_bit_for_bit(k, observed):
+    """The rollout's batch-first copies out of the workspace are the time-major unroll's."""
+    model = _model("gatelord", init_steps=k).eval()
+    obs, act = _data(1, 8, seed=9)
+    state = model.observe(obs[0, : observed + 1], act[0, :observed])
+    seqs = torch.rand(37, 6, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    roll = model.rollout(obs[0, observed], seqs, state)
+    with torch.no_grad():
+        h = state.h.expand(37, -1) if state.h is not None else model._open_window(state, seqs)
+        *time_major, _ = model._unroll(h, obs[0, observed].expand(1, 37, -1),
+                                       seqs.transpose(0, 1), True, state.t, None)
+    for got, ref in zip(roll, time_major, strict=True):
+        assert got.is_contiguous() and not got.is_inference()
+        assert torch.equal(got, ref.transpose(0, 1))
+
+
 @pytest.mark.parametrize("model_type,impl", KINDS, ids=KIND_IDS)
 def test_state_broadcast_and_episode_start(model_type, impl):
     model = _model(model_type, impl).eval()
