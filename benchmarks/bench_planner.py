@@ -1,18 +1,23 @@
 """Planner overhead: milliseconds per plan() call with a trivial cost (no model rollout).
 
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_planner.py [--samples 256 --horizon 100]
-All numbers come from one process, so compare them as ratios on a shared machine.
+All numbers come from one process, so compare them as ratios on a shared machine. The row
+``"noise": "library"`` is iCEM's default sampler with the ``colorednoise`` library call itself
+(the reference of :mod:`core.noise`'s bit-identical fast path, which the ``colorednoise`` row
+uses): the same plans, the old cost.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import time
 
 import torch
 
+import core.noise
 from planner import make_optimizer
 
 
@@ -20,7 +25,25 @@ def _trivial_cost(seqs: torch.Tensor) -> torch.Tensor:
     return (seqs**2).sum(dim=(1, 2))
 
 
+@contextlib.contextmanager
+def _library_noise():
+    """iCEM's default sampler through the ``colorednoise`` library call (the reference path)."""
+    fast = core.noise._powerlaw_fast
+    core.noise._powerlaw_fast = core.noise.powerlaw_series
+    try:
+        yield
+    finally:
+        core.noise._powerlaw_fast = fast
+
+
 def bench(name: str, repeats: int, samples: int, horizon: int, act_dim: int, **fields) -> dict:
+    library = fields.pop("noise", None) == "library"
+    with _library_noise() if library else contextlib.nullcontext():
+        row = _bench(name, repeats, samples, horizon, act_dim, **fields)
+    return {**row, "noise": "library"} if library else row
+
+
+def _bench(name: str, repeats: int, samples: int, horizon: int, act_dim: int, **fields) -> dict:
     if name != "random":
         fields["num_samples"] = samples
     opt = make_optimizer(
@@ -58,6 +81,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cases = [
+        ("icem", {"noise_backend": "colorednoise", "noise": "library"}),
         ("icem", {"noise_backend": "colorednoise"}),
         ("icem", {"noise_backend": "torch"}),
         ("cem", {}),
