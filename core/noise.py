@@ -35,9 +35,10 @@ library's bit for bit (tests/core/test_noise.py checks it against :func:`powerla
 library call, which stays the reference) in about 60% of its time.
 ``"torch"`` performs the same spectral synthesis (same amplitudes, same real zero-frequency and
 Nyquist terms, same normalisation) with ``torch.randn`` and ``torch.fft.irfft`` on the
-generator's device; it gives samples with the same distribution (not the same numbers) and is
-about four times faster on a CPU, which matters because sampling dominates an iCEM step with a
-cheap model.
+generator's device; it gives samples with the same distribution (not the same numbers; the
+tests compare its power spectrum, autocovariance and variance with the library's) and is about
+twice as fast as the default on a CPU, which matters because sampling dominates an iCEM step
+with a cheap model.
 """
 
 from __future__ import annotations

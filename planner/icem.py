@@ -80,8 +80,9 @@ class ICEMConfig:
     shift_elites: bool = True
     """Carry the kept elites, shifted one step, into the first iteration of the next step."""
     noise_backend: str = "colorednoise"
-    """Colored-noise sampler: ``"colorednoise"`` (the library) or ``"torch"`` (same spectrum,
-    about 4x faster on a CPU); see :mod:`planner.noise`."""
+    """Colored-noise sampler: ``"colorednoise"`` (the library's numbers, bit for bit) or
+    ``"torch"`` (the same spectrum and statistics, other numbers, about 2x faster on a CPU);
+    see :mod:`core.noise`."""
 
     def __post_init__(self) -> None:
         owner = type(self).__name__

@@ -153,3 +153,20 @@ def test_colorednoise_backend_keeps_the_library_numbers(beta, horizon):
         series *= _unit_marginal_factor(beta, horizon)
         expected = np.ascontiguousarray(series.transpose(0, 2, 1), dtype=np.float32)
         assert torch.equal(sample, torch.from_numpy(expected))
+
+
+@pytest.mark.parametrize(("beta", "horizon"), [(3.0, 50), (2.0, 31)])
+def test_torch_backend_has_the_library_spectrum_and_statistics(beta, horizon):
+    """The torch sampler draws other numbers from the same distribution as the library's."""
+    ref, fast = (
+        colored_noise(beta, 6000, horizon, 2, _gen(12), backend=b).double().numpy()
+        for b in ("colorednoise", "torch")
+    )
+    psd_ref, psd_fast = (
+        (np.abs(np.fft.rfft(x, axis=1)) ** 2).mean(axis=(0, 2)) for x in (ref, fast)
+    )
+    np.testing.assert_allclose(psd_fast / psd_ref, 1.0, atol=0.1)  # every frequency
+    for lag in (1, 3, 10):
+        cov_ref, cov_fast = ((x[:, lag:] * x[:, :-lag]).mean() for x in (ref, fast))
+        assert cov_fast == pytest.approx(cov_ref, abs=0.04)
+    np.testing.assert_allclose(fast.var(axis=0), ref.var(axis=0), atol=0.1)  # every entry
