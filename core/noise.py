@@ -32,7 +32,7 @@ not call the library but :func:`_powerlaw_fast`, the same computation with the p
 cached per ``(beta, horizon)`` and the two Gaussian draws made as one: the same draws from the
 same generator and the same float64 operations in the same order, so the output is the
 library's bit for bit (tests/core/test_noise.py checks it against :func:`powerlaw_series`, the
-library call, which stays the reference) in about 60% of its time.
+library call, which stays the reference) in about two thirds of its time.
 ``"torch"`` performs the same spectral synthesis (same amplitudes, same real zero-frequency and
 Nyquist terms, same normalisation) with ``torch.randn`` and ``torch.fft.irfft`` on the
 generator's device; it gives samples with the same distribution (not the same numbers; the
