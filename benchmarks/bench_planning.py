@@ -81,7 +81,11 @@ def ms_per_step(
         step_parts[name] += clock() - start
         return out
 
+    predict_obs = getattr(model, "predict_obs", None)  # as planner.run_episode
+
     def cost_fn(seqs, o_t, state):
+        if predict_obs is not None:
+            return timed("cost", task.cost, timed("rollout", predict_obs, o_t, seqs, state))
         pred = timed("rollout", model.rollout, o_t, seqs, state)
         return timed("cost", task.cost, pred.obs)
 

@@ -23,6 +23,9 @@ horizon, candidate n on member n mod K: PETS' TS-inf). A prediction without ``me
 costed as ``task.cost(pred.obs)``, whatever the aggregation. For ``"fixed"``, a model with
 ``rollout_assigned(o_t, seqs, state, members [N])`` and ``size`` (K) is asked for each
 candidate's own member only (the same costs, one rollout of N candidates instead of K).
+A single model (no ``members`` attribute) with ``predict_obs(o_t, seqs, state)``, equal to
+``rollout(o_t, seqs, state).obs``, is costed on that (the same costs, without the latent
+outputs the cost does not read).
 """
 
 from __future__ import annotations
@@ -218,6 +221,7 @@ def run_episode(
     """
     _check_ensemble_cost(ensemble_cost, kappa)
     assigned = ensemble_cost == "fixed" and hasattr(model, "rollout_assigned")
+    predict_obs = None if hasattr(model, "members") else getattr(model, "predict_obs", None)
     episode_steps = int(task.episode_steps)
     act_dim = optimizer.act_dim
     space_shape = getattr(getattr(env, "action_space", None), "shape", None)
@@ -252,6 +256,8 @@ def run_episode(
                     rows = torch.arange(seqs.shape[0], device=seqs.device)
                     pred = model.rollout_assigned(o_t, seqs, state, rows % model.size)
                     return task.cost(pred.obs)
+                if predict_obs is not None:  # a single model: the observations only
+                    return task.cost(predict_obs(o_t, seqs, state))
                 pred = model.rollout(o_t, seqs, state)
                 return member_cost(task.cost, pred, ensemble_cost, kappa)  # [N]
 

@@ -445,7 +445,8 @@ class _Sequence(torch.autograd.Function):
 
 def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: float,
                  h0: Tensor, obs: Tensor, act: Tensor, own: Tensor | bool | None,
-                 noise: Tensor | None, batch_first: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+                 noise: Tensor | None, batch_first: bool = False,
+                 latents: bool = True) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """Fast path of the unrolled model, time-major; equivalent to the loop in the module doc.
 
     Args:
@@ -462,6 +463,8 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
         noise: ``[T, B, H]`` gate noise epsilon, or ``None``.
         batch_first: return the outputs batch-first, ``[B, T, *]`` (each one copy out of the
             workspace; the same numbers).
+        latents: False returns ``None`` for latent and gates (without gradients only; no
+            copies of them are made).
 
     Returns:
         pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``
@@ -482,6 +485,8 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
         key, ws = core._pool.take_for(spec, params, obs, act, _Workspace)
         _forward(spec, w, ws, obs, keep, act, h0, noise)
     # copies: the workspace goes back to the pool (and these are normal tensors out here)
-    outputs = tuple(_from_fm(x, batch_first) for x in (ws.pred, ws.h[1:], ws.lam))
+    pred = _from_fm(ws.pred, batch_first)
+    latent, gates = ((_from_fm(ws.h[1:], batch_first), _from_fm(ws.lam, batch_first))
+                     if latents else (None, None))
     core._pool.give(key, ws)
-    return outputs
+    return pred, latent, gates

@@ -314,6 +314,19 @@ class WorldModel(nn.Module):
         Returns:
             A :class:`Rollout` with ``obs`` ``[N, H, D]`` = o_hat_{t+1} .. o_hat_{t+H}.
         """
+        return self._rollout(o_t, action_seqs, state, latents=True)
+
+    def predict_obs(self, o_t: Tensor, action_seqs: Tensor,
+                    state: ModelState | None = None) -> Tensor:
+        """``rollout(o_t, action_seqs, state).obs``, ``[N, H, D]``: the same numbers.
+
+        The fused GateL0RD path then makes no copies of the latent states and gates (the
+        planner's cost reads only the observations).
+        """
+        return self._rollout(o_t, action_seqs, state, latents=False).obs
+
+    def _rollout(self, o_t: Tensor, action_seqs: Tensor, state: ModelState | None,
+                 latents: bool) -> Rollout:
         cfg = self.config
         n = check_rollout_inputs(cfg, o_t, action_seqs)
         o_t = o_t.reshape(-1, cfg.obs_dim).expand(n, -1)  # [N, D]
@@ -335,7 +348,7 @@ class WorldModel(nn.Module):
                     return Rollout(*fused_unroll(self.core, self.f_pre, self.f_post,
                                                  cfg.residual_scale, h, o_t[None],
                                                  action_seqs.transpose(0, 1), True, None,
-                                                 batch_first=True))
+                                                 batch_first=True, latents=latents))
         def batch_first(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.transpose(0, 1).clone(
                 memory_format=torch.contiguous_format)

@@ -265,3 +265,31 @@ def test_wilson_interval_hand_computed():
 def test_wilson_interval_validation(args, match):
     with pytest.raises(ValueError, match=match):
         wilson_interval(*args)
+
+
+class ObsOnlyModel(PointMassModel):
+    """The point mass with ``predict_obs`` (the observations of ``rollout``)."""
+
+    def __init__(self, members=False):
+        super().__init__()
+        self.predicted = 0
+        if members:  # looks like an ensemble: predict_obs must not be used
+            self.members = ()
+
+    def predict_obs(self, o_t, action_seqs, state):
+        self.predicted += 1
+        return self.rollout(o_t, action_seqs, state).obs
+
+
+def _record(model, seed=4):
+    record = run_episode(PointMassEnv(), model, ReachTask(), optimizer("icem", num_samples=32),
+                         seed=seed)  # fmt: skip
+    return {k: v for k, v in record.to_dict().items() if k != "ms_per_step"}
+
+
+def test_a_single_model_is_costed_on_predict_obs_with_the_same_results():
+    reference, obs_only, ensemble_like = PointMassModel(), ObsOnlyModel(), ObsOnlyModel(True)
+    expected = _record(reference)
+    assert _record(obs_only) == expected == _record(ensemble_like)
+    assert obs_only.predicted == obs_only.rollouts == reference.rollouts > 0
+    assert ensemble_like.predicted == 0

@@ -143,6 +143,18 @@ def test_rollout_ignores_training_mode_and_keeps_it(model_type, impl):
     torch.testing.assert_close(a.obs, b.obs, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("model_type,impl", KINDS, ids=KIND_IDS)
+@pytest.mark.parametrize("observed", [0, 3])
+def test_predict_obs_is_the_rollouts_obs_bit_for_bit(model_type, impl, observed):
+    model = _model(model_type, impl, init_steps=2).eval()
+    obs, act = _data(1, 6, seed=10)
+    state = model.observe(obs[0, : observed + 1], act[0, :observed])
+    seqs = torch.rand(9, 5, 2, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    got = model.predict_obs(obs[0, observed], seqs, state)
+    assert torch.equal(got, model.rollout(obs[0, observed], seqs, state).obs)
+    assert got.is_contiguous() and not got.is_inference() and not got.requires_grad
+
+
 @pytest.mark.parametrize("k", [1, 2])
 @pytest.mark.parametrize("observed", [0, 4])
 def test_fused_gatelord_rollout_is_the_time_major_unroll_bit_for_bit(k, observed):
