@@ -281,7 +281,7 @@ class ObsOnlyModel(PointMassModel):
         return self.rollout(o_t, action_seqs, state).obs
 
 
-def _record(model, seed=4):
+def _episode(model, seed=4):
     record = run_episode(PointMassEnv(), model, ReachTask(), optimizer("icem", num_samples=32),
                          seed=seed)  # fmt: skip
     return {k: v for k, v in record.to_dict().items() if k != "ms_per_step"}
@@ -289,7 +289,7 @@ def _record(model, seed=4):
 
 def test_a_single_model_is_costed_on_predict_obs_with_the_same_results():
     reference, obs_only, ensemble_like = PointMassModel(), ObsOnlyModel(), ObsOnlyModel(True)
-    expected = _record(reference)
-    assert _record(obs_only) == expected == _record(ensemble_like)
+    expected = _episode(reference)
+    assert _episode(obs_only) == expected == _episode(ensemble_like)
     assert obs_only.predicted == obs_only.rollouts == reference.rollouts > 0
     assert ensemble_like.predicted == 0
