@@ -175,7 +175,8 @@ def _powerlaw_fast(beta: float, size: tuple[int, ...], rng: np.random.Generator)
     entry ``0 + s_k z``), fixes the real zero-frequency (and even-length Nyquist) terms and
     divides the inverse rfft by ``sigma``. Here the two draws are one ``standard_normal`` call
     of twice the size (the same numbers in the same order), scaled in place, and the set-up is
-    cached (:func:`_library_scales`); every float64 operation is the library's.
+    cached (:func:`_library_scales`); every float64 operation is the library's (as of
+    ``colorednoise`` 2.2.0: tests/core/test_noise.py compares it with the installed library).
 
     Args:
         beta: spectral exponent ``>= 0``.
