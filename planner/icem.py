@@ -80,8 +80,9 @@ class ICEMConfig:
     shift_elites: bool = True
     """Carry the kept elites, shifted one step, into the first iteration of the next step."""
     noise_backend: str = "colorednoise"
-    """Colored-noise sampler: ``"colorednoise"`` (the library) or ``"torch"`` (same spectrum,
-    about 4x faster on a CPU); see :mod:`planner.noise`."""
+    """Colored-noise sampler: ``"colorednoise"`` (the library's numbers, bit for bit) or
+    ``"torch"`` (the same spectrum and statistics, other numbers, about 2x faster on a CPU);
+    see :mod:`core.noise`."""
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
@@ -222,9 +223,7 @@ class ICEM(Optimizer):
                 dtype=self.dtype,
                 backend=cfg.noise_backend,
             ).to(self.device)  # [N_i, H, A]
-            parts = [
-                torch.addcmul(self._mean, std, noise).clamp_(self.action_low, self.action_high)
-            ]
+            parts = [self._clip_(torch.addcmul(self._mean, std, noise))]
             if carried is not None:
                 parts.append(carried)  # [K, H, A]
             if proposals is not None and i == 0:
