@@ -621,7 +621,19 @@ def _add_plan_parser(sub: Any) -> None:
         help="--model oracle on fetch: threads of the MuJoCo rollouts (default min(2, CPUs)); "
         "the results are bit-identical for any number",
     )  # fmt: skip
+    _add_fast_tanh_option(p)
     p.set_defaults(func=cmd_plan)
+
+
+def _add_fast_tanh_option(p: argparse.ArgumentParser) -> None:
+    """``--fast-tanh`` (``plan``, ``diagnose``)."""
+    p.add_argument(
+        "--fast-tanh", action="store_true",
+        help="checkpoints with a fused rollout (GateL0RD, GRU, LSTM, Elman): compute the "
+        "rollouts' tanh with a rational approximation (within 4.1e-7; faster on the compiled "
+        "loops), recorded as fast_tanh in the results and as -fasttanh in the default label",
+    )  # fmt: skip
+
 
 
 def _add_ensemble_cost_options(p: argparse.ArgumentParser) -> None:
@@ -646,7 +658,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         seed=args.seed, population=args.population, horizon=args.horizon,
         iterations=args.iterations, elites=args.elites, label=args.label, json=args.json,
         rerun=args.rerun, ensemble_cost=args.ensemble_cost, kappa=args.kappa,
-        sim_workers=args.sim_workers,
+        sim_workers=args.sim_workers, fast_tanh=args.fast_tanh,
     )  # fmt: skip
     bar = _progress_bar(args.episodes, f"plan {args.task} {Path(args.model).stem}", "ep")
     wins = [0, 0]
@@ -709,6 +721,7 @@ def _add_diagnose_parser(sub: Any) -> None:
         help="write a Rerun recording (.rrd) with the imagined and the real best plan per step",
     )
     _add_ensemble_cost_options(p)
+    _add_fast_tanh_option(p)
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=cmd_diagnose)
 
@@ -743,6 +756,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             on_episode=on_episode,
             ensemble_cost=args.ensemble_cost,
             kappa=args.kappa,
+            fast_tanh=args.fast_tanh,
         )
     print(summary_line(results))
     print(verdict_table(results), end="")

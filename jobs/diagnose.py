@@ -89,6 +89,7 @@ from jobs.planning import (
     ensemble_settings,
     load_planning_model,
     planner_overrides,
+    use_fast_tanh,
 )
 from jobs.recording import member_disagreement
 from planner import OPTIMIZERS, run_episode, summarize
@@ -563,6 +564,7 @@ def diagnose_task(
     make_model: Callable[[gym.Env], Any] | None = None,
     ensemble_cost: str = "mean",
     kappa: float = 1.0,
+    fast_tanh: bool = False,
 ) -> dict[str, Any]:
     """Plan and diagnose ``episodes`` episodes; returns the results dict.
 
@@ -589,6 +591,8 @@ def diagnose_task(
             the executed best plan) and ``mean_member_disagreement``, the summary its mean
             over all steps.
         kappa: the std weight of ``pessimistic``.
+        fast_tanh: plan with the model's fast tanh (as ``gatelord plan --fast-tanh``; the
+            results then hold ``"fast_tanh": true``); the oracle replays are unaffected.
 
     Returns:
         ``{"schema_version", "kind": "diagnose", "task", "model", "checkpoint", ...,
@@ -609,10 +613,12 @@ def diagnose_task(
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     oracle_optimizer = build_optimizer(env, planner, horizon, seed, overrides)
     if make_model is None:
-        model, model_info = load_planning_model(model_spec, task, env)
+        model, model_info = load_planning_model(model_spec, task, env, fast_tanh=fast_tanh)
     else:
         model = make_model(env)
         model_info = {"model": model_spec, "checkpoint": None, "checkpoint_sha256": None}
+        if fast_tanh:
+            use_fast_tanh(model, model_info)
     seeds = env_seeds(seed, episodes)
     recorder = None
     if rerun is not None:

@@ -32,18 +32,24 @@ PLANNER_CHOICES = tuple(sorted(OPTIMIZERS))
 
 
 def load_planning_model(
-    spec: str, task: Task, env, sim_workers: int | None = None
+    spec: str, task: Task, env, sim_workers: int | None = None, fast_tanh: bool = False
 ) -> tuple[Any, dict[str, Any]]:
     """The model for ``spec``: ``oracle``, ``random`` or a checkpoint path.
 
-    ``sim_workers`` goes to a MuJoCo oracle (:func:`environments.oracle.make_oracle`).
+    ``sim_workers`` goes to a MuJoCo oracle (:func:`environments.oracle.make_oracle`);
+    ``fast_tanh`` turns on the checkpoint's fast tanh (:func:`use_fast_tanh`).
 
     Returns:
         (model implementing the rollout protocol, description dict for the results). An
         ensemble file also gives ``ensemble``: ``{"members": K, "member_sha256": [...],
-        "member_seeds": [...]}``.
+        "member_seeds": [...]}``; ``fast_tanh`` adds ``"fast_tanh": True``.
+
+    Raises:
+        ValueError: a missing file, or ``fast_tanh`` for a model without it.
     """
     if spec in MODEL_KEYWORDS:
+        if fast_tanh:
+            raise ValueError(f"fast_tanh applies to a checkpoint model, not to {spec!r}")
         oracle = make_oracle(env, workers=sim_workers)
         return oracle, {"model": spec, "checkpoint": None, "checkpoint_sha256": None}
     path = Path(spec)
@@ -67,7 +73,31 @@ def load_planning_model(
             "member_sha256": [m["sha256"] for m in meta["members"]],
             "member_seeds": [m["summary"].get("seed") for m in meta["members"]],
         }
+    if fast_tanh:
+        use_fast_tanh(model, info)
     return model, info
+
+
+def use_fast_tanh(model, info: dict[str, Any]) -> None:
+    """Turns on the model's fast tanh and records it in ``info`` (the results' model section).
+
+    Sets ``model.fast_tanh`` and ``info["fast_tanh"] = True`` (:func:`default_label` then ends
+    in ``-fasttanh``). The rollouts' tanh is then a rational approximation within 4.1e-7 of tanh
+    (:func:`world_models.fused_steps.fast_tanh_`), on the fused paths of GateL0RD, GRU, LSTM
+    and Elman (single models and ensembles).
+
+    Raises:
+        ValueError: the model has no fast tanh (no fused rollout: the Clockwork RNN,
+            ``impl="reference"``, an oracle).
+    """
+    if not getattr(model, "has_fast_tanh", False):
+        config = getattr(model, "config", None)
+        what = (f"model_type {config.model_type!r} with impl {config.impl!r}" if config
+                else type(model).__name__)
+        raise ValueError(f"fast_tanh: no fused rollout for {what} (GateL0RD, GRU, LSTM or "
+                         f"Elman with impl 'fused' have one)")
+    model.fast_tanh = True
+    info["fast_tanh"] = True
 
 
 def ensemble_settings(model_info: dict[str, Any], ensemble_cost: str, kappa: float) -> dict:
@@ -87,13 +117,15 @@ def default_label(model_info: dict[str, Any], ensemble_cost: str) -> str:
     """The model's name in tables: its type or keyword; an ensemble's ``TYPE-ensK[-COST]``.
 
     E.g. ``gatelord-ens3`` (mean cost) or ``gatelord-ens3-pessimistic``, so that ensembles
-    and single models of one type get rows of their own.
+    and single models of one type get rows of their own; with the fast tanh
+    (``model_info["fast_tanh"]``) ``-fasttanh`` is appended (``gatelord-fasttanh``).
     """
+    suffix = "-fasttanh" if model_info.get("fast_tanh") else ""
     ensemble = model_info.get("ensemble")
     if ensemble is None:
-        return model_info["model"]
+        return model_info["model"] + suffix
     cost = "" if ensemble_cost == "mean" else f"-{ensemble_cost}"
-    return f"{model_info['model']}-ens{ensemble['members']}{cost}"
+    return f"{model_info['model']}-ens{ensemble['members']}{cost}{suffix}"
 
 
 def check_ensemble_cost(ensemble_cost: str, kappa: float) -> None:
@@ -165,6 +197,7 @@ def plan_task(
     ensemble_cost: str = "mean",
     kappa: float = 1.0,
     sim_workers: int | None = None,
+    fast_tanh: bool = False,
 ) -> dict[str, Any]:
     """Plan ``episodes`` episodes of a task and return the results dict.
 
@@ -189,6 +222,8 @@ def plan_task(
         kappa: the std weight of ``pessimistic``.
         sim_workers: rollout threads of the MuJoCo oracle (``fetch`` with ``oracle``; None: its
             default); the results are bit-identical for every value.
+        fast_tanh: plan with the checkpoint's fast tanh (:func:`use_fast_tanh`; other numbers,
+            within 4.1e-7 per tanh); recorded as ``"fast_tanh": true`` in the results.
 
     Raises:
         ValueError: bad settings, before any episode runs.
@@ -211,7 +246,7 @@ def plan_task(
     )
     env = task.make_env(planning=True)
     optimizer = build_optimizer(env, planner, horizon, seed, overrides)
-    model, model_info = load_planning_model(model_spec, task, env, sim_workers)
+    model, model_info = load_planning_model(model_spec, task, env, sim_workers, fast_tanh)
     seeds = env_seeds(seed, episodes)
     recorder = None
     if rerun is not None:
@@ -279,6 +314,7 @@ class PlanJob:
         ensemble_cost: for an ensemble file: ``mean``, ``pessimistic`` or ``fixed``.
         kappa: the std weight of ``pessimistic``.
         sim_workers: rollout threads of the MuJoCo oracle (None: its default).
+        fast_tanh: plan with the checkpoint's fast tanh (``gatelord plan --fast-tanh``).
     """
 
     task: str
@@ -296,6 +332,7 @@ class PlanJob:
     ensemble_cost: str = "mean"
     kappa: float = 1.0
     sim_workers: int | None = None
+    fast_tanh: bool = False
 
 
 def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[str, Any]:
@@ -310,6 +347,7 @@ def plan(job: PlanJob, on_episode: Callable[[Any], None] | None = None) -> dict[
         population=job.population, horizon=job.horizon, iterations=job.iterations,
         elites=job.elites, rerun=job.rerun, on_episode=on_episode, label=job.label,
         ensemble_cost=job.ensemble_cost, kappa=job.kappa, sim_workers=job.sim_workers,
+        fast_tanh=job.fast_tanh,
     )  # fmt: skip
     if job.json:
         logger.info("results written to %s", files.write_json(job.json, results))

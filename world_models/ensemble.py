@@ -208,6 +208,25 @@ class Ensemble(nn.Module):
         """Whether the members report gate activations (GateL0RD)."""
         return self.members[0].has_gates
 
+    @property
+    def fast_tanh(self) -> bool:
+        """The members' :attr:`WorldModel.fast_tanh` (setting it sets every member's).
+
+        It applies to :meth:`rollout_fused`, :meth:`rollout_loop` and :meth:`rollout_assigned`
+        (where :attr:`has_fast_tanh`), not to the reference path of :meth:`rollout_vmap`.
+        """
+        return all(m.fast_tanh for m in self.members)
+
+    @fast_tanh.setter
+    def fast_tanh(self, value: bool) -> None:
+        for member in self.members:
+            member.fast_tanh = bool(value)
+
+    @property
+    def has_fast_tanh(self) -> bool:
+        """Whether :attr:`fast_tanh` applies (the members' :attr:`WorldModel.has_fast_tanh`)."""
+        return self.members[0].has_fast_tanh
+
     def _stack(self) -> tuple[dict, dict]:
         """The members' parameters and buffers stacked along a leading K axis.
 
@@ -315,7 +334,7 @@ class Ensemble(nn.Module):
                 state is None) else state.member(0)
             with torch.inference_mode():
                 h0 = torch.stack([m._open_window(window, action_seqs) for m in self.members])
-        obs, latent, gates = self._fused[0].rollout(h0, o_t, action_seqs)
+        obs, latent, gates = self._fused[0].rollout(h0, o_t, action_seqs, self.fast_tanh)
         return EnsembleRollout(obs.mean(0), latent[0], None if gates is None else gates[0],
                                Rollout(obs, latent, gates))
 

@@ -139,14 +139,15 @@ class StackedMembers:
             self._cached = (key, _Members(spec, weights, parts[0][1], *rows))
         return self._cached[1]
 
-    def rollout(self, h0: Tensor, o_t: Tensor,
-                action_seqs: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    def rollout(self, h0: Tensor, o_t: Tensor, action_seqs: Tensor,
+                fast_tanh: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Every member's H-step prediction from its state, own predictions fed back.
 
         Args:
             h0: ``[K, N, S]`` every member's flat state for every candidate.
             o_t: ``[N, D]`` current observation.
             action_seqs: ``[N, H, A]`` candidate actions.
+            fast_tanh: the time loop's tanh is :func:`~world_models.fused_steps.fast_tanh_`.
 
         Returns:
             pred ``[K, N, H, D]``, latent ``[K, N, H, L]`` and gates ``[K, N, H, L]`` (GateL0RD,
@@ -162,11 +163,11 @@ class StackedMembers:
                 lambda *a: _Work(self.module, spec, steps, k, n, a[3], a[4], a[5]))
             self._prefill(stacked, work, o_t, act_fm, h0)
             if self.gatelord:
-                self._gatelord_loop(spec, w, work)
+                self._gatelord_loop(spec, w, work, fast_tanh)
                 ws = work.ws
                 outputs = (ws.pred, ws.h[1:], ws.lam)
             else:
-                self._rnn_loop(spec, w, work)
+                self._rnn_loop(spec, w, work, fast_tanh)
                 ws = work.ws
                 outputs = (ws.pred, (ws.c if spec.kind == "lstm" else ws.h)[1:], None)
             # [H, W, K N] -> new [K, N, H, W]
@@ -207,17 +208,18 @@ class StackedMembers:
         if c_fm is not None:
             ws.c[0].copy_(c_fm)
 
-    def _gatelord_loop(self, spec: tuple, w: tuple, work: _Work) -> None:
+    def _gatelord_loop(self, spec: tuple, w: tuple, work: _Work, fast_tanh: bool) -> None:
         v = work.views
         loops().members_forward_steps(
             gatel0rd._GATES[spec.gate], spec.output_gate, _members_view(work.ws.obs[0],
                                                                         len(self.members)),
             w.w1o, [w_l for w_l, _ in w.pre], w.wx, w.gr, w.wh, w.cw, v["pre"], v["xin"],
             [*v["mid"], v["z"]], v["s"], v["r"], v["lam"], v["h"], v["hz"], v["po"], v["p"],
-            v["q"], v["y"], v["pred"])
+            v["q"], v["y"], v["pred"], fast_tanh)
 
-    def _rnn_loop(self, spec: tuple, w: tuple, work: _Work) -> None:
+    def _rnn_loop(self, spec: tuple, w: tuple, work: _Work, fast_tanh: bool) -> None:
         v = work.views
         loops().members_rnn_forward_steps(
             fused_rnn._KINDS[spec.kind], _members_view(work.ws.obs[0], len(self.members)),
-            w.w1o, [w_l for w_l, _ in w.pre], w.wx, w.wh, w.cw, v["pre"], v["cell"], v["pred"])
+            w.w1o, [w_l for w_l, _ in w.pre], w.wx, w.wh, w.cw, v["pre"], v["cell"], v["pred"],
+            fast_tanh)

@@ -293,8 +293,12 @@ def _join_state(spec: _Spec, h: Tensor, c: Tensor | None) -> Tensor:
 
 # ---------------------------------------------------------------- forward and backward
 def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor | None,
-             act: Tensor, h0: Tensor) -> None:
-    """Runs the unrolled model (module docstring), writing every activation into ``ws``."""
+             act: Tensor, h0: Tensor, fast_tanh: bool = False) -> None:
+    """Runs the unrolled model (module docstring), writing every activation into ``ws``.
+
+    ``fast_tanh``: the time loop's tanh is :func:`~world_models.fused_steps.fast_tanh_` (no
+    gradients flow through it: for rollouts only).
+    """
     real, mixed = spec.feed == "real", spec.feed == "mixed"
     steps, kind, top = act.shape[0], _KINDS[spec.kind], spec.layer(spec.layers - 1)
     # pre-fill everything that does not depend on the recurrence
@@ -317,7 +321,7 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
     if not real:
         loops().rnn_forward_steps(
             kind, _FEEDS[spec.feed], ws.like if keep is None else keep, ws.obs[0], w.w1o, pre_w,
-            w.wx, w.wh, w.cw, v["e"], v["pre"], v["cell"], v["pred"])
+            w.wx, w.wh, w.cw, v["e"], v["pre"], v["cell"], v["pred"], fast_tanh)
         if mixed:
             ws.pred.add_(w.cb)
         return
@@ -329,7 +333,7 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
         x = ws.pre[-1] if layer == 0 else ws.h[1:, spec.layer(layer - 1)]
         _bmm_(ws.a[layer][:, spec.x_rows], w.wx[layer], x)
         loops().rnn_forward_steps(kind, REAL, ws.like, ws.like, ws.like, [], [], [w.wh[layer]],
-                                  ws.like, [], [], [v["cell"][layer]], [])
+                                  ws.like, [], [], [v["cell"][layer]], [], fast_tanh)
     _bmm_(ws.pred.add_(ws.obs), w.cw, ws.h[1:, top])
 
 
@@ -500,8 +504,8 @@ class _Sequence(torch.autograd.Function):
 
 
 def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: float, h0: Tensor,
-                 obs: Tensor, act: Tensor,
-                 own: Tensor | bool | None) -> tuple[Tensor, Tensor, Tensor]:
+                 obs: Tensor, act: Tensor, own: Tensor | bool | None,
+                 fast_tanh: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Fast path of the unrolled model, time-major; equivalent to the loop in the module doc.
 
     Args:
@@ -515,10 +519,15 @@ def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: flo
         act: ``[T, B, A]`` actions a_0 .. a_{T-1}.
         own: ``None``: always feed ``obs``; ``True``: feed the own prediction after step 0;
             bool ``[T, B, 1]``: feed the own prediction where True (never at t = 0).
+        fast_tanh: compute the time loop's tanh with
+            :func:`~world_models.fused_steps.fast_tanh_` (without gradients only).
 
     Returns:
         pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, n H]`` (every layer's h; LSTM:
         c) and the last flat state ``[B, S]`` (without gradient).
+
+    Raises:
+        ValueError: an unknown kind, or ``fast_tanh`` where gradients are needed.
     """
     if stack.kind not in FUSED_KINDS:
         raise ValueError(f"fused_unroll: kind must be one of {FUSED_KINDS}, got {stack.kind!r}")
@@ -527,11 +536,13 @@ def fused_unroll(stack: CellStack, f_pre: TanhMLP, f_post: nn.Linear, scale: flo
                  len(f_pre.linears))
     params = _flat_params(f_pre, stack, f_post)
     if torch.is_grad_enabled() and (h0.requires_grad or any(p.requires_grad for p in params)):
+        if fast_tanh:
+            raise ValueError("fused_unroll: fast_tanh is for rollouts without gradients")
         return _Sequence.apply(spec, stack._pool, obs, keep, act, h0, *params)
     with torch.inference_mode():
         w = _weights(spec, params, obs.shape[-1])
         key, ws = stack._pool.take_for(spec, params, obs, act, _Workspace)
-        _forward(spec, w, ws, obs, keep, act, h0)
+        _forward(spec, w, ws, obs, keep, act, h0, fast_tanh)
     outputs = _outputs(spec, ws)  # copies: the workspace goes back to the pool
     stack._pool.give(key, ws)
     return outputs

@@ -3,8 +3,10 @@
 // rnn_backward_steps in fused_steps.py (the readable version, and the fallback), so both give
 // bit-identical results. Only the Python interpreter's cost per operation goes.
 // Arguments are documented in fused_steps.py; lists are per-step views made once per workspace.
+// fast_tanh_ below is fast_tanh_ of fused_steps.py (the same float operations in the same order).
 #include <torch/extension.h>
 
+#include <cstdint>
 #include <vector>
 
 using at::Tensor;
@@ -13,6 +15,62 @@ using Layers = std::vector<Steps>;        // per layer, per step
 
 namespace {
 
+// ---- the rollouts' fast tanh (fast_tanh_ in fused_steps.py, which documents it): a rational
+// approximation, odd, |x| < kTanhSmall returned as is. Every float operation below is one IEEE
+// operation (no contraction into FMA), so the vectorized clones give the numbers of the scalar
+// loop and of the Python version.
+constexpr float kTanhClamp = 0x1.f9f09ep+2f;  // 7.9053111
+constexpr float kTanhSmall = 0x1.a36e2ep-12f;  // 0.0004
+constexpr float kTanhP[] = {-0x1.3e4b8p-52f, 0x1.c266fcp-43f, -0x1.7a6ffep-34f, 0x1.b80082p-25f,
+                            0x1.f28694p-17f, 0x1.4e1bdap-11f, 0x1.40b3b8p-8f};  // x^13 .. x^1
+constexpr float kTanhQ[] = {0x1.41a7bp-20f, 0x1.f12bacp-14f, 0x1.29540ap-9f,
+                            0x1.40b3bap-8f};  // x^6 .. x^0
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define GATELORD_TANH_KERNEL \
+  __attribute__((target_clones("avx512f", "avx2", "default"), optimize("O3", "no-trapping-math")))
+#else
+#define GATELORD_TANH_KERNEL
+#endif
+
+GATELORD_TANH_KERNEL
+void fast_tanh_kernel(float* __restrict data, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) {
+    const float v = data[i];
+    float x = v > kTanhClamp ? kTanhClamp : v;
+    x = x < -kTanhClamp ? -kTanhClamp : x;
+    const float x2 = x * x;
+    float p = x2 * kTanhP[0] + kTanhP[1];
+    p = p * x2 + kTanhP[2];
+    p = p * x2 + kTanhP[3];
+    p = p * x2 + kTanhP[4];
+    p = p * x2 + kTanhP[5];
+    p = p * x2 + kTanhP[6];
+    p = p * x;
+    float q = x2 * kTanhQ[0] + kTanhQ[1];
+    q = q * x2 + kTanhQ[2];
+    q = q * x2 + kTanhQ[3];
+    const float r = p / q;
+    const float a = v < 0.0f ? -v : v;
+    data[i] = a < kTanhSmall ? v : r;
+  }
+}
+
+// fast_tanh_ of fused_steps.py: x (float32 on the CPU) in place; torch's tanh_ for any other.
+Tensor fast_tanh_(Tensor x) {
+  if (x.scalar_type() != at::kFloat || !x.device().is_cpu()) return x.tanh_();
+  if (x.is_non_overlapping_and_dense()) {  // one block of memory, whatever the strides
+    fast_tanh_kernel(x.data_ptr<float>(), x.numel());
+    return x;
+  }
+  Tensor dense = x.contiguous();
+  fast_tanh_kernel(dense.data_ptr<float>(), dense.numel());
+  return x.copy_(dense);
+}
+
+// x.tanh_(), or fast_tanh_(x) with fast.
+Tensor tanh_(const Tensor& x, bool fast) { return fast ? fast_tanh_(x) : x.tanh_(); }
+
 enum Feed : int64_t { kReal = 0, kMixed = 1, kOwn = 2 };
 enum Gate : int64_t { kRetanh = 0, kSigmoid = 1, kHeaviside = 2 };
 
@@ -20,14 +78,16 @@ enum Gate : int64_t { kRetanh = 0, kSigmoid = 1, kHeaviside = 2 };
 // fused_steps.py.
 Tensor pre_forward(int64_t t, bool mixed, const Tensor& keep, const Tensor& obs0,
                    const Tensor& w1o, Steps& pre_w, Steps& e_v, Layers& pre_v, Steps& pred_v,
-                   Tensor& e) {
+                   Tensor& e, bool fast) {
   if (t == 0) {
     e = mixed ? e_v[0] : obs0;
   } else {
     e = mixed ? e_v[t].addcmul_(keep.select(0, t), pred_v[t - 1]) : pred_v[t - 1];
   }
-  Tensor x = pre_v[0][t].addmm_(w1o, e).tanh_();
-  for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].addmm_(pre_w[l], x).tanh_();
+  Tensor x = tanh_(pre_v[0][t].addmm_(w1o, e), fast);
+  for (size_t l = 0; l < pre_w.size(); ++l) {
+    x = tanh_(pre_v[l + 1][t].addmm_(pre_w[l], x), fast);
+  }
   return x;
 }
 
@@ -55,23 +115,25 @@ void forward_steps(int64_t feed, int64_t gate, bool output_gate, const Tensor& k
                    Layers& pre_v, Steps& xin_v, Layers& gr_v, Steps& s_v,
                    Steps& r_v, Steps& lam_v, Steps& h_v, Steps& hz_v,
                    Steps& po_v, Steps& p_v, Steps& q_v, Steps& y_v,
-                   Steps& pred_v) {
+                   Steps& pred_v, bool fast) {
   const bool real = feed == kReal, mixed = feed == kMixed;
   const auto steps = static_cast<int64_t>(lam_v.size());
   Tensor h = h_v[0], e, x, z, y;
   for (int64_t t = 0; t < steps; ++t) {
     if (!real) {
-      x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e);
+      x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e, fast);
       xin_v[t].addmm_(wx, x);
     }
     z = gr_v[0][t];
-    for (size_t l = 0; l < gr_w.size(); ++l) z = gr_v[l + 1][t].addmm_(gr_w[l], z.tanh_());
+    for (size_t l = 0; l < gr_w.size(); ++l) {
+      z = gr_v[l + 1][t].addmm_(gr_w[l], tanh_(z, fast));
+    }
     Tensor lam = lam_v[t];
     if (gate == kRetanh) {
-      z.tanh_();
+      tanh_(z, fast);
       at::clamp_min_out(lam, s_v[t], 0);
     } else {
-      r_v[t].tanh_();
+      tanh_(r_v[t], fast);
       if (gate == kSigmoid) {
         at::sigmoid_out(lam, s_v[t]);
       } else {
@@ -81,7 +143,7 @@ void forward_steps(int64_t feed, int64_t gate, bool output_gate, const Tensor& k
     h = at::lerp_out(h_v[t + 1], h, r_v[t], lam);
     hz_v[t].addmm_(wh, h);
     if (!real) {
-      Tensor po = po_v[t].tanh_();
+      Tensor po = tanh_(po_v[t], fast);
       y = output_gate ? at::addcmul_out(y_v[t], p_v[t], p_v[t], q_v[t]) : po;
       if (mixed) {
         at::addmm_out(pred_v[t], e, cw, y);
@@ -136,27 +198,28 @@ enum Slot : size_t {  // the slots of fused_steps.py, same numbers
 void rnn_forward_steps(int64_t kind, int64_t feed, const Tensor& keep, const Tensor& obs0,
                        const Tensor& w1o, Steps& pre_w, Steps& wx, Steps& wh,
                        const Tensor& cw, Steps& e_v, Layers& pre_v, Cells& cell_v,
-                       Steps& pred_v) {
+                       Steps& pred_v, bool fast) {
   const bool real = feed == kReal, mixed = feed == kMixed;
   const auto steps = static_cast<int64_t>(cell_v[0][kPx].size());
   Tensor x = obs0, e = obs0;
   for (int64_t t = 0; t < steps; ++t) {
-    if (!real) x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e);
+    if (!real) x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, e, fast);
     for (size_t layer = 0; layer < cell_v.size(); ++layer) {
       Layers& v = cell_v[layer];
       if (layer > 0 || !real) v[kPx][t].addmm_(wx[layer], x);
       v[kPh][t].addmm_(wh[layer], v[kHid][t]);
       if (kind == kGru) {
         v[kRz][t].sigmoid_();
-        Tensor n = v[kNew][t].addcmul_(v[kR][t], v[kHn][t]).tanh_();
+        Tensor n = tanh_(v[kNew][t].addcmul_(v[kR][t], v[kHn][t]), fast);
         x = at::lerp_out(v[kHid][t + 1], n, v[kHid][t], v[kZ][t]);
       } else if (kind == kLstm) {
         v[kSig][t].sigmoid_();
-        Tensor g = v[kCand][t].tanh_();
+        Tensor g = tanh_(v[kCand][t], fast);
         Tensor c = at::mul_out(v[kC][t + 1], v[kGateI][t], g).addcmul_(v[kGateF][t], v[kC][t]);
-        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], at::tanh_out(v[kTc][t], c));
+        Tensor tc = fast ? fast_tanh_(v[kTc][t].copy_(c)) : at::tanh_out(v[kTc][t], c);
+        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], tc);
       } else {
-        x = v[kPh][t].tanh_();
+        x = tanh_(v[kPh][t], fast);
       }
     }
     if (!real) {
@@ -225,22 +288,27 @@ void members_forward_steps(int64_t gate, bool output_gate, const Tensor& obs0, c
                            Steps& pre_w, const Tensor& wx, Steps& gr_w, const Tensor& wh,
                            const Tensor& cw, Layers& pre_v, Steps& xin_v, Layers& gr_v,
                            Steps& s_v, Steps& r_v, Steps& lam_v, Steps& h_v, Steps& hz_v,
-                           Steps& po_v, Steps& p_v, Steps& q_v, Steps& y_v, Steps& pred_v) {
+                           Steps& po_v, Steps& p_v, Steps& q_v, Steps& y_v, Steps& pred_v,
+                           bool fast) {
   const auto steps = static_cast<int64_t>(lam_v.size());
   Tensor h = h_v[0], e = obs0, x, z, y;
   for (int64_t t = 0; t < steps; ++t) {
     if (t > 0) e = pred_v[t - 1];
-    x = pre_v[0][t].baddbmm_(w1o, e).tanh_();
-    for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].baddbmm_(pre_w[l], x).tanh_();
+    x = tanh_(pre_v[0][t].baddbmm_(w1o, e), fast);
+    for (size_t l = 0; l < pre_w.size(); ++l) {
+      x = tanh_(pre_v[l + 1][t].baddbmm_(pre_w[l], x), fast);
+    }
     xin_v[t].baddbmm_(wx, x);
     z = gr_v[0][t];
-    for (size_t l = 0; l < gr_w.size(); ++l) z = gr_v[l + 1][t].baddbmm_(gr_w[l], z.tanh_());
+    for (size_t l = 0; l < gr_w.size(); ++l) {
+      z = gr_v[l + 1][t].baddbmm_(gr_w[l], tanh_(z, fast));
+    }
     Tensor lam = lam_v[t];
     if (gate == kRetanh) {
-      z.tanh_();
+      tanh_(z, fast);
       at::clamp_min_out(lam, s_v[t], 0);
     } else {
-      r_v[t].tanh_();
+      tanh_(r_v[t], fast);
       if (gate == kSigmoid) {
         at::sigmoid_out(lam, s_v[t]);
       } else {
@@ -249,7 +317,7 @@ void members_forward_steps(int64_t gate, bool output_gate, const Tensor& obs0, c
     }
     h = at::lerp_out(h_v[t + 1], h, r_v[t], lam);
     hz_v[t].baddbmm_(wh, h);
-    Tensor po = po_v[t].tanh_();
+    Tensor po = tanh_(po_v[t], fast);
     y = output_gate ? at::addcmul_out(y_v[t], p_v[t], p_v[t], q_v[t]) : po;
     pred_v[t].add_(e).baddbmm_(cw, y);
   }
@@ -257,28 +325,31 @@ void members_forward_steps(int64_t gate, bool output_gate, const Tensor& obs0, c
 
 void members_rnn_forward_steps(int64_t kind, const Tensor& obs0, const Tensor& w1o, Steps& pre_w,
                                Steps& wx, Steps& wh, const Tensor& cw, Layers& pre_v,
-                               Cells& cell_v, Steps& pred_v) {
+                               Cells& cell_v, Steps& pred_v, bool fast) {
   const auto steps = static_cast<int64_t>(cell_v[0][kPx].size());
   Tensor x, e = obs0;
   for (int64_t t = 0; t < steps; ++t) {
     if (t > 0) e = pred_v[t - 1];
-    x = pre_v[0][t].baddbmm_(w1o, e).tanh_();
-    for (size_t l = 0; l < pre_w.size(); ++l) x = pre_v[l + 1][t].baddbmm_(pre_w[l], x).tanh_();
+    x = tanh_(pre_v[0][t].baddbmm_(w1o, e), fast);
+    for (size_t l = 0; l < pre_w.size(); ++l) {
+      x = tanh_(pre_v[l + 1][t].baddbmm_(pre_w[l], x), fast);
+    }
     for (size_t layer = 0; layer < cell_v.size(); ++layer) {
       Layers& v = cell_v[layer];
       v[kPx][t].baddbmm_(wx[layer], x);
       v[kPh][t].baddbmm_(wh[layer], v[kHid][t]);
       if (kind == kGru) {
         v[kRz][t].sigmoid_();
-        Tensor n = v[kNew][t].addcmul_(v[kR][t], v[kHn][t]).tanh_();
+        Tensor n = tanh_(v[kNew][t].addcmul_(v[kR][t], v[kHn][t]), fast);
         x = at::lerp_out(v[kHid][t + 1], n, v[kHid][t], v[kZ][t]);
       } else if (kind == kLstm) {
         v[kSig][t].sigmoid_();
-        Tensor g = v[kCand][t].tanh_();
+        Tensor g = tanh_(v[kCand][t], fast);
         Tensor c = at::mul_out(v[kC][t + 1], v[kGateI][t], g).addcmul_(v[kGateF][t], v[kC][t]);
-        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], at::tanh_out(v[kTc][t], c));
+        Tensor tc = fast ? fast_tanh_(v[kTc][t].copy_(c)) : at::tanh_out(v[kTc][t], c);
+        x = at::mul_out(v[kHid][t + 1], v[kGateO][t], tc);
       } else {
-        x = v[kPh][t].tanh_();
+        x = tanh_(v[kPh][t], fast);
       }
     }
     pred_v[t].add_(e).baddbmm_(cw, x);
@@ -288,6 +359,7 @@ void members_rnn_forward_steps(int64_t kind, const Tensor& obs0, const Tensor& w
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("fast_tanh_", &fast_tanh_, "the rollouts' fast tanh, in place");
   m.def("forward_steps", &forward_steps, "GateL0RD fast path: the forward time loop");
   m.def("backward_steps", &backward_steps, "GateL0RD fast path: the backward time loop");
   m.def("rnn_forward_steps", &rnn_forward_steps, "baselines' fast path: the forward time loop");

@@ -20,6 +20,10 @@ stacked twice for dL/dh carried as ``[dh; dh]``), and likewise for the baselines
 :class:`~world_models.fused_rnn._Workspace` and ``_Weights`` (``cell_v`` / ``grad_v``: per layer,
 per slot below, per step; ``*_t`` stacked as often as dL/dh is carried). ``keep`` ``[T, 1, B]``
 is 1 where the own prediction is fed back (``feed == MIXED``; any tensor otherwise).
+
+The forward loops take ``fast_tanh`` last: True computes every tanh of the loop with
+:func:`fast_tanh_` instead of ``torch.tanh`` (planning rollouts, without gradients; training and
+``observe`` pass False). The sigmoids stay torch's.
 """
 
 from __future__ import annotations
@@ -42,17 +46,61 @@ RETANH, SIGMOID, HEAVISIDE = 0, 1, 2  # gate; both as the enums of fused_steps.c
 BACKENDS = ("auto", "native", "python")
 _SOURCE = Path(__file__).with_name("fused_steps.cpp")
 
+# fast_tanh_: the float32 constants, written exactly (as in fused_steps.cpp)
+_TANH_CLAMP = float.fromhex("0x1.f9f09ep+2")  # 7.9053111
+_TANH_SMALL = float.fromhex("0x1.a36e2ep-12")  # 0.0004
+_TANH_P = tuple(float.fromhex(c) for c in (  # x^13 .. x^1
+    "-0x1.3e4b8p-52", "0x1.c266fcp-43", "-0x1.7a6ffep-34", "0x1.b80082p-25", "0x1.f28694p-17",
+    "0x1.4e1bdap-11", "0x1.40b3b8p-8"))
+_TANH_Q = tuple(float.fromhex(c) for c in (  # x^6 .. x^0
+    "0x1.41a7bp-20", "0x1.f12bacp-14", "0x1.29540ap-9", "0x1.40b3bap-8"))
+
+
+def fast_tanh_(x: Tensor) -> Tensor:
+    """The tanh of ``x`` in place, by a rational approximation (float32 on the CPU, else torch's).
+
+    The approximation of Eigen's ``generic_fast_tanh_float``: x clamped to +-7.9053, then
+    x p(x^2) / q(x^2) (p of degree 6, q of degree 3), and x itself where ``|x| < 0.0004``.
+    Over every finite float32 the largest error against tanh is 4.1e-7 (torch's tanh:
+    about 3e-8), the result lies in [-1, 1], is odd, and has the sign of x: it is > 0
+    exactly where x > 0 (so ``max(0, fast_tanh(s))``, the ReTanh gate, opens exactly where
+    the exact gate would for the same s).
+
+    These are the float32 operations of the compiled ``fast_tanh_`` (``fused_steps.cpp``) in
+    the same order, so both give the same numbers bit for bit; the compiled one is one
+    vectorised pass over the memory (no dispatch), this one about 20 torch operations (slower
+    than ``torch.tanh``: only the compiled loops are fast with ``fast_tanh``).
+    """
+    if x.dtype != torch.float32 or x.device.type != "cpu":
+        return x.tanh_()
+    c = x.clamp(-_TANH_CLAMP, _TANH_CLAMP)
+    x2 = c * c
+    p = x2.mul(_TANH_P[0]).add_(_TANH_P[1])
+    for coef in _TANH_P[2:]:
+        p.mul_(x2).add_(coef)
+    q = x2.mul(_TANH_Q[0]).add_(_TANH_Q[1])
+    for coef in _TANH_Q[2:]:
+        q.mul_(x2).add_(coef)
+    r = p.mul_(c).div_(q)
+    return x.copy_(torch.where(x.abs() < _TANH_SMALL, x, r))
+
+
+def _tanh_(x: Tensor, fast: bool) -> Tensor:
+    """``x.tanh_()``, or :func:`fast_tanh_` with ``fast``."""
+    return fast_tanh_(x) if fast else x.tanh_()
+
 
 def pre_forward(t: int, mixed: bool, keep: Tensor, obs0: Tensor, w1o: Tensor,
-                pre_w: list[Tensor], e_v, pre_v, pred_v) -> tuple[Tensor, Tensor]:
+                pre_w: list[Tensor], e_v, pre_v, pred_v,
+                fast_tanh: bool = False) -> tuple[Tensor, Tensor]:
     """The fed input e_t (real at t = 0, else own or mixed) and f_pre's output on it."""
     if t == 0:
         e = e_v[0] if mixed else obs0
     else:  # e_t holds (1 - keep_t) o_t + c b already
         e = e_v[t].addcmul_(keep[t], pred_v[t - 1]) if mixed else pred_v[t - 1]
-    x = pre_v[0][t].addmm_(w1o, e).tanh_()
+    x = _tanh_(pre_v[0][t].addmm_(w1o, e), fast_tanh)
     for layer, w_l in enumerate(pre_w):
-        x = pre_v[layer + 1][t].addmm_(w_l, x).tanh_()
+        x = _tanh_(pre_v[layer + 1][t].addmm_(w_l, x), fast_tanh)
     return e, x
 
 
@@ -75,23 +123,23 @@ def pre_backward(t: int, mixed: bool, keep: Tensor, wx_t: Tensor, din: Tensor,
 def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: Tensor,
                   w1o: Tensor, pre_w: list[Tensor], wx: Tensor, gr_w: list[Tensor], wh: Tensor,
                   cw: Tensor, e_v, pre_v, xin_v, gr_v, s_v, r_v, lam_v, h_v, hz_v, po_v, p_v,
-                  q_v, y_v, pred_v) -> None:
+                  q_v, y_v, pred_v, fast_tanh: bool = False) -> None:
     """The forward loop: f_pre (unless real inputs), cell, f_post (unless real), per step."""
     real, mixed = feed == REAL, feed == MIXED
     addcmul, addmm, lerp = torch.addcmul, torch.addmm, torch.lerp
     h = h_v[0]
     for t in range(len(lam_v)):
         if not real:
-            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v)
+            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, fast_tanh)
             xin_v[t].addmm_(wx, x)  # input parts of the first g/r layer and of p/o
         z = gr_v[0][t]
         for layer, w_l in enumerate(gr_w):  # deeper g/r layers
-            z = gr_v[layer + 1][t].addmm_(w_l, z.tanh_())
+            z = gr_v[layer + 1][t].addmm_(w_l, _tanh_(z, fast_tanh))
         if gate == RETANH:  # Lambda = max(0, tanh(s))
-            z.tanh_()
+            _tanh_(z, fast_tanh)
             lam = torch.clamp_min(s_v[t], 0, out=lam_v[t])
         else:
-            r_v[t].tanh_()
+            _tanh_(r_v[t], fast_tanh)
             if gate == SIGMOID:
                 lam = torch.sigmoid(s_v[t], out=lam_v[t])
             else:  # HEAVISIDE
@@ -99,7 +147,7 @@ def forward_steps(feed: int, gate: int, output_gate: bool, keep: Tensor, obs0: T
         h = lerp(h, r_v[t], lam, out=h_v[t + 1])  # h + Lambda * (r - h)
         hz_v[t].addmm_(wh, h)  # latent parts of p/o at t and of the first g/r layer at t + 1
         if not real:
-            po = po_v[t].tanh_()
+            po = _tanh_(po_v[t], fast_tanh)
             y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if output_gate else po
             if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
                 addmm(e, cw, y, out=pred_v[t])
@@ -143,7 +191,7 @@ Z4, KC, F3, GC = 5, 5, 6, 7  # GRU: [z; z; z; z]; LSTM: o (1 - tanh(c)^2), [f; f
 
 def rnn_forward_steps(kind: int, feed: int, keep: Tensor, obs0: Tensor, w1o: Tensor,
                       pre_w: list[Tensor], wx: list[Tensor], wh: list[Tensor], cw: Tensor, e_v,
-                      pre_v, cell_v, pred_v) -> None:
+                      pre_v, cell_v, pred_v, fast_tanh: bool = False) -> None:
     """The baselines' forward loop: f_pre (unless real inputs), the stacked cells, f_post.
 
     With real inputs the caller runs one layer per call (its x part pre-computed), else all.
@@ -153,22 +201,24 @@ def rnn_forward_steps(kind: int, feed: int, keep: Tensor, obs0: Tensor, w1o: Ten
     x = e = obs0
     for t in range(len(cell_v[0][PX])):
         if not real:
-            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v)
+            e, x = pre_forward(t, mixed, keep, obs0, w1o, pre_w, e_v, pre_v, pred_v, fast_tanh)
         for layer, v in enumerate(cell_v):
             if layer > 0 or not real:
                 v[PX][t].addmm_(wx[layer], x)  # the input part of a_t
             v[PH][t].addmm_(wh[layer], v[HID][t])  # the recurrent part
             if kind == GRU:  # h' = n + z (h - n), n = tanh(a_in + r a_hn)
                 v[RZ][t].sigmoid_()
-                n = v[NEW][t].addcmul_(v[R][t], v[HN][t]).tanh_()
+                n = _tanh_(v[NEW][t].addcmul_(v[R][t], v[HN][t]), fast_tanh)
                 x = lerp(n, v[HID][t], v[Z][t], out=v[HID][t + 1])
             elif kind == LSTM:  # c' = i g + f c, h' = o tanh(c')
                 v[SIG][t].sigmoid_()
-                g = v[CAND][t].tanh_()
+                g = _tanh_(v[CAND][t], fast_tanh)
                 c = mul(v[GATE_I][t], g, out=v[C][t + 1]).addcmul_(v[GATE_F][t], v[C][t])
-                x = mul(v[GATE_O][t], torch.tanh(c, out=v[TC][t]), out=v[HID][t + 1])
+                tc = (fast_tanh_(v[TC][t].copy_(c)) if fast_tanh
+                      else torch.tanh(c, out=v[TC][t]))
+                x = mul(v[GATE_O][t], tc, out=v[HID][t + 1])
             else:  # ELMAN: h' = tanh(a), a_t is stored where h_{t+1} goes
-                x = v[PH][t].tanh_()
+                x = _tanh_(v[PH][t], fast_tanh)
         if not real:
             if mixed:  # o_hat_{t+1} - c b: e_{t+1} holds the bias already
                 addmm(e, cw, x, out=pred_v[t])
@@ -231,62 +281,64 @@ def rnn_backward_steps(kind: int, feed: int, keep: Tensor, cw_t: Tensor, wh_t: l
 def members_forward_steps(gate: int, output_gate: bool, obs0: Tensor, w1o: Tensor,
                           pre_w: list[Tensor], wx: Tensor, gr_w: list[Tensor], wh: Tensor,
                           cw: Tensor, pre_v, xin_v, gr_v, s_v, r_v, lam_v, h_v, hz_v, po_v, p_v,
-                          q_v, y_v, pred_v) -> None:
+                          q_v, y_v, pred_v, fast_tanh: bool = False) -> None:
     """GateL0RD's forward loop (:func:`forward_steps` with ``feed == OWN``) for K members."""
     addcmul, lerp = torch.addcmul, torch.lerp
     h, e = h_v[0], obs0
     for t in range(len(lam_v)):
         if t > 0:
             e = pred_v[t - 1]
-        x = pre_v[0][t].baddbmm_(w1o, e).tanh_()
+        x = _tanh_(pre_v[0][t].baddbmm_(w1o, e), fast_tanh)
         for layer, w_l in enumerate(pre_w):
-            x = pre_v[layer + 1][t].baddbmm_(w_l, x).tanh_()
+            x = _tanh_(pre_v[layer + 1][t].baddbmm_(w_l, x), fast_tanh)
         xin_v[t].baddbmm_(wx, x)
         z = gr_v[0][t]
         for layer, w_l in enumerate(gr_w):
-            z = gr_v[layer + 1][t].baddbmm_(w_l, z.tanh_())
+            z = gr_v[layer + 1][t].baddbmm_(w_l, _tanh_(z, fast_tanh))
         if gate == RETANH:
-            z.tanh_()
+            _tanh_(z, fast_tanh)
             lam = torch.clamp_min(s_v[t], 0, out=lam_v[t])
         else:
-            r_v[t].tanh_()
+            _tanh_(r_v[t], fast_tanh)
             if gate == SIGMOID:
                 lam = torch.sigmoid(s_v[t], out=lam_v[t])
             else:  # HEAVISIDE
                 lam = lam_v[t].copy_(s_v[t] > 0)
         h = lerp(h, r_v[t], lam, out=h_v[t + 1])
         hz_v[t].baddbmm_(wh, h)
-        po = po_v[t].tanh_()
+        po = _tanh_(po_v[t], fast_tanh)
         y = addcmul(p_v[t], p_v[t], q_v[t], out=y_v[t]) if output_gate else po
         pred_v[t].add_(e).baddbmm_(cw, y)
 
 
 def members_rnn_forward_steps(kind: int, obs0: Tensor, w1o: Tensor, pre_w: list[Tensor],
                               wx: list[Tensor], wh: list[Tensor], cw: Tensor, pre_v, cell_v,
-                              pred_v) -> None:
+                              pred_v, fast_tanh: bool = False) -> None:
     """The baselines' forward loop (:func:`rnn_forward_steps`, ``feed == OWN``), K members."""
     lerp, mul = torch.lerp, torch.mul
     e = obs0
     for t in range(len(cell_v[0][PX])):
         if t > 0:
             e = pred_v[t - 1]
-        x = pre_v[0][t].baddbmm_(w1o, e).tanh_()
+        x = _tanh_(pre_v[0][t].baddbmm_(w1o, e), fast_tanh)
         for layer, w_l in enumerate(pre_w):
-            x = pre_v[layer + 1][t].baddbmm_(w_l, x).tanh_()
+            x = _tanh_(pre_v[layer + 1][t].baddbmm_(w_l, x), fast_tanh)
         for layer, v in enumerate(cell_v):
             v[PX][t].baddbmm_(wx[layer], x)
             v[PH][t].baddbmm_(wh[layer], v[HID][t])
             if kind == GRU:
                 v[RZ][t].sigmoid_()
-                n = v[NEW][t].addcmul_(v[R][t], v[HN][t]).tanh_()
+                n = _tanh_(v[NEW][t].addcmul_(v[R][t], v[HN][t]), fast_tanh)
                 x = lerp(n, v[HID][t], v[Z][t], out=v[HID][t + 1])
             elif kind == LSTM:
                 v[SIG][t].sigmoid_()
-                g = v[CAND][t].tanh_()
+                g = _tanh_(v[CAND][t], fast_tanh)
                 c = mul(v[GATE_I][t], g, out=v[C][t + 1]).addcmul_(v[GATE_F][t], v[C][t])
-                x = mul(v[GATE_O][t], torch.tanh(c, out=v[TC][t]), out=v[HID][t + 1])
+                tc = (fast_tanh_(v[TC][t].copy_(c)) if fast_tanh
+                      else torch.tanh(c, out=v[TC][t]))
+                x = mul(v[GATE_O][t], tc, out=v[HID][t + 1])
             else:  # ELMAN
-                x = v[PH][t].tanh_()
+                x = _tanh_(v[PH][t], fast_tanh)
         pred_v[t].add_(e).baddbmm_(cw, x)
 
 
@@ -350,7 +402,8 @@ def _load_native() -> ModuleType | None:
             print("gatelord: compiling the fast path's time loops (once, about 30 s)",
                   file=sys.stderr, flush=True)
         _native = cpp_extension.load(f"gatelord_fused_steps_{tag}", [str(_SOURCE)],
-                                     extra_cflags=["-O2"], build_directory=str(build))
+                                     extra_cflags=["-O2", "-ffp-contract=off"],
+                                     build_directory=str(build))
     except Exception as error:  # no compiler, no ninja, read-only home, ...: Python loops
         _native_error = error
         warnings.warn(f"gatelord: the compiled time loops did not build, using the Python "

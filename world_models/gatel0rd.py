@@ -243,8 +243,12 @@ def _bmm_(out: Tensor, weight: Tensor, x: Tensor) -> Tensor:
 
 
 def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor | None,
-             act: Tensor, h0: Tensor, noise: Tensor | None) -> None:
-    """Runs the unrolled model (module docstring), writing every activation into ``ws``."""
+             act: Tensor, h0: Tensor, noise: Tensor | None, fast_tanh: bool = False) -> None:
+    """Runs the unrolled model (module docstring), writing every activation into ``ws``.
+
+    ``fast_tanh``: the time loop's tanh is :func:`~world_models.fused_steps.fast_tanh_` (no
+    gradients flow through it: for rollouts only).
+    """
     hid, real, mixed = spec.hidden, spec.feed == "real", spec.feed == "mixed"
     steps = act.shape[0]
     # pre-fill everything that does not depend on the recurrence
@@ -276,7 +280,7 @@ def _forward(spec: _Spec, w: _Weights, ws: _Workspace, obs: Tensor, keep: Tensor
         _FEEDS[spec.feed], _GATES[spec.gate], spec.output_gate,
         ws.like if keep is None else keep, ws.obs[0], w.w1o, [w_l for w_l, _ in w.pre], w.wx,
         w.gr, w.wh, w.cw, v["e"], v["pre"], v["xin"], gr_v, v["s"], v["r"], v["lam"], v["h"],
-        v["hz"], v["po"], v["p"], v["q"], v["y"], v["pred"])
+        v["hz"], v["po"], v["p"], v["q"], v["y"], v["pred"], fast_tanh)
     if mixed:
         ws.pred.add_(w.cb)
     if real:  # nothing after h_t feeds back: the outputs for all steps at once
@@ -445,8 +449,8 @@ class _Sequence(torch.autograd.Function):
 
 def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: float,
                  h0: Tensor, obs: Tensor, act: Tensor, own: Tensor | bool | None,
-                 noise: Tensor | None, batch_first: bool = False,
-                 latents: bool = True) -> tuple[Tensor, Tensor | None, Tensor | None]:
+                 noise: Tensor | None, batch_first: bool = False, latents: bool = True,
+                 fast_tanh: bool = False) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """Fast path of the unrolled model, time-major; equivalent to the loop in the module doc.
 
     Args:
@@ -465,10 +469,16 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
             workspace; the same numbers).
         latents: False returns ``None`` for latent and gates (without gradients only; no
             copies of them are made).
+        fast_tanh: compute the time loop's tanh with
+            :func:`~world_models.fused_steps.fast_tanh_` (without gradients only; the ReTanh
+            gate opens where the exact one would for the same pre-activation).
 
     Returns:
         pred ``[T, B, D]`` (o_hat_1 .. o_hat_T), latent ``[T, B, H]``, gates ``[T, B, H]``
         (contiguous; ``[B, T, *]`` with ``batch_first``).
+
+    Raises:
+        ValueError: ``fast_tanh`` where gradients are needed.
     """
     cell = core.cell
     feed, keep, obs = feed_mode(own, obs)
@@ -476,6 +486,8 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
                  len(f_pre.linears), cell.gate_layers)
     params = _flat_params(f_pre, cell, f_post)
     if torch.is_grad_enabled() and (h0.requires_grad or any(p.requires_grad for p in params)):
+        if fast_tanh:
+            raise ValueError("fused_unroll: fast_tanh is for rollouts without gradients")
         outputs = _Sequence.apply(spec, core._pool, obs, keep, act, h0, noise, *params)
         if batch_first:
             return tuple(x.transpose(0, 1).contiguous() for x in outputs)
@@ -483,7 +495,7 @@ def fused_unroll(core: GateL0RDCore, f_pre: TanhMLP, f_post: nn.Linear, scale: f
     with torch.inference_mode():
         w = _weights(spec, params, obs.shape[-1])
         key, ws = core._pool.take_for(spec, params, obs, act, _Workspace)
-        _forward(spec, w, ws, obs, keep, act, h0, noise)
+        _forward(spec, w, ws, obs, keep, act, h0, noise, fast_tanh)
     # copies: the workspace goes back to the pool (and these are normal tensors out here)
     pred = _from_fm(ws.pred, batch_first)
     latent, gates = ((_from_fm(ws.h[1:], batch_first), _from_fm(ws.lam, batch_first))

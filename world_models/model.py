@@ -124,6 +124,12 @@ class WorldModel(nn.Module):
             :class:`~world_models.rnn.CellStack`).
         f_init: ``[B, k * (D + A)] -> [B, S]`` or ``None``; f_pre: ``[B, D + A] -> [B, I]``;
         f_post: ``[B, O] -> [B, D]``.
+        fast_tanh: False (default); True makes :meth:`rollout` and :meth:`predict_obs` compute
+            the tanh of their time loop with :func:`~world_models.fused_steps.fast_tanh_`
+            (float32 on the CPU, the fused paths only: :attr:`has_fast_tanh`), a rational
+            approximation within 4.1e-7 of tanh whose ReTanh gate opens exactly where the
+            pre-activation is positive. Training, ``forward`` and ``observe`` always use the
+            exact tanh; it is not part of the config or the checkpoint.
     """
 
     def __init__(self, config: ModelConfig) -> None:
@@ -137,6 +143,13 @@ class WorldModel(nn.Module):
                                    self.core.state_size) if config.use_init else None)
         self.f_pre = make_f_pre(d, a, config.pre_layers)
         self.f_post = make_f_post(self.core.output_size, d)
+        self.fast_tanh = False
+
+    @property
+    def has_fast_tanh(self) -> bool:
+        """Whether :attr:`fast_tanh` applies: a fused rollout (GateL0RD, GRU, LSTM, Elman)."""
+        return self.config.impl == "fused" and (
+            isinstance(self.core, GateL0RDCore) or self.core.kind in FUSED_KINDS)
 
     @property
     def has_gates(self) -> bool:
@@ -224,20 +237,23 @@ class WorldModel(nn.Module):
         return self.f_init(torch.cat([obs_k, act_k], dim=-1).flatten(1))  # [B, k * (D + A)]
 
     def _unroll(self, h0: Tensor, obs: Tensor, act: Tensor, own: Tensor | bool | None, t0: int,
-                noise: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+                noise: Tensor | None,
+                fast_tanh: bool = False) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """Time-major unroll; returns pred, latent, gates ``[T, B, *]`` and the last flat state.
 
         ``obs`` ``[T, B, D]`` are the real observations (only ``obs[0]`` when ``own is True``),
-        ``own`` is as in :func:`~world_models.gatel0rd.fused_unroll`, t0 the clock at step 0.
+        ``own`` is as in :func:`~world_models.gatel0rd.fused_unroll`, t0 the clock at step 0;
+        ``fast_tanh`` goes to the fused paths (without gradients only).
         """
         cfg, core = self.config, self.core
         if cfg.impl == "fused" and isinstance(core, GateL0RDCore):
             pred, latent, gates = fused_unroll(core, self.f_pre, self.f_post, cfg.residual_scale,
-                                               h0, obs, act, own, noise)
+                                               h0, obs, act, own, noise, fast_tanh=fast_tanh)
             return pred, latent, gates, latent[-1]
         if cfg.impl == "fused" and core.kind in FUSED_KINDS:
             pred, latent, last = fused_rnn.fused_unroll(core, self.f_pre, self.f_post,
-                                                        cfg.residual_scale, h0, obs, act, own)
+                                                        cfg.residual_scale, h0, obs, act, own,
+                                                        fast_tanh)
             return pred, latent, None, last
         state = core.split_state(h0)
         x_all = self.f_pre(torch.cat([obs, act], dim=-1)) if own is None else None  # [T, B, I]
@@ -303,7 +319,8 @@ class WorldModel(nn.Module):
                 state: ModelState | None = None) -> Rollout:
         """Predicts H steps for N candidate action sequences in one batched pass per step.
 
-        Runs without gradients and without gate noise (eval semantics, whatever the mode).
+        Runs without gradients and without gate noise (eval semantics, whatever the mode);
+        with :attr:`fast_tanh` on the fast tanh.
 
         Args:
             o_t: ``[D]`` or ``[N, D]`` current observation.
@@ -342,13 +359,15 @@ class WorldModel(nn.Module):
                     state, action_seqs)
                 if not fused_gatelord:
                     pred, latent, gates, _ = self._unroll(
-                        h, o_t[None], action_seqs.transpose(0, 1), True, state.t, None)
+                        h, o_t[None], action_seqs.transpose(0, 1), True, state.t, None,
+                        self.fast_tanh)
             if fused_gatelord:  # one batch-first copy of each output out of the workspace
                 with torch.no_grad():
                     return Rollout(*fused_unroll(self.core, self.f_pre, self.f_post,
                                                  cfg.residual_scale, h, o_t[None],
                                                  action_seqs.transpose(0, 1), True, None,
-                                                 batch_first=True, latents=latents))
+                                                 batch_first=True, latents=latents,
+                                                 fast_tanh=self.fast_tanh))
         def batch_first(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.transpose(0, 1).clone(
                 memory_format=torch.contiguous_format)
