@@ -16,13 +16,17 @@ history:
 and one iCEM MPC step (3 iterations, ``observe`` + ``plan``, mean member cost) with the single
 model and the ensemble on each path, and with the ``fixed`` cost (each candidate on its own
 member only, ``Ensemble.rollout_assigned``). Calls are interleaved round by round and the
-median per call is printed with the ratios to ``single``.
+median per call is printed with the ratios to ``single``. ``--fast-tanh`` adds the single
+model's and the fused ensemble's rollout and MPC step with ``fast_tanh`` on (copies of the same
+members), in the same rounds, with their ratios to the single model with ``fast_tanh`` and to
+the exact calls.
 
 Usage: python benchmarks/bench_ensemble.py [--members 3] [--rounds 20] [--cpu-time]
-    [--task rrc] [--model gatelord]
+    [--task rrc] [--model gatelord] [--fast-tanh]
 """
 
 import argparse
+import copy
 import statistics
 import time
 
@@ -52,6 +56,7 @@ def main() -> None:
     parser.add_argument("--model", default="gatelord")
     parser.add_argument("--population", type=int, default=256)
     parser.add_argument("--cpu-time", action="store_true", help="process CPU time, not wall")
+    parser.add_argument("--fast-tanh", action="store_true", help="also time fast_tanh on")
     args = parser.parse_args()
     torch.set_num_threads(1)
     clock = time.process_time if args.cpu_time else time.perf_counter
@@ -95,6 +100,16 @@ def main() -> None:
         **{f"MPC step {name}": mpc_step(ens, f) for name, f in paths.items()},
         "MPC step fixed": mpc_step(ens, fixed=True),
     }
+    if args.fast_tanh:  # copies with fast_tanh on: the same weights
+        fast_members = [copy.deepcopy(m) for m in members]
+        fast_ens = Ensemble(fast_members)
+        fast_ens.fast_tanh = True
+        calls.update({
+            "rollout single fast": lambda: fast_members[0].rollout(o_t, seqs, single_state),
+            "rollout fused fast": lambda: fast_ens.rollout_fused(o_t, seqs, ens_state),
+            "MPC step single fast": mpc_step(fast_members[0]),
+            "MPC step fused fast": mpc_step(fast_ens, fast_ens.rollout_fused),
+        })  # fmt: skip
     timers = {name: _timer(fn, clock) for name, fn in calls.items()}
     for t in timers.values():  # warm-up
         t()
@@ -115,6 +130,12 @@ def main() -> None:
             print(f"  {kind + ' ' + variant:18s} {ms:8.2f} ms   x{ms / base:5.2f} of single")
         print(f"  {kind}: fused / loop = {med[f'{kind} fused'] / med[f'{kind} loop']:.2f}, "
               f"fused / vmap = {med[f'{kind} fused'] / med[f'{kind} vmap']:.2f}")
+        if args.fast_tanh:
+            single, fused = med[f"{kind} single fast"], med[f"{kind} fused fast"]
+            print(f"  {kind + ' single fast':18s} {single:8.2f} ms   exact/fast "
+                  f"{base / single:5.2f}")
+            print(f"  {kind + ' fused fast':18s} {fused:8.2f} ms   x{fused / single:5.2f} of "
+                  f"single fast, exact/fast {med[f'{kind} fused'] / fused:5.2f}")
 
 if __name__ == "__main__":
     main()

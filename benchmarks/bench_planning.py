@@ -15,11 +15,13 @@ arithmetic, clipping, elites, copies). ``--against DIR`` also times the fast pat
 DIR (an older commit: ``git archive COMMIT | tar -x -C DIR``), imported next to this one in the
 same process and alternated with it in the same rounds, with the same weights; the ratio is then
 the speed-up between the two trees under the same load. ``--noise-backend torch`` plans with
-the torch sampler (other numbers, the same spectrum).
+the torch sampler (other numbers, the same spectrum). ``--fast-tanh`` also times the fast path
+with ``fast_tanh`` on (the same weights; the rollouts' tanh a rational approximation, other
+numbers), alternated with the others in the same rounds, and prints exact / fast.
 
 Usage: python benchmarks/bench_planning.py [--steps 10] [--rounds 1] [--cpu-time]
     [--tasks rrc shepherd] [--models oracle gatelord ...] [--breakdown] [--against DIR]
-    [--noise-backend colorednoise]
+    [--noise-backend colorednoise] [--fast-tanh]
 """
 
 import argparse
@@ -173,10 +175,13 @@ def _breakdown(parts: collections.Counter) -> str:
     return ", ".join(f"{name} {1e3 * parts[name] / steps:.1f}" for name in names)
 
 
-def _build(tree: types.SimpleNamespace, task: str, model_type: str, impl: str):
+def _build(tree: types.SimpleNamespace, task: str, model_type: str, impl: str,
+           fast_tanh: bool = False):
     config = tree.config.default_model_config(task, model_type)
     torch.manual_seed(0)
-    return tree.model.build_model(dataclasses.replace(config, impl=impl)).eval()
+    model = tree.model.build_model(dataclasses.replace(config, impl=impl)).eval()
+    model.fast_tanh = fast_tanh
+    return model
 
 
 def main() -> None:
@@ -191,6 +196,7 @@ def main() -> None:
     parser.add_argument(
         "--noise-backend", default="colorednoise", choices=core.noise.NOISE_BACKENDS
     )
+    parser.add_argument("--fast-tanh", action="store_true", help="also time fast_tanh on")
     args = parser.parse_args()
     torch.set_num_threads(1)
     clock = time.process_time if args.cpu_time else time.perf_counter
@@ -206,6 +212,8 @@ def main() -> None:
             print(f"oracle: {_median(oracle):.1f} ms")
         for model_type in (m for m in MODEL_TYPES if m in args.models):
             paths = {"fused": (here, task, _build(here, name, model_type, "fused"))}
+            if args.fast_tanh and paths["fused"][2].has_fast_tanh:
+                paths["fast tanh"] = (here, task, _build(here, name, model_type, "fused", True))
             if other is not None:  # path: (tree, task, model)
                 paths["against"] = (
                     other, other.tasks.get_task(name), _build(other, name, model_type, "fused")
@@ -224,6 +232,9 @@ def main() -> None:
                 f"{model_type}: {fused:.1f} ms (reference per-step rollout "
                 f"{reference:.1f} ms, ratio {reference / fused:.2f}x)"
             )
+            if "fast tanh" in times:
+                fast = _median(times["fast tanh"])
+                print(f"  fast tanh: {fast:.1f} ms (exact/fast {fused / fast:.2f}x)")
             if other is not None:
                 against = _median(times["against"])
                 print(f"  {args.against}: {against:.1f} ms (its/this {against / fused:.2f}x)")
