@@ -120,7 +120,7 @@ def test_fast_rollouts_are_close_to_the_exact_ones_rrc(name):
             continue
         torch.testing.assert_close(b, a, atol=2e-6, rtol=0)
     assert not torch.equal(fast.obs, exact.obs)  # the flag is on: other numbers
-    if exact.gates is not None:  # the same gates open (4923 of 51200 here)
+    if exact.gates is not None:  # the same gates open (2475 of 51200 here)
         assert torch.equal(fast.gates > 0, exact.gates > 0)
         assert 0 < int((exact.gates > 0).sum()) < exact.gates.numel()
 
