@@ -132,6 +132,8 @@ class WorldModel(nn.Module):
             exact tanh; it is not part of the config or the checkpoint.
     """
 
+    fast_tanh: bool = False  # a class default: also for models pickled before it existed
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         if not isinstance(config, ModelConfig):
@@ -143,7 +145,6 @@ class WorldModel(nn.Module):
                                    self.core.state_size) if config.use_init else None)
         self.f_pre = make_f_pre(d, a, config.pre_layers)
         self.f_post = make_f_post(self.core.output_size, d)
-        self.fast_tanh = False
 
     @property
     def has_fast_tanh(self) -> bool:
