@@ -19,7 +19,8 @@ GATELORD := $(VENV)/bin/gatelord
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
 	evaluate-checkpoints seeds paper-checkpoint gap plan-shepherd-checkpoints fetch-data \
 	fetch-policy fetch-planning fetch-checkpoints billiard-data billiard-checkpoint \
-	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells
+	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells rl-policies \
+	rl-doorkey-5x5
 
 setup: $(STAMP)
 
@@ -271,3 +272,20 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) data runs results
+
+# MiniGrid (docs/rl.md): the bundled DoorKey-8x8 policies, seed 0, Adam eps 1e-8 (the
+# supplement's 1e-4 does not learn DoorKey-8x8 here), 1M frames then resumed to 4M (the run
+# behind the bundled files was made in these two legs; a resume is reproducible).
+rl-policies: checkpoints/rl/doorkey-8x8-gatelord.pt checkpoints/rl/doorkey-8x8-lstm.pt
+
+checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
+	$(GATELORD) rl train --env MiniGrid-DoorKey-8x8-v0 --cell $* --frames 1000000 --seed 0 \
+		--adam-eps 1e-8 --out runs/rl/dk8-eps1e-8-$*-s0
+	$(GATELORD) rl train --env MiniGrid-DoorKey-8x8-v0 --cell $* --frames 4000000 --seed 0 \
+		--adam-eps 1e-8 --out runs/rl/dk8-eps1e-8-$*-s0
+	mkdir -p checkpoints/rl && cp runs/rl/dk8-eps1e-8-$*-s0/policy.pt $@
+
+# DoorKey-5x5, 5 seeds per cell through the MiniGrid sweep preset (docs/rl.md, 0.4 core-hours).
+rl-doorkey-5x5: | $(STAMP)
+	$(GATELORD) sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-5x5-v0 --seeds 0-4 \
+		--set frames=200000 --out runs/sweeps/minigrid-dk5
