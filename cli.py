@@ -1252,6 +1252,14 @@ def _add_rl_parser(sub: Any) -> None:
                    help="gradient-norm clip (default 0.1, supplement B.6)")
     t.add_argument("--checkpoint-every", type=_positive_int, default=10,
                    help="updates between checkpoints")
+    t.add_argument("--zero-shot-env", default=None, metavar="ID",
+                   help="also evaluate the current policy on this env id during training "
+                   "(zero-shot transfer over training, into log.json's rows)")
+    t.add_argument("--zero-shot-every", type=_positive_int, default=None, metavar="N",
+                   help="updates between the zero-shot evaluations (default 10)")
+    t.add_argument("--zero-shot-episodes", type=_positive_int, default=None, metavar="K",
+                   help="episodes per zero-shot evaluation (default 20; episode k seeded "
+                   "1e9 + k)")
     t.set_defaults(func=cmd_rl_train)
     e = rl_sub.add_parser("evaluate", help="evaluate a trained agent")
     e.add_argument("--policy", type=Path, required=True, help="training folder or its policy.pt")
@@ -1280,17 +1288,26 @@ def cmd_rl_train(args: argparse.Namespace) -> int:
     from jobs.rl import RLTrainJob, ppo_config, train_rl
 
     _set_threads(1)
+    zero_shot_flags = {"zero_shot_every": args.zero_shot_every,
+                       "zero_shot_episodes": args.zero_shot_episodes}
+    if args.zero_shot_env is None and any(v is not None for v in zero_shot_flags.values()):
+        raise UserError("--zero-shot-every and --zero-shot-episodes: only with --zero-shot-env")
     config = ppo_config(env_id=args.env, cell=args.cell, frames=args.frames, seed=args.seed,
                         lr=args.lr, num_envs=args.envs, adam_eps=args.adam_eps,
                         max_grad_norm=args.max_grad_norm)
     bar = _progress_bar(config.frames, f"rl {config.cell} {config.env_id}", unit="frame")
+    zero_shot: dict = {}
 
     def on_update(row: dict) -> None:
         bar.n = min(row["frames"], config.frames)
+        if "zero_shot" in row:  # the latest zero-shot success stays on the bar
+            zero_shot["zero_shot"] = f"{row['zero_shot']['success']:.2f}"
         bar.set_postfix(fps=f"{row['fps']:.0f}", ret=f"{row['return']:.2f}",
-                        success=f"{row['success']:.2f}")
+                        success=f"{row['success']:.2f}", **zero_shot)
 
-    job = RLTrainJob(out=args.out, ppo=config, checkpoint_every=args.checkpoint_every)
+    job = RLTrainJob(out=args.out, ppo=config, checkpoint_every=args.checkpoint_every,
+                     zero_shot_env=args.zero_shot_env,
+                     **{k: v for k, v in zero_shot_flags.items() if v is not None})
     try:
         summary = train_rl(job, on_update)
     finally:
@@ -1334,6 +1351,10 @@ def cmd_rl_plot(args: argparse.Namespace) -> int:
     for name, curve in curves.items():
         print(f"{name}: seeds {curve['seeds']}, final success {curve['success_mean'][-1]:.2f}, "
               f"return {curve['return_mean'][-1]:.3f} at {curve['frames'][-1]} frames")
+        for env, zs in curve.get("zero_shot", {}).items():
+            print(f"  zero-shot on {env}: seeds {zs['seeds']}, success "
+                  f"{zs['success_mean'][-1]:.2f}, reward {zs['reward_mean'][-1]:.3f} at "
+                  f"{zs['frames'][-1]} frames")
     logger.info("wrote %s", args.out)
     return 0
 

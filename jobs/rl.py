@@ -4,7 +4,9 @@
 PPO of :mod:`rl.ppo` and writes into the output folder ``policy.pt`` (the weights-only
 checkpoint of :mod:`rl.checkpoint`, written atomically every ``checkpoint_every`` updates and at
 the end) and ``log.json`` (one row per update). A folder that already holds a checkpoint of the
-same settings (all but ``frames``) is resumed from it; other settings are refused.
+same settings (all but ``frames``) is resumed from it; other settings are refused. With a
+``zero_shot_env``, every ``zero_shot_every``-th row also holds a zero-shot evaluation of the
+current policy on that environment (:func:`zero_shot_row`), without changing the training.
 
 :func:`evaluate_rl` (job :class:`RLEvaluateJob`) runs a trained policy for a number of
 episodes, on the environment it was trained on or on another one (zero-shot transfer, e.g.
@@ -14,16 +16,20 @@ Lambda_t > 0, summed over the steps). The model runs in eval mode (no gate noise
 its actions (``argmax=True``: the most likely one); episode k is seeded ``seed + k``.
 
 :func:`learning_curves` and :func:`plot_learning_curves` turn the ``log.json`` of several runs
-into success and reward curves against frames (mean and std over seeds, per env and cell).
+into success and reward curves against frames (mean and std over seeds, per env and cell), and
+the zero-shot evaluations during training (:class:`RLTrainJob`'s ``zero_shot_env``) into
+zero-shot curves.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import random
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +42,15 @@ from rl.envs import make_env
 from rl.ppo import PPO, PPOConfig
 
 POLICY_FILE, LOG_FILE = "policy.pt", "log.json"
+ZERO_SHOT_SEED = 1_000_000_000
+"""Default first episode seed of the zero-shot evaluations during training.
+
+The training environments are seeded ``seed + i`` (i < ``num_envs``) and, after a resume at
+update u, ``seed + 100_003 u + i`` (:meth:`rl.ppo.PPO.restore`); ``rl evaluate`` and the sweep's
+evaluation stage use ``1_000_000 + k``. Episode seeds from 10^9 on are disjoint from all of
+them for any training seed below 10^8 and runs below 9,000 updates (18M frames at 2048 frames
+per update).
+"""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,12 +62,35 @@ class RLTrainJob:
         ppo: the run's settings.
         checkpoint_every: updates between checkpoints.
         window: episodes the reported return and success rate average over.
+        zero_shot_env: an environment id the current policy is also evaluated on during
+            training (zero-shot transfer over training, supplement D.10, Fig. 27), every
+            ``zero_shot_every`` updates; ``None``: no such evaluation.
+        zero_shot_every: updates between those evaluations (at updates N, 2N, ...).
+        zero_shot_episodes: episodes per evaluation.
+        zero_shot_seed: episode k of every evaluation is seeded ``zero_shot_seed + k`` (the
+            same episodes each time; :data:`ZERO_SHOT_SEED`).
     """
 
     out: Path
     ppo: PPOConfig = field(default_factory=PPOConfig)
     checkpoint_every: int = 10
     window: int = 100
+    zero_shot_env: str | None = None
+    zero_shot_every: int = 10
+    zero_shot_episodes: int = 20
+    zero_shot_seed: int = ZERO_SHOT_SEED
+
+    def __post_init__(self) -> None:
+        if self.zero_shot_every < 1 or self.zero_shot_episodes < 1:
+            raise ValueError("RLTrainJob: zero_shot_every and zero_shot_episodes must be >= 1, "
+                             f"got {self.zero_shot_every} and {self.zero_shot_episodes}")
+
+    def zero_shot_options(self) -> dict | None:
+        """The zero-shot evaluation during training as a JSON-able dict; None without it."""
+        if self.zero_shot_env is None:
+            return None
+        return {"env": self.zero_shot_env, "every": self.zero_shot_every,
+                "episodes": self.zero_shot_episodes, "seed": self.zero_shot_seed}
 
 
 def _same_run(stored: dict, config: PPOConfig) -> bool:
@@ -69,13 +107,60 @@ def _stats(episodes: list[dict]) -> dict:
             "success": float((returns > 0).mean())}
 
 
+@contextlib.contextmanager
+def isolated_rng() -> Iterator[None]:
+    """Restores the global torch, numpy and ``random`` generators' states on leaving."""
+    states = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    try:
+        yield
+    finally:
+        torch.set_rng_state(states[0])
+        np.random.set_state(states[1])
+        random.setstate(states[2])
+
+
+def zero_shot_row(job: RLTrainJob, model: torch.nn.Module) -> dict:
+    """The zero-shot evaluation of ``job`` with the current ``model`` (a history row's part).
+
+    The model runs in eval mode (no gate noise; its mode is restored after), the actions are
+    sampled (as ``rl evaluate`` does), the environments have the training's time limit
+    (``max_steps``; ``None``: MiniGrid's own) and the global generators are left as they were
+    (:func:`isolated_rng`), so the training goes on as without the evaluation. The numbers are
+    those of :func:`evaluate_rl` of a checkpoint of ``model`` with ``episodes`` and ``seed``
+    of the options.
+
+    Returns:
+        ``{"env", "episodes", "seed", "success", "reward", "length", "seconds"}``: success rate
+        (return > 0), mean reward and mean episode length over the episodes, the seconds taken.
+    """
+    options = job.zero_shot_options()
+    start = time.perf_counter()
+    training = model.training
+    with isolated_rng():
+        model.eval()
+        try:
+            results = run_episodes(model, options["env"], episodes=options["episodes"],
+                                   seed=options["seed"], max_steps=job.ppo.max_steps)
+        finally:
+            model.train(training)
+    returns = np.array([r["return"] for r in results])
+    return {**{k: options[k] for k in ("env", "episodes", "seed")},
+            "success": float((returns > 0).mean()), "reward": float(returns.mean()),
+            "length": float(np.mean([r["length"] for r in results])),
+            "seconds": time.perf_counter() - start}
+
+
 def train_rl(job: RLTrainJob, on_update: Callable[[dict], None] | None = None) -> dict:
     """Trains (or resumes) the agent of ``job``; returns the run's summary.
+
+    With ``job.zero_shot_env``, the rows of updates ``zero_shot_every``, 2 ``zero_shot_every``,
+    ... also hold ``"zero_shot"``: :func:`zero_shot_row` (and ``log.json`` the options under
+    ``"zero_shot"``); the training is the same as without (the same draws, bit-identical).
 
     Args:
         job: the run.
         on_update: called after every update with that update's log row (frames, fps, return
-            and success over the last ``window`` episodes, losses).
+            and success over the last ``window`` episodes, losses; ``zero_shot``).
 
     Returns:
         ``{"out", "checkpoint", "frames", "updates", "return", "success", "episodes",
@@ -83,6 +168,8 @@ def train_rl(job: RLTrainJob, on_update: Callable[[dict], None] | None = None) -
     """
     cfg, out = job.ppo, Path(job.out)
     ckpt, log_path = out / POLICY_FILE, out / LOG_FILE
+    if job.zero_shot_env is not None:
+        make_env(job.zero_shot_env).close()  # a bad id fails before the training
     torch.manual_seed(cfg.seed)
     trainer = PPO(cfg)
     history: list[dict] = []
@@ -103,8 +190,9 @@ def train_rl(job: RLTrainJob, on_update: Callable[[dict], None] | None = None) -
         summary = {**_stats(recent), "frames": trainer.frames}
         save_policy(ckpt, trainer.model, cfg.to_dict(), optimizer=trainer.optimizer,
                     progress=trainer.progress(), summary=summary)
+        extra = {} if job.zero_shot_env is None else {"zero_shot": job.zero_shot_options()}
         write_json(log_path, {"config": cfg.to_dict(), "history": history,
-                              "recent_returns": [e["return"] for e in recent]})
+                              "recent_returns": [e["return"] for e in recent], **extra})
 
     try:
         while trainer.frames < cfg.frames:
@@ -113,6 +201,8 @@ def train_rl(job: RLTrainJob, on_update: Callable[[dict], None] | None = None) -
             recent = (recent + episodes)[-job.window:]
             row = {"frames": trainer.frames, **logs, **_stats(recent),
                    "new_episodes": len(episodes)}
+            if job.zero_shot_env is not None and trainer.updates % job.zero_shot_every == 0:
+                row["zero_shot"] = zero_shot_row(job, trainer.model)
             history.append(row)
             if on_update is not None:
                 on_update(row)
@@ -156,6 +246,65 @@ def _policy_file(path: Path) -> Path:
 
 
 @torch.no_grad()
+def run_episodes(model: torch.nn.Module, env_id: str, *, episodes: int, seed: int,
+                 parallel: int = 16, argmax: bool = False, max_steps: int | None = None
+                 ) -> list[dict]:
+    """Runs ``model`` as it is (``eval()`` it first: no gate noise) for ``episodes`` episodes.
+
+    Episode k is seeded ``seed + k``; the actions are sampled from a generator of their own
+    seeded ``seed`` (the global torch generator is not used), ``parallel`` episodes side by
+    side (batched through the model).
+
+    Returns:
+        Per episode ``{"return", "length", "gate_openings"}`` (gate openings: the gate units
+        > 0 summed over the steps; 0 without gates), in episode order.
+    """
+    n = max(1, min(parallel, episodes))
+    envs = [make_env(env_id, max_steps=max_steps) for _ in range(n)]
+    gen = torch.Generator().manual_seed(seed)
+    results: list[dict | None] = [None] * episodes
+    slot_ep, obs = [-1] * n, [None] * n
+    memory = torch.zeros(n, model.memory_size)
+    acc = np.zeros((n, 3))  # return, length, gate openings
+    next_ep = 0
+
+    def start(i: int) -> None:
+        nonlocal next_ep
+        slot_ep[i] = next_ep
+        if next_ep < episodes:
+            obs[i], _ = envs[i].reset(seed=seed + next_ep)
+            next_ep += 1
+        memory[i] = 0.0
+        acc[i] = 0.0
+
+    try:
+        for i in range(n):
+            start(i)
+        while True:
+            active = [i for i in range(n) if slot_ep[i] < episodes]
+            if not active:
+                break
+            image = torch.as_tensor(np.stack([obs[i] for i in active]))
+            logits, _, new_memory, gates = model(image, memory[active])
+            if argmax:
+                actions = logits.argmax(1)
+            else:
+                actions = torch.multinomial(logits.exp(), 1, generator=gen)[:, 0]
+            for k, i in enumerate(active):
+                obs[i], reward, term, trunc, _ = envs[i].step(int(actions[k]))
+                memory[i] = new_memory[k]
+                acc[i] += (reward, 1, 0 if gates is None else float((gates[k] > 0).sum()))
+                if term or trunc:
+                    results[slot_ep[i]] = {"return": float(acc[i, 0]),
+                                           "length": int(acc[i, 1]),
+                                           "gate_openings": float(acc[i, 2])}
+                    start(i)
+    finally:
+        for env in envs:
+            env.close()
+    return results
+
+
 def evaluate_rl(job: RLEvaluateJob) -> dict:
     """Runs the policy of ``job`` for ``job.episodes`` episodes; returns the statistics.
 
@@ -167,46 +316,8 @@ def evaluate_rl(job: RLEvaluateJob) -> dict:
     data = read_policy(_policy_file(Path(job.policy)))
     model = model_from(data)
     env_id = job.env_id or data["config"]["env_id"]
-    n = max(1, min(job.parallel, job.episodes))
-    envs = [make_env(env_id, max_steps=job.max_steps) for _ in range(n)]
-    gen = torch.Generator().manual_seed(job.seed)
-    results: list[dict | None] = [None] * job.episodes
-    slot_ep, obs = [-1] * n, [None] * n
-    memory = torch.zeros(n, model.memory_size)
-    acc = np.zeros((n, 3))  # return, length, gate openings
-    next_ep = 0
-
-    def start(i: int) -> None:
-        nonlocal next_ep
-        slot_ep[i] = next_ep
-        if next_ep < job.episodes:
-            obs[i], _ = envs[i].reset(seed=job.seed + next_ep)
-            next_ep += 1
-        memory[i] = 0.0
-        acc[i] = 0.0
-
-    for i in range(n):
-        start(i)
-    while True:
-        active = [i for i in range(n) if slot_ep[i] < job.episodes]
-        if not active:
-            break
-        image = torch.as_tensor(np.stack([obs[i] for i in active]))
-        logits, _, new_memory, gates = model(image, memory[active])
-        if job.argmax:
-            actions = logits.argmax(1)
-        else:
-            actions = torch.multinomial(logits.exp(), 1, generator=gen)[:, 0]
-        for k, i in enumerate(active):
-            obs[i], reward, term, trunc, _ = envs[i].step(int(actions[k]))
-            memory[i] = new_memory[k]
-            acc[i] += (reward, 1, 0 if gates is None else float((gates[k] > 0).sum()))
-            if term or trunc:
-                results[slot_ep[i]] = {"return": float(acc[i, 0]), "length": int(acc[i, 1]),
-                                       "gate_openings": float(acc[i, 2])}
-                start(i)
-    for env in envs:
-        env.close()
+    results = run_episodes(model, env_id, episodes=job.episodes, seed=job.seed,
+                           parallel=job.parallel, argmax=job.argmax, max_steps=job.max_steps)
     returns = np.array([r["return"] for r in results])
     gated = data["config"]["cell"] == "gatelord"
     return {
@@ -236,6 +347,10 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
         ``{"ENV cell": {"frames": [...], "success_mean", "success_std", "return_mean",
         "return_std", "seeds": [...]}}``; the curves of one group are cut to its shortest run.
         The values at each update are those over the last 100 episodes (``log.json``).
+        Where runs of a group have zero-shot rows (:class:`RLTrainJob`'s ``zero_shot_env``),
+        the group also has ``"zero_shot": {ZERO_SHOT_ENV: {"frames", "success_mean",
+        "success_std", "reward_mean", "reward_std", "episodes", "seeds"}}``: over the runs with
+        rows on that environment, at the frames where all of them have one.
     """
     groups: dict[str, list[tuple[int, list[dict]]]] = {}
     for run in runs:
@@ -257,28 +372,78 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
             for key, values in curves.items():
                 out[name][f"{key}_mean"] = np.nanmean(values, 0).tolist()
                 out[name][f"{key}_std"] = np.nanstd(values, 0).tolist()
+        zero_shot = _zero_shot_curves(members)
+        if zero_shot:
+            out[name]["zero_shot"] = zero_shot
     return out
 
 
+def _zero_shot_curves(members: list[tuple[int, list[dict]]]) -> dict[str, dict]:
+    """The zero-shot curves of one group's runs (``learning_curves``), per environment."""
+    by_env: dict[str, list[tuple[int, dict[int, dict]]]] = {}
+    for seed, history in members:
+        rows: dict[str, dict[int, dict]] = {}
+        for row in history:
+            if "zero_shot" in row:
+                rows.setdefault(row["zero_shot"]["env"], {})[row["frames"]] = row["zero_shot"]
+        for env, at in rows.items():
+            by_env.setdefault(env, []).append((seed, at))
+    out = {}
+    for env, runs in sorted(by_env.items()):
+        frames = sorted(set.intersection(*(set(at) for _, at in runs)))
+        if not frames:
+            continue
+        curve: dict = {"frames": frames, "seeds": [seed for seed, _ in runs],
+                       "episodes": [runs[0][1][f]["episodes"] for f in frames]}
+        for key in ("success", "reward"):
+            values = np.array([[at[f][key] for f in frames] for _, at in runs])
+            curve[f"{key}_mean"] = values.mean(0).tolist()
+            curve[f"{key}_std"] = values.std(0).tolist()
+        out[env] = curve
+    return out
+
+
+def _band(ax, frames: list, mean: list, std: list, label: str, color: str) -> None:
+    mean, std = np.array(mean), np.array(std)
+    ax.plot(frames, mean, label=label, color=color)
+    ax.fill_between(frames, mean - std, mean + std, alpha=0.25, color=color)
+
+
 def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
-    """Writes the curves of :func:`learning_curves` as a PNG (success rate and mean reward)."""
+    """Writes the curves of :func:`learning_curves` as a PNG (success rate and mean reward).
+
+    Where curves have zero-shot curves, a second row of panels draws those (success rate and
+    mean reward on the other environment against the training frames, mean +/- std).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name, curve in curves.items():
-        frames = np.array(curve["frames"])
-        for ax, key in zip(axes, ("success", "return"), strict=True):
-            mean, std = np.array(curve[f"{key}_mean"]), np.array(curve[f"{key}_std"])
-            ax.plot(frames, mean, label=f"{name} ({len(curve['seeds'])} seeds)")
-            ax.fill_between(frames, mean - std, mean + std, alpha=0.25)
-    for ax, label in zip(axes, ("success rate", "mean reward"), strict=True):
-        ax.set_xlabel("frames")
+    zero_shot = any(curve.get("zero_shot") for curve in curves.values())
+    fig, axes = plt.subplots(2 if zero_shot else 1, 2, figsize=(10, 7.6 if zero_shot else 3.8),
+                             squeeze=False)
+    for i, (name, curve) in enumerate(curves.items()):
+        color = f"C{i % 10}"  # a group's zero-shot curves in its colour
+        for ax, key in zip(axes[0], ("success", "return"), strict=True):
+            _band(ax, curve["frames"], curve[f"{key}_mean"], curve[f"{key}_std"],
+                  f"{name} ({len(curve['seeds'])} seeds)", color)
+        for j, (env, zs) in enumerate((curve.get("zero_shot") or {}).items()):
+            for ax, key in zip(axes[1], ("success", "reward"), strict=True):
+                _band(ax, zs["frames"], zs[f"{key}_mean"], zs[f"{key}_std"],
+                      f"{name} -> {env.removeprefix('MiniGrid-')} ({len(zs['seeds'])} seeds, "
+                      f"{zs['episodes'][-1]} episodes)", color)
+                ax.lines[-1].set_linestyle(("-", "--", ":", "-.")[j % 4])
+    for ax, label in zip(axes[0], ("success rate", "mean reward"), strict=True):
         ax.set_ylabel(f"{label} (last 100 episodes)")
+    if zero_shot:
+        for ax, label in zip(axes[1], ("success rate", "mean reward"), strict=True):
+            ax.set_ylabel(f"zero-shot {label}")
+        axes[1][0].legend(fontsize=8)
+    for ax in axes.flat:
+        ax.set_xlabel("frames")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0][0].legend(fontsize=8)
     from jobs.tables import save_figure
 
     return save_figure(fig, path)
