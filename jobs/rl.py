@@ -130,8 +130,10 @@ def zero_shot_row(job: RLTrainJob, model: torch.nn.Module) -> dict:
     of the options.
 
     Returns:
-        ``{"env", "episodes", "seed", "success", "reward", "length", "seconds"}``: success rate
-        (return > 0), mean reward and mean episode length over the episodes, the seconds taken.
+        ``{"env", "episodes", "seed", "success", "reward", "length", "gate_openings",
+        "seconds"}``: success rate (return > 0), mean reward, mean episode length and, for
+        GateL0RD, mean gate openings per episode (``None`` for the LSTM and the GRU) over the
+        episodes, and the seconds taken.
     """
     options = job.zero_shot_options()
     start = time.perf_counter()
@@ -147,6 +149,8 @@ def zero_shot_row(job: RLTrainJob, model: torch.nn.Module) -> dict:
     return {**{k: options[k] for k in ("env", "episodes", "seed")},
             "success": float((returns > 0).mean()), "reward": float(returns.mean()),
             "length": float(np.mean([r["length"] for r in results])),
+            "gate_openings": (float(np.mean([r["gate_openings"] for r in results]))
+                              if job.ppo.cell == "gatelord" else None),
             "seconds": time.perf_counter() - start}
 
 

@@ -205,3 +205,141 @@ def test_a_non_positive_adam_eps_is_refused(tmp_path, capsys, value):
     with pytest.raises(SystemExit):
         _train(tmp_path / "run", f"--adam-eps={value}")
     assert "expected a positive number" in capsys.readouterr().err
+
+
+# --- zero-shot evaluations during training ----------------------------------------------------
+ZERO_SHOT = ("--zero-shot-env", "MiniGrid-DoorKey-6x6-v0", "--zero-shot-every", "2",
+             "--zero-shot-episodes", "3")
+
+
+def _png_size(path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return image.size
+
+
+def test_zero_shot_rows_at_their_updates_kept_on_resume_and_plotted(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _train(out, "--frames", "1536", "--cell", "lstm", *ZERO_SHOT) == 0
+    capsys.readouterr()
+    first = json.loads((out / "log.json").read_text())
+    assert first["zero_shot"] == {"env": "MiniGrid-DoorKey-6x6-v0", "every": 2, "episodes": 3,
+                                  "seed": 1_000_000_000}
+    assert ["zero_shot" in row for row in first["history"]] == [False, True, False]
+    row = first["history"][1]["zero_shot"]
+    assert {k: row[k] for k in ("env", "episodes", "seed")} == {
+        "env": "MiniGrid-DoorKey-6x6-v0", "episodes": 3, "seed": 1_000_000_000}
+    assert 0 <= row["success"] <= 1 and 0 <= row["reward"] <= 1 and row["seconds"] > 0
+    assert 1 <= row["length"] <= 360 and row["gate_openings"] is None  # 6x6's time limit
+    # resumed to 5 updates: the earlier rows as they were, zero-shot rows at updates 2 and 4
+    assert _train(out, "--frames", "2560", "--cell", "lstm", *ZERO_SHOT) == 0
+    capsys.readouterr()
+    history = json.loads((out / "log.json").read_text())["history"]
+    assert history[:3] == first["history"]
+    assert [i + 1 for i, r in enumerate(history) if "zero_shot" in r] == [2, 4]
+    # the curves: the zero-shot panels below the training ones
+    assert main(["rl", "plot", str(out), "--out", str(tmp_path / "zs.png")]) == 0
+    assert "zero-shot on MiniGrid-DoorKey-6x6-v0: seeds [0]" in capsys.readouterr().out
+    plain = tmp_path / "plain"
+    assert _train(plain, "--frames", "512", "--cell", "lstm") == 0
+    assert main(["rl", "plot", str(plain), "--out", str(tmp_path / "plain.png")]) == 0
+    assert "zero-shot" not in capsys.readouterr().out
+    assert "zero_shot" not in json.loads((plain / "log.json").read_text())
+    (width, height), (width0, height0) = _png_size(tmp_path / "zs.png"), _png_size(
+        tmp_path / "plain.png")
+    assert width == width0 and height == 2 * height0
+
+
+def test_zero_shot_evaluations_leave_the_training_bit_identical(tmp_path):
+    """Zero-shot on Empty-6x6 (where an untrained policy succeeds at times) after every update:
+    the same training as without, and the numbers `rl evaluate` gives for the checkpoint."""
+    env = "MiniGrid-Empty-6x6-v0"
+    config = ppo_config(cell="gatelord", num_envs=4, frames=1536, seed=1)
+    train_rl(RLTrainJob(out=tmp_path / "plain", ppo=config))
+    train_rl(RLTrainJob(out=tmp_path / "zs", ppo=config, zero_shot_env=env, zero_shot_every=1,
+                        zero_shot_episodes=8))
+    plain, zs = (json.loads((tmp_path / r / "log.json").read_text())["history"]
+                 for r in ("plain", "zs"))
+    assert all("zero_shot" in row for row in zs)
+
+    def training(row):
+        return {k: v for k, v in row.items() if k not in ("fps", "zero_shot")}
+
+    assert [training(r) for r in zs] == [training(r) for r in plain]
+    a, b = read_policy(tmp_path / "plain" / "policy.pt"), read_policy(tmp_path / "zs" / "policy.pt")
+    assert torch.equal(a["rng"], b["rng"]) and a["progress"] == b["progress"]
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    for state_a, state_b in zip(a["optimizer"]["state"].values(),
+                                b["optimizer"]["state"].values(), strict=True):
+        assert all(torch.equal(state_a[k], state_b[k]) for k in state_a)
+    # the last row's evaluation is `rl evaluate` of the final checkpoint with those seeds
+    result = evaluate_rl(RLEvaluateJob(policy=tmp_path / "zs", env_id=env, episodes=8,
+                                       seed=1_000_000_000))
+    last = zs[-1]["zero_shot"]
+    assert (last["success"], last["reward"], last["length"], last["gate_openings"]) == (
+        result["success_rate"], result["mean_reward"], result["mean_length"],
+        result["mean_gate_openings"])  # the gates: in eval mode, without the gate noise
+    assert 0 < last["success"] < 1  # a comparison with some successes in it
+    assert len({(r["zero_shot"]["reward"], r["zero_shot"]["length"]) for r in zs}) > 1
+
+
+def test_isolated_rng_restores_every_global_generator():
+    import random
+
+    import numpy as np
+
+    from jobs.rl import isolated_rng
+
+    def draws():
+        return torch.rand(3).tolist(), np.random.rand(3).tolist(), random.random()
+
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    expected = draws()
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    with isolated_rng():
+        assert draws() == expected
+        draws()
+    assert draws() == expected
+
+
+def test_zero_shot_curves_mean_and_std_over_the_seeds_that_have_them(tmp_path):
+    from jobs.rl import plot_learning_curves
+
+    def zs(success, reward):
+        return {"env": "Z", "episodes": 20, "seed": 1_000_000_000, "success": success,
+                "reward": reward}
+
+    rows = {0: {200: zs(0.0, 0.0), 400: zs(0.5, 0.2), 600: zs(1.0, 0.9)},
+            1: {200: zs(0.2, 0.1), 400: zs(0.7, 0.4)}, 2: {}}
+    for seed, at in rows.items():
+        history = [{"frames": f, "success": 0.5, "return": 0.1,
+                    **({"zero_shot": at[f]} if f in at else {})} for f in range(100, 700, 100)]
+        write_json(tmp_path / f"s{seed}" / "log.json", {
+            "config": {"env_id": "E", "cell": "lstm", "seed": seed}, "history": history})
+    curves = learning_curves([tmp_path / f"s{seed}" for seed in rows])
+    curve = curves["E lstm"]["zero_shot"]["Z"]
+    assert curve["frames"] == [200, 400] and curve["seeds"] == [0, 1]
+    assert curve["episodes"] == [20, 20]
+    assert curve["success_mean"] == pytest.approx([0.1, 0.6])
+    assert curve["success_std"] == pytest.approx([0.1, 0.1])
+    assert curve["reward_mean"] == pytest.approx([0.05, 0.3])
+    assert curve["reward_std"] == pytest.approx([0.05, 0.1])
+    assert "zero_shot" not in learning_curves([tmp_path / "s2"])["E lstm"]
+    path = plot_learning_curves(curves, tmp_path / "curves.png")
+    assert _png_size(path)[1] > _png_size(plot_learning_curves(
+        learning_curves([tmp_path / "s2"]), tmp_path / "plain.png"))[1]
+
+
+def test_zero_shot_flags_are_checked_before_training(tmp_path, capsys):
+    assert _train(tmp_path / "a", "--zero-shot-every", "5") == 2
+    assert "only with --zero-shot-env" in capsys.readouterr().err
+    assert _train(tmp_path / "b", "--zero-shot-env", "MiniGrid-Nope-v0") == 2
+    assert "MiniGrid-Nope-v0" in capsys.readouterr().err
+    assert not (tmp_path / "b" / "policy.pt").exists()
+    with pytest.raises(SystemExit):
+        _train(tmp_path / "c", "--zero-shot-env", "MiniGrid-DoorKey-6x6-v0",
+               "--zero-shot-episodes", "0")
+    with pytest.raises(ValueError, match="zero_shot_every"):
+        RLTrainJob(out=tmp_path, zero_shot_env="MiniGrid-DoorKey-6x6-v0", zero_shot_every=0)
