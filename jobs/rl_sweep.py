@@ -8,17 +8,21 @@ world-model cells (:mod:`jobs.cell`: partial folder, stage hashes, ``cell.json``
 :mod:`jobs.sweep`: the local and Ray backends, one Ray task per cell). The stages:
 
 * ``train``: :func:`jobs.rl.train_rl` into ``policy.pt`` and ``log.json``; a killed cell resumes
-  from the partial folder's ``policy.pt`` (written every ``checkpoint_every`` updates).
+  from the partial folder's ``policy.pt`` (written every ``checkpoint_every`` updates). With
+  ``zero_shot_every`` N > 0 and a ``zero_shot`` environment, the current policy is also
+  evaluated there every N updates during training (``zero_shot_episodes`` episodes; the rows
+  of ``log.json``, :class:`jobs.rl.RLTrainJob`), which is then part of the training's hash.
 * ``evaluate``: :func:`jobs.rl.evaluate_rl` of ``policy.pt``, ``eval_episodes`` episodes on the
   training environment and on every ``zero_shot`` environment (zero-shot transfer), into
   ``eval.json``; none with ``eval_episodes = 0``.
 
 Setting keys (``[settings]``, ``[variants.NAME]``, ``--set``; :func:`rl_setting_keys`): the
 fields of :class:`rl.ppo.PPOConfig` but ``env_id``, ``cell`` and ``seed`` (``frames``, ``lr``,
-``num_envs``, ``max_steps``, ...), ``zero_shot``, ``eval_episodes``, ``eval_seed`` and
-``checkpoint_every``. Any value may be a table ``ENV_ID = value``: the value for that
-environment only (environments it does not name keep the default), e.g. a frames budget per
-environment. A variant's ``envs`` and ``models`` lists restrict it to part of the grid.
+``num_envs``, ``max_steps``, ...), ``zero_shot``, ``zero_shot_every``, ``zero_shot_episodes``,
+``eval_episodes``, ``eval_seed`` and ``checkpoint_every``. Any value may be a table
+``ENV_ID = value``: the value for that environment only (environments it does not name keep the
+default), e.g. a frames budget per environment. A variant's ``envs`` and ``models`` lists
+restrict it to part of the grid.
 """
 
 from __future__ import annotations
@@ -48,12 +52,16 @@ STAGE_FILES = {"train": ("policy.pt", "log.json"), "evaluate": ("eval.json",)}
 _PPO_FIXED = ("env_id", "cell", "seed")
 _EXTRA_KEYS: dict[str, str] = {
     "zero_shot": "environment id(s) the final policy is also evaluated on (zero-shot transfer)",
+    "zero_shot_every": "updates between zero-shot evaluations of the current policy during "
+    "training, on the one zero_shot environment, into log.json (default 0: none)",
+    "zero_shot_episodes": "episodes per zero-shot evaluation during training (default 20)",
     "eval_episodes": "evaluation episodes per environment (default 100; 0: no evaluation)",
     "eval_seed": "episode k of an evaluation is seeded eval_seed + k (default 1000000)",
     "checkpoint_every": "updates between checkpoints, what a killed cell resumes from "
     "(default 10; not part of the settings hash)",
 }
 _EVAL_EPISODES, _EVAL_SEED, _CHECKPOINT_EVERY = 100, 1_000_000, 10
+_ZERO_SHOT_EPISODES = 20  # jobs.rl.RLTrainJob.zero_shot_episodes
 _ENV_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
 VARIANT_GRID_KEYS = ("envs", "models")
 """Keys of a ``[variants.NAME]`` table of an RL grid that restrict it to part of the grid."""
@@ -95,7 +103,8 @@ def _value(key: str, value: Any, where: str) -> Any:
     if not number or value != int(value):
         raise SweepError(f"{where}: {key} must be a whole number, got {value!r}")
     value = int(value)
-    least = 0 if key == "eval_episodes" else None if key == "eval_seed" else 1
+    least = (0 if key in ("eval_episodes", "zero_shot_every") else None if key == "eval_seed"
+             else 1)  # fmt: skip
     if least is not None and value < least:
         raise SweepError(f"{where}: {key} must be >= {least}, got {value}")
     return value
@@ -173,6 +182,32 @@ class RLCell:
         values = {k: v for k, v in self.settings.items() if k in fields}
         return PPOConfig(env_id=self.env, cell=self.model, seed=self.seed, **values)
 
+    def zero_shot_curve(self) -> dict[str, Any] | None:
+        """The :class:`jobs.rl.RLTrainJob` fields of the zero-shot evaluations during training.
+
+        ``None`` unless ``zero_shot_every`` > 0 and a ``zero_shot`` environment is set.
+
+        Raises:
+            ValueError: ``zero_shot_every`` with several ``zero_shot`` environments.
+        """
+        every = int(self.settings.get("zero_shot_every", 0))
+        envs = tuple(self.settings.get("zero_shot", ()))
+        if not every or not envs:
+            return None
+        if len(envs) > 1:
+            raise ValueError(f"zero_shot_every evaluates one zero_shot environment during "
+                             f"training, got {list(envs)}")  # fmt: skip
+        return {"zero_shot_env": envs[0], "zero_shot_every": every,
+                "zero_shot_episodes": int(self.settings.get("zero_shot_episodes",
+                                                            _ZERO_SHOT_EPISODES))}  # fmt: skip
+
+    def train_job(self, out: Path):
+        """The :class:`jobs.rl.RLTrainJob` of the training stage, into ``out``."""
+        from jobs.rl import RLTrainJob
+
+        return RLTrainJob(out=out, ppo=self.ppo_config(), checkpoint_every=self.checkpoint_every,
+                          **(self.zero_shot_curve() or {}))  # fmt: skip
+
     def eval_options(self) -> dict[str, Any] | None:
         """The evaluation stage's settings, None with ``eval_episodes = 0``."""
         episodes = int(self.settings.get("eval_episodes", _EVAL_EPISODES))
@@ -184,9 +219,15 @@ class RLCell:
                 "max_steps": self.settings.get("max_steps")}  # fmt: skip
 
     def stage_settings(self) -> dict[str, dict[str, Any] | None]:
-        """What determines each stage's output (the JSON-able record in ``cell.json``)."""
-        return {"train": {"kind": "rl", "ppo": self.ppo_config().to_dict()},
-                "evaluate": self.eval_options()}  # fmt: skip
+        """What determines each stage's output (the JSON-able record in ``cell.json``).
+
+        The training's holds ``zero_shot`` (:meth:`jobs.rl.RLTrainJob.zero_shot_options`) only
+        where the cell evaluates zero-shot during training, so other cells keep their hashes.
+        """
+        train = {"kind": "rl", "ppo": self.ppo_config().to_dict()}
+        if self.zero_shot_curve() is not None:
+            train["zero_shot"] = self.train_job(Path()).zero_shot_options()
+        return {"train": train, "evaluate": self.eval_options()}
 
     def hashes(self) -> dict[str, str | None]:
         """Hash per stage (the evaluation's chained on the training's) and of the whole cell."""
@@ -290,6 +331,7 @@ def expand_rl_grid(spec) -> list[RLCell]:
             if seed == spec.seeds[0]:
                 try:
                     cell.ppo_config()
+                    cell.zero_shot_curve()
                 except (ValueError, TypeError) as err:
                     raise SweepError(f"{where} variant {name!r} ({env}/{model}): {err}") from None
             cells.append(cell)
@@ -299,16 +341,15 @@ def expand_rl_grid(spec) -> list[RLCell]:
 # --- the stages (run by jobs.cell) ----------------------------------------------------------
 def train_stage(cell: RLCell, work: Path, final: Path, on_progress) -> dict[str, Any]:
     """:func:`jobs.rl.train_rl` into ``work``, resuming from ``work/policy.pt`` if it is there."""
-    from jobs.rl import RLTrainJob, train_rl
+    from jobs.rl import train_rl
 
-    config = cell.ppo_config()
+    job = cell.train_job(work)
 
     def on_update(row: dict[str, Any]) -> None:
         if on_progress is not None:
-            on_progress("train", {**row, "budget": config.frames})
+            on_progress("train", {**row, "budget": job.ppo.frames})
 
-    result = train_rl(RLTrainJob(out=work, ppo=config, checkpoint_every=cell.checkpoint_every),
-                      on_update=on_update)  # fmt: skip
+    result = train_rl(job, on_update=on_update)
     keys = ("frames", "updates", "episodes", "success", "return", "fps", "resumed")
     return {key: result[key] for key in keys}
 
