@@ -306,3 +306,88 @@ def test_sweep_tables_of_hand_made_cells(tmp_path):
         "frames_to_success", "final_success"]
     with pytest.raises(SweepError, match="is not a row"):
         sweep_tables(tmp_path, with_plot=False, reference="gru")
+
+
+# --- zero-shot evaluations during training ----------------------------------------------------
+def test_zero_shot_during_training_enters_the_hash_only_when_set():
+    from core.files import settings_hash
+
+    base = {"num_envs": 4, "zero_shot": (ZERO,)}
+    plain = RLCell(env=ENV, model="lstm", variant="base", seed=0, settings=base)
+    # the hashes of such a cell before these settings existed
+    before = {"train": "f7eca6b0ff8c792d", "evaluate": "c23f733e32f06a27",
+              "cell": "e650003fdad633b4"}
+    assert plain.hashes() == before and plain.zero_shot_curve() is None
+    for extra in ({"zero_shot_every": 0}, {"zero_shot_episodes": 7}):  # off: the same hashes
+        cell = RLCell(env=ENV, model="lstm", variant="base", seed=0, settings={**base, **extra})
+        assert cell.hashes() == before and cell.zero_shot_curve() is None
+    alone = RLCell(env=ENV, model="lstm", variant="base", seed=0,
+                   settings={"num_envs": 4, "zero_shot_every": 5})  # no zero_shot environment
+    assert alone.hashes() == RLCell(env=ENV, model="lstm", variant="base", seed=0,
+                                    settings={"num_envs": 4}).hashes()
+    assert alone.zero_shot_curve() is None and "zero_shot" not in alone.stage_settings()["train"]
+    every = RLCell(env=ENV, model="lstm", variant="base", seed=0,
+                   settings={**base, "zero_shot_every": 5})
+    assert every.zero_shot_curve() == {"zero_shot_env": ZERO, "zero_shot_every": 5,
+                                       "zero_shot_episodes": 20}
+    assert every.stage_settings()["train"]["zero_shot"] == {
+        "env": ZERO, "every": 5, "episodes": 20, "seed": 1_000_000_000}
+    assert every.stage_settings()["train"]["ppo"] == plain.stage_settings()["train"]["ppo"]
+    fewer = RLCell(env=ENV, model="lstm", variant="base", seed=0,
+                   settings={**base, "zero_shot_every": 5, "zero_shot_episodes": 7})
+    hashes = {c.hashes()["train"] for c in (plain, every, fewer)}
+    assert len(hashes) == 3
+    job = fewer.train_job(Path("x"))
+    assert (job.zero_shot_env, job.zero_shot_every, job.zero_shot_episodes) == (ZERO, 5, 7)
+    # the preset: the D.10 cells evaluate zero-shot every 10 updates for 20 episodes; the other
+    # 90 cells have the hashes they had before
+    cells = expand_grid(load_sweep_file(Path(__file__).parents[2] / "sweeps" / "minigrid.toml"))
+    d10 = {"MiniGrid-DoorKey-8x8-v0": "MiniGrid-DoorKey-16x16-v0",
+           "MiniGrid-MemoryS13Random-v0": "MiniGrid-MemoryS17Random-v0"}
+    for cell in cells:
+        expected = None if cell.env not in d10 else {
+            "zero_shot_env": d10[cell.env], "zero_shot_every": 10, "zero_shot_episodes": 20}
+        assert cell.zero_shot_curve() == expected, cell.name
+    assert settings_hash([c.hashes() for c in cells if c.env not in d10]) == "4b75eb68781f2b70"
+
+
+@pytest.mark.parametrize(("settings", "message"), [
+    ({"zero_shot_every": 2, "zero_shot": {ENV: [ZERO, "MiniGrid-DoorKey-8x8-v0"]}},
+     "one zero_shot environment"),
+    ({"zero_shot_every": -1}, "zero_shot_every must be >= 0"),
+    ({"zero_shot_episodes": 0}, "zero_shot_episodes must be >= 1"),
+    ({"zero_shot_every": 1.5}, "zero_shot_every must be a whole number"),
+])
+def test_zero_shot_during_training_errors(settings, message):
+    with pytest.raises(SweepError, match=message):
+        make_rl_cells(**settings)
+
+
+def test_a_cell_with_zero_shot_during_training_and_its_curves(tmp_path):
+    from PIL import Image
+
+    from jobs.rl_tables import rl_tables
+
+    out = tmp_path / "sweep"
+    (cell,) = make_rl_cells(models=("gatelord",), zero_shot_every=3, zero_shot_episodes=2,
+                            eval_episodes=0)
+    assert run_cell(cell, out)["status"] == "done"
+    record = read_record(out / cell.name)
+    assert record["resolved"]["train"]["zero_shot"]["every"] == 3
+    log = json.loads((out / cell.name / "log.json").read_text())
+    history = log["history"]
+    assert [i + 1 for i, row in enumerate(history) if "zero_shot" in row] == [3, 6]
+    assert {row["zero_shot"]["env"] for row in history if "zero_shot" in row} == {ZERO}
+    assert all(row["zero_shot"]["length"] <= 40  # the training's max_steps
+               for row in history if "zero_shot" in row)  # fmt: skip
+    (tmp_path / "tables").mkdir()
+    tables = rl_tables([{**record, "folder": str(out / cell.name)}], tmp_path / "tables")
+    curves = tables.written[f"rl_curves {ENV}"]
+    (plain,) = make_rl_cells(models=("lstm",), eval_episodes=0)
+    assert run_cell(plain, out)["status"] == "done"
+    record = read_record(out / plain.name)
+    (tmp_path / "plain").mkdir()
+    plain_curves = rl_tables([{**record, "folder": str(out / plain.name)}],
+                             tmp_path / "plain").written[f"rl_curves {ENV}"]
+    with Image.open(curves) as image, Image.open(plain_curves) as plain_image:
+        assert image.size[1] == 2 * plain_image.size[1]  # the zero-shot row of panels
