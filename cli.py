@@ -954,8 +954,8 @@ TOML file (--config; the command line overrides it):
 
 RL cells (docs/rl.md, "Sweeps"): [grid] envs = ["MiniGrid-DoorKey-8x8-v0", ...] instead of
 tasks, models from gatelord, lstm, gru; setting keys: the PPOConfig fields (frames, lr,
-num_envs, ...), zero_shot, eval_episodes, eval_seed, checkpoint_every; a table value
-{ENV = value} is per environment. E.g.:
+num_envs, ...), zero_shot, zero_shot_every, zero_shot_episodes, eval_episodes, eval_seed,
+checkpoint_every; a table value {ENV = value} is per environment. E.g.:
   gatelord sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-8x8-v0 --seeds 0-4
   gatelord sweep --config sweeps/minigrid.toml --set frames=100000 --dry-run
 

@@ -21,7 +21,9 @@ environment x cell type x variant, over the seeds:
   success. ``U`` is the row's: the pairs (row seed, reference seed) in which the row's value
   is the larger, ties counted one half;
 * learning curves per environment (:func:`jobs.rl.learning_curves`: success rate and mean
-  reward against frames, mean ± std over the seeds of each row).
+  reward against frames, mean ± std over the seeds of each row), with a second row of panels
+  for the zero-shot success rate and mean reward against the training frames where the cells
+  evaluated zero-shot during training (``zero_shot_every``).
 """
 
 from __future__ import annotations
@@ -334,7 +336,11 @@ def rl_csv(rows: list[RLRow]) -> str:
 
 
 def rl_curves(rows: list[RLRow], out: Path) -> dict[str, Path]:
-    """One learning-curve PNG per environment, ``out/learning-curves-ENV.png``."""
+    """One learning-curve PNG per environment, ``out/learning-curves-ENV.png``.
+
+    The zero-shot curves of the cells that evaluated zero-shot during training are drawn in
+    the extra panels of :func:`jobs.rl.plot_learning_curves`.
+    """
     from jobs.rl import learning_curves, plot_learning_curves
 
     written = {}
