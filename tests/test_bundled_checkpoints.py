@@ -75,3 +75,28 @@ def test_bundled_fetch_checkpoint_plans(name):
                        iterations=1, elites=2, horizon=5)
     assert len(result["episodes"]) == 1 and result["episodes"][0]["steps"] >= 1
     assert 0.0 <= result["success_rate"] <= 1.0
+
+
+RL_POLICIES = sorted((ROOT / "rl").glob("*.pt"))
+
+
+def test_the_bundled_rl_policies_are_the_documented_runs():
+    """``make rl-policies``: DoorKey-8x8, seed 0, Adam eps 1e-8, 4M frames, both cells."""
+    from rl.checkpoint import read_policy
+
+    assert [p.stem for p in RL_POLICIES] == ["doorkey-8x8-gatelord", "doorkey-8x8-lstm"]
+    for path in RL_POLICIES:
+        assert path.stat().st_size < 1_000_000
+        data = read_policy(path)
+        cfg = data["config"]
+        assert cfg["env_id"] == "MiniGrid-DoorKey-8x8-v0" and cfg["seed"] == 0
+        assert cfg["adam_eps"] == 1e-8 and cfg["cell"] == path.stem.split("-")[-1]
+        assert data["progress"]["frames"] >= 4_000_000
+
+
+def test_the_bundled_gatelord_policy_solves_doorkey_8x8():
+    from jobs.rl import RLEvaluateJob, evaluate_rl
+
+    result = evaluate_rl(RLEvaluateJob(policy=ROOT / "rl" / "doorkey-8x8-gatelord.pt",
+                                       episodes=16, seed=1_000_000))
+    assert result["success_rate"] >= 0.9 and result["mean_gate_openings"] is not None
