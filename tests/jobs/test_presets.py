@@ -79,9 +79,11 @@ EXPECTED = {
         (0,),
     ),
     "minigrid": (
-        130,
+        170,
         {(env, m, "base") for env in MINIGRID for m in ("lstm", "gatelord")}
-        | {("MiniGrid-KeyCorridorS3R3-v0", "lstm", "lr5e-4")},
+        | {("MiniGrid-KeyCorridorS3R3-v0", "lstm", "lr5e-4")}
+        | {(env, m, "eps1e-8") for env in ("MiniGrid-DoorKey-8x8-v0", "MiniGrid-MemoryS13Random-v0")
+           for m in ("lstm", "gatelord")},
         tuple(range(10)),
     ),
 }
@@ -336,10 +338,15 @@ def test_minigrid_budgets_zero_shot_and_the_tuned_lstm(expand):
     cells = expand("minigrid")
     frames = {c.env: c.ppo_config().frames for c in cells}
     assert set(frames) == set(MINIGRID) and all(2e6 <= f <= 5e6 for f in frames.values())
+    assert frames["MiniGrid-DoorKey-8x8-v0"] == 4e6  # measured: success 0.9 at 2.2-2.6M
+    eps = {(c.env, c.model) for c in cells if c.variant == "eps1e-8"}
+    assert eps == {(e, m) for e in ("MiniGrid-DoorKey-8x8-v0", "MiniGrid-MemoryS13Random-v0")
+                   for m in ("lstm", "gatelord")}
     for cell in cells:
         config = cell.ppo_config()
         assert (config.env_id, config.cell, config.seed) == (cell.env, cell.model, cell.seed)
         assert config.lr == (0.0005 if cell.variant == "lr5e-4" else 0.001)  # B.6, D.9
+        assert config.adam_eps == (1e-8 if cell.variant == "eps1e-8" else 1e-4)
         assert (config.num_envs, config.recurrence, config.max_grad_norm) == (16, 32, 0.1)
         zero_shot = {"MiniGrid-DoorKey-8x8-v0": ["MiniGrid-DoorKey-16x16-v0"],  # D.10
                      "MiniGrid-MemoryS13Random-v0": ["MiniGrid-MemoryS17Random-v0"]}

@@ -196,6 +196,7 @@ def test_an_interrupted_cell_resumes_from_its_policy(tmp_path):
     assert "attempt 1" in log and "attempt 2" in log and not work.exists()
 
 
+@pytest.mark.slow  # two Ray workers training side by side: minutes on 2 shared cores
 def test_ray_retries_a_killed_rl_cell_which_resumes(tmp_path):
     ray = pytest.importorskip("ray")
     cells = make_rl_cells(models=("lstm",), seeds=(0, 1), eval_episodes=0)
