@@ -338,7 +338,7 @@ def test_minigrid_budgets_zero_shot_and_the_tuned_lstm(expand):
     cells = expand("minigrid")
     frames = {c.env: c.ppo_config().frames for c in cells}
     assert set(frames) == set(MINIGRID) and all(2e6 <= f <= 5e6 for f in frames.values())
-    assert frames["MiniGrid-DoorKey-8x8-v0"] == 4e6  # measured: success 0.9 at 2.2-2.6M
+    assert frames["MiniGrid-DoorKey-8x8-v0"] == 4e6  # measured: success 0.9 at 2.2-3.3M
     eps = {(c.env, c.model) for c in cells if c.variant == "eps1e-8"}
     assert eps == {(e, m) for e in ("MiniGrid-DoorKey-8x8-v0", "MiniGrid-MemoryS13Random-v0")
                    for m in ("lstm", "gatelord")}
