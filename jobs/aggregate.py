@@ -312,6 +312,24 @@ def evaluation_rows(
     return rows
 
 
+def rows_against_reference(rows: list, group, reference: str | None):
+    """``(group key, row, reference row)`` for every row of each group of two rows or more.
+
+    Args:
+        rows: table rows with a ``label``.
+        group: the group key of a row (its task, its environment).
+        reference: the label of each group's reference row (:func:`_reference_row`).
+    """
+    for key in dict.fromkeys(group(r) for r in rows):
+        grouped = [r for r in rows if group(r) == key]
+        if len(grouped) < 2:
+            continue
+        ref = _reference_row(grouped, reference)
+        for row in grouped:
+            if row is not ref:
+                yield key, row, ref
+
+
 def _reference_row(task_rows: list[EvalRow], reference: str | None) -> EvalRow:
     """``reference`` (a row label) among one task's rows; default its GateL0RD row."""
     if reference is None:
@@ -342,27 +360,20 @@ def comparison_rows(rows: list[EvalRow], reference: str | None = None) -> list[C
     from scipy.stats import ttest_ind
 
     out = []
-    for task in dict.fromkeys(r.task for r in rows):
-        task_rows = [r for r in rows if r.task == task]
-        if len(task_rows) < 2:
-            continue
-        ref = _reference_row(task_rows, reference)
-        for row in task_rows:
-            if row is ref:
+    for task, row, ref in rows_against_reference(rows, lambda r: r.task, reference):
+        for metric in ("test_mse", "gen_mse"):
+            mine, theirs = row.by_seed.get(metric), ref.by_seed.get(metric)
+            if not mine or not theirs:
                 continue
-            for metric in ("test_mse", "gen_mse"):
-                mine, theirs = row.by_seed.get(metric), ref.by_seed.get(metric)
-                if not mine or not theirs:
-                    continue
-                p = None
-                if len(mine) > 1 and len(theirs) > 1:
-                    logs = [[math.log(v) for v in d.values()] for d in (mine, theirs)]
-                    p = float(ttest_ind(*logs, equal_var=False).pvalue)
-                shared = sorted(set(mine) & set(theirs))
-                higher = sum(mine[s] > theirs[s] for s in shared)
-                ratio = getattr(row, metric).mean / getattr(ref, metric).mean
-                out.append(Comparison(task, row.label, ref.label, metric, ratio, p, higher,
-                                      len(shared)))  # fmt: skip
+            p = None
+            if len(mine) > 1 and len(theirs) > 1:
+                logs = [[math.log(v) for v in d.values()] for d in (mine, theirs)]
+                p = float(ttest_ind(*logs, equal_var=False).pvalue)
+            shared = sorted(set(mine) & set(theirs))
+            higher = sum(mine[s] > theirs[s] for s in shared)
+            ratio = getattr(row, metric).mean / getattr(ref, metric).mean
+            out.append(Comparison(task, row.label, ref.label, metric, ratio, p, higher,
+                                  len(shared)))  # fmt: skip
     return out
 
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from jobs.aggregate import Stat, _load_json, _reference_row, _rows_of, mean_std_ci
+from jobs.aggregate import Stat, _load_json, _rows_of, mean_std_ci, rows_against_reference
 from jobs.grid import SweepError
 
 __all__ = [
@@ -229,26 +229,19 @@ def rl_tests(rows: list[RLRow], reference: str | None = None) -> list[RLTest]:
         SweepError: ``reference`` is not a row of some environment that has several.
     """
     out = []
-    for env in dict.fromkeys(r.env for r in rows):
-        env_rows = [r for r in rows if r.env == env]
-        if len(env_rows) < 2:
-            continue
-        ref = _reference_row(env_rows, reference)
-        for row in env_rows:
-            if row is ref:
+    for env, row, ref in rows_against_reference(rows, lambda r: r.env, reference):
+        for metric in ("frames_to_success", "final_success"):
+            if metric == "frames_to_success":
+                mine = [r.censored_frames for r in row.runs]
+                theirs = [r.censored_frames for r in ref.runs]
+            else:
+                mine = [r.final_success for r in row.runs if r.final_success is not None]
+                theirs = [r.final_success for r in ref.runs if r.final_success is not None]
+            if not mine or not theirs:
                 continue
-            for metric in ("frames_to_success", "final_success"):
-                if metric == "frames_to_success":
-                    mine = [r.censored_frames for r in row.runs]
-                    theirs = [r.censored_frames for r in ref.runs]
-                else:
-                    mine = [r.final_success for r in row.runs if r.final_success is not None]
-                    theirs = [r.final_success for r in ref.runs if r.final_success is not None]
-                if not mine or not theirs:
-                    continue
-                u, p = mann_whitney(mine, theirs)
-                out.append(RLTest(env, row.label, ref.label, metric, len(mine), len(theirs),
-                                  u, p))  # fmt: skip
+            u, p = mann_whitney(mine, theirs)
+            out.append(RLTest(env, row.label, ref.label, metric, len(mine), len(theirs),
+                              u, p))  # fmt: skip
     return out
 
 

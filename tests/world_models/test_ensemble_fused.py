@@ -9,11 +9,11 @@ import dataclasses
 import pytest
 import torch
 
+from tests.world_models.test_ensemble import _members
 from world_models import fused_steps
-from world_models.config import default_model_config
 from world_models.ensemble import Ensemble
 from world_models.fused_ensemble import StackedMembers
-from world_models.model import WorldModel, build_model
+from world_models.model import WorldModel
 
 ATOL = 5e-6
 
@@ -34,13 +34,6 @@ def _ids(variant) -> str:
     return "-".join([variant[0], *(f"{v}" for v in variant[1].values())])
 
 
-def _members(world: str, model_type: str, k: int = 3, **overrides) -> list[WorldModel]:
-    config = default_model_config(world, model_type, **overrides)
-    out = []
-    for seed in range(k):
-        torch.manual_seed(seed)
-        out.append(build_model(config).eval())
-    return out
 
 
 def _reference(member: WorldModel) -> WorldModel:
