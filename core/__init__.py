@@ -8,6 +8,7 @@
 - :mod:`core.cluster`: starting or joining a Ray cluster with single-threaded workers.
 - :mod:`core.noise`: colored (power-law) noise, shared by the data generators and the planner.
 - :mod:`core.seeds`: the env-seed ranges of planning episodes (reported ones, selection's).
+- :mod:`core.rng`: running an evaluation without disturbing the global random generators.
 
 Nothing here imports torch, gymnasium or MuJoCo at module level.
 """

@@ -23,13 +23,11 @@ zero-shot curves.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
-import random
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import numpy as np
 import torch
 
 from core.files import read_json, write_json
+from core.rng import isolated_rng
 from rl.checkpoint import model_from, read_policy, save_policy
 from rl.envs import make_env
 from rl.ppo import PPO, PPOConfig
@@ -105,18 +104,6 @@ def _stats(episodes: list[dict]) -> dict:
     returns = np.array([e["return"] for e in episodes])
     return {"episodes": len(episodes), "return": float(returns.mean()),
             "success": float((returns > 0).mean())}
-
-
-@contextlib.contextmanager
-def isolated_rng() -> Iterator[None]:
-    """Restores the global torch, numpy and ``random`` generators' states on leaving."""
-    states = torch.get_rng_state(), np.random.get_state(), random.getstate()
-    try:
-        yield
-    finally:
-        torch.set_rng_state(states[0])
-        np.random.set_state(states[1])
-        random.setstate(states[2])
 
 
 def zero_shot_row(job: RLTrainJob, model: torch.nn.Module) -> dict:

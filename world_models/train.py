@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from core.files import atomic_write, write_torch
+from core.rng import isolated_rng
 from core.worlds import get_world, world_names
 from world_models.checkpoint import load_checkpoint, save_checkpoint
 from world_models.config import MODEL_TYPES
@@ -566,12 +567,12 @@ def train(
     def score(epoch_done: int) -> dict[str, Any] | None:
         nonlocal select_s, wall_s
         t_select = time.perf_counter()
-        rng, mode = torch.get_rng_state(), model.training
+        mode = model.training
         model.eval()
         try:
-            result = selector.score(model, epoch_done)
+            with isolated_rng():
+                result = selector.score(model, epoch_done)
         finally:
-            torch.set_rng_state(rng)
             model.train(mode)
         seconds = time.perf_counter() - t_select
         select_s += seconds

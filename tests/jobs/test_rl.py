@@ -290,7 +290,7 @@ def test_isolated_rng_restores_every_global_generator():
 
     import numpy as np
 
-    from jobs.rl import isolated_rng
+    from core.rng import isolated_rng
 
     def draws():
         return torch.rand(3).tolist(), np.random.rand(3).tolist(), random.random()
