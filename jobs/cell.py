@@ -304,6 +304,10 @@ def run_cell(
             logger.warning("cell %s interrupted; rerun the sweep to resume it", cell.name)
             raise
         except Exception as err:  # noqa: BLE001 - one cell's failure is reported, not raised
+            interrupt = _interrupt_behind(err)
+            if interrupt is not None:
+                logger.warning("cell %s interrupted; rerun the sweep to resume it", cell.name)
+                raise interrupt from err
             logger.error("cell %s failed:\n%s", cell.name, traceback.format_exc())
             error = " ".join(f"{type(err).__name__}: {err}".split())
             return _outcome(
@@ -323,6 +327,23 @@ def run_cell(
         attempt=attempt,
         summary=record["summary"],
     )
+
+
+def _interrupt_behind(err: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM that ``err`` replaced, if any.
+
+    A signal handler raises wherever the main thread is; inside a library's clean-up (say
+    ``torch.save`` closing its zip file) the interrupt becomes the context of the error the
+    clean-up raises. That cell was stopped, not failed: the interrupt is raised again.
+    """
+    seen: set[int] = set()
+    link: BaseException | None = err
+    while link is not None and id(link) not in seen:
+        if isinstance(link, KeyboardInterrupt):
+            return link
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return None
 
 
 def _prepare(cell: Cell, out: Path, hashes: dict[str, str | None]) -> tuple[Path, int]:

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from jobs.cell import cell_dir, cell_status, log_path, partial_dir, read_record, run_cell
+from jobs.sweep import SweepTerminated
 from tests.jobs.helpers import make_cells
 
 
@@ -151,6 +152,41 @@ def test_interrupted_training_resumes_bit_for_bit(tmp_path, rrc_data):
     assert _same_weights(cell_dir(reference, cell) / "model.pt", cell_dir(out, cell) / "model.pt")
     log = log_path(out, cell).read_text()
     assert "attempt 1" in log and "attempt 2" in log and "interrupted" in log
+
+
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt, SweepTerminated])
+def test_an_interrupt_a_library_turned_into_an_error_still_interrupts(
+    tmp_path, rrc_data, interrupt
+):
+    """The signal landed inside a clean-up that raised its own error (as ``torch.save``
+    does when SIGTERM comes while it closes its zip file): the cell is stopped, not failed."""
+    (cell,) = make_cells(rrc_data, epochs=3, eval_every=1)
+
+    def interrupted_inside_a_library(stage, info):
+        if stage == "train" and info.get("epoch") == 2:
+            try:
+                raise interrupt("SIGTERM")
+            finally:
+                raise RuntimeError("unexpected pos 3904 vs 3798")
+
+    with pytest.raises(interrupt):
+        run_cell(cell, tmp_path, on_progress=interrupted_inside_a_library)
+    assert cell_status(cell, tmp_path) == "partial"
+    assert not (tmp_path / "failures.json").exists()
+    assert "interrupted" in log_path(tmp_path, cell).read_text()
+
+
+def test_an_error_without_an_interrupt_behind_it_fails_the_cell(tmp_path, rrc_data):
+    (cell,) = make_cells(rrc_data, epochs=3, eval_every=1)
+
+    def fails(stage, info):
+        if stage == "train" and info.get("epoch") == 2:
+            try:
+                raise ValueError("inner")
+            finally:
+                raise RuntimeError("outer")
+
+    assert run_cell(cell, tmp_path, on_progress=fails)["status"] == "failed"
 
 
 def test_a_failing_cell_reports_and_logs_its_error(tmp_path, rrc_data):
