@@ -28,7 +28,7 @@ from jobs.argtypes import positive_int as _positive_int
 logger = logging.getLogger("gatelord")
 
 SCHEDULE_CHOICES = ("short", "paper", "gap", "plan")  # world_models.train's schedules
-REFINE_TASKS = ("rrc", "shepherd")  # the planning tasks with a torch simulator (jobs.refine)
+REFINE_TASKS = ("rrc", "shepherd", "fetch")  # a ground truth to replay plans on (jobs.refine)
 
 
 class UserError(Exception):
@@ -777,7 +777,8 @@ def _add_refine_parser(sub: Any) -> None:
         "by the best plan and --elites elites on the ground truth from the episode's start "
         "(the data's thresholds), and fine-tune the model for --epochs epochs on the base "
         "training split plus all replayed sequences so far (p at p_min). The rounds' data and "
-        "models go to --work; a rerun skips finished rounds. RRC and Shepherd.",
+        "models go to --work; a rerun skips finished rounds. RRC, Shepherd and Fetch (on "
+        "whole-episode data such as the diverse set; the MuJoCo replay).",
     )
     p.add_argument("--task", required=True, choices=REFINE_TASKS)
     p.add_argument("--model", required=True, type=Path, help="checkpoint .pt to start from")

@@ -760,12 +760,80 @@ def replay(arrays: dict[str, np.ndarray], i: int, env=None) -> np.ndarray:
     return np.stack(out[start:])
 
 
+PLANNER_SOURCE = -1
+"""``source`` of the sequences :func:`replay_plans` makes (no index into ``meta["sources"]``)."""
+
+
+def replay_plans(
+    env, start, actions: np.ndarray, *, seed: int = -1, criterion: str = "contact"
+) -> dict[str, np.ndarray]:
+    """Ground-truth sequences of C action sequences ``[C, T, 4]`` from one start state.
+
+    The Fetch form of :func:`environments.datasets.replay` (``jobs.refine`` turns a planner's
+    intentions into training data with it): each sequence starts from ``start``
+    (``env.get_state()``, an ``MjData`` of ``env``'s model, left unchanged) and steps the
+    actions, clipped to [-1, 1] and cast to float32 as the generator does, with
+    :func:`environments.fetch.step`.
+
+    Args:
+        env: a ``FetchPickAndPlacePOEnv`` (its MuJoCo model and ids; its own data is not used).
+        start: the start state.
+        actions: ``[C, T, 4]``.
+        seed: the env seed of the episode ``start`` comes from (stored as ``seed``).
+        criterion: the ``grasped`` test (:data:`GRASP_CRITERIA`), the dataset's.
+
+    Returns:
+        The split arrays of the module docstring for whole episodes: ``obs``, ``actions``,
+        ``state``, the :data:`EVENTS`, ``goal`` (``env.goal``), ``seed``, ``window_start`` (0),
+        ``first_grasp``, ``source`` (:data:`PLANNER_SOURCE`) and ``noise_scale`` (0).
+    """
+    import mujoco
+
+    from environments import fetch
+
+    actions = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0).astype(np.float32)
+    if actions.ndim != 3 or actions.shape[-1] != ACT_DIM:
+        raise ValueError(f"replay_plans: actions must be [C, T, {ACT_DIM}], got {actions.shape}")
+    if criterion not in GRASP_CRITERIA:
+        raise ValueError(f"replay_plans: criterion must be one of {GRASP_CRITERIA}, "
+                         f"got {criterion!r}")  # fmt: skip
+    env = env.unwrapped
+    model, ids = env.mj_model, env.ids
+    c, steps = actions.shape[:2]
+    state = np.empty((c, steps + 1, STATE_DIM))
+    contacts = np.empty((c, steps + 1, 2), dtype=bool)
+    data = fetch.copy_data(model, start)
+    for i in range(c):
+        mujoco.mj_copyData(data, model, start)
+        fetch.full_state(model, data, ids, state[i, 0])
+        contacts[i, 0] = fetch.finger_contacts(data, ids)
+        for t in range(steps):
+            fetch.step(model, data, ids, actions[i, t])
+            fetch.full_state(model, data, ids, state[i, t + 1])
+            contacts[i, t + 1] = fetch.finger_contacts(data, ids)
+    obs = state[..., :OBS_DIM]
+    flags = episode_flags(obs, contacts, criterion)
+    return {
+        "obs": obs.astype(np.float32),
+        "actions": actions,
+        "state": state.astype(np.float32),
+        **flags,
+        "goal": np.repeat(np.asarray(env.goal, dtype=np.float64)[None], c, axis=0),
+        "seed": np.full(c, seed, dtype=np.int64),
+        "window_start": np.zeros(c, dtype=np.int64),
+        "first_grasp": first_true(flags["grasped"]),
+        "source": np.full(c, PLANNER_SOURCE, dtype=np.int16),
+        "noise_scale": np.zeros(c, dtype=np.float32),
+    }
+
+
 __all__: Sequence[str] = (
     "DATASETS",
     "EXPERT_SHARE",
     "FetchDataConfig",
     "FetchDataError",
     "FetchDataResult",
+    "PLANNER_SOURCE",
     "PolicySource",
     "contact_grasps",
     "episode_flags",
@@ -776,6 +844,7 @@ __all__: Sequence[str] = (
     "geometric_grasps",
     "object_moved",
     "replay",
+    "replay_plans",
     "run_episode",
     "source_from_path",
     "window_starts",

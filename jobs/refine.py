@@ -15,7 +15,10 @@ et al. 2011; the data-collection loop of PETS and iCEM's own experiments). Per r
 2. **replay** on the ground truth, from each episode's start state, what the planner had in
    mind at every step: the actions executed so far followed by the best plan and the next
    ``elites`` elites, cut to the data's length T (:func:`environments.datasets.replay`, the
-   data's thresholds, not the planning env's enlarged radii);
+   data's thresholds, not the planning env's enlarged radii; on Fetch the MuJoCo simulation,
+   :func:`environments.fetch_data.replay_plans`, with the dataset's grasp criterion, from
+   whole-episode data such as ``diverse``); a plan shorter than T is padded with zero actions
+   (on Fetch: no motion, the gripper command held);
 3. **fine-tune** the model, from its current weights, for ``epochs`` epochs on the base training
    split plus every round's sequences so far (a tenth of each round's episodes held out and
    added to ``base_val`` base validation sequences for the checkpoint choice), scheduled
@@ -72,6 +75,9 @@ logger = logging.getLogger(__name__)
 
 COLLECT_SEED = 1000  # plan seeds 1001, 1002, ...: env seeds 1_001_000 + i, far from evaluations
 ROUND_FILES = ("planner.npz", "model.pt")
+REFINE_TASKS = (*TASKS, "fetch")
+"""Tasks with a ground truth to replay plans on (the torch simulators and Fetch's MuJoCo)."""
+_HELD_DIMS = {"fetch": (3,)}  # action dims a short plan's padding holds (Fetch: the gripper)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -116,18 +122,20 @@ def collect_round(
     steps: int,
     elites: int = 2,
     overrides: dict[str, Any] | None = None,
+    criterion: str = "contact",
     on_episode: Callable[[int, bool], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], list[bool]]:
     """Plan ``episodes`` episodes with ``model`` and replay its plans on the ground truth.
 
     Args:
-        task_name: a task with a torch simulator (``rrc``, ``shepherd``).
+        task_name: one of :data:`REFINE_TASKS`.
         model: implements the rollout protocol (a learned model; the oracle works too).
         episodes: episodes to plan; episode ``i`` uses env seed ``seed * 1000 + i``.
         seed: plan seed.
         steps: T, actions per replayed sequence (the dataset's length).
         elites: elites replayed per step besides the best plan.
         overrides: optimizer settings (``planner_overrides``); default: the task's budget.
+        criterion: Fetch: the dataset's grasp criterion for the ``grasped`` flags.
         on_episode: called with ``(episode index, success)`` after each episode.
 
     Returns:
@@ -140,8 +148,8 @@ def collect_round(
     if overrides is None:
         overrides = planner_overrides("icem", None, None, None, task.planner_defaults)
     optimizer = build_optimizer(env, "icem", task.horizon, seed, overrides)
-    act_dim = task.act_dim
-    parts: list[dict[str, torch.Tensor]] = []
+    act_dim, held = task.act_dim, _HELD_DIMS.get(task_name, ())
+    parts: list[dict[str, np.ndarray]] = []
     successes: list[bool] = []
     for i, env_seed in enumerate(env_seeds(seed, episodes)):
         env.reset(seed=env_seed)
@@ -152,25 +160,38 @@ def collect_round(
         def on_step(step, intended=intended, executed=executed) -> None:
             prefix = torch.stack(executed) if executed else torch.zeros(0, act_dim)
             for seq in [step.plan.best_seq, *step.plan.elites[1 : 1 + elites]]:
-                intended.append(_fit(torch.cat([prefix, seq.float().cpu()]), steps))
+                intended.append(_fit(torch.cat([prefix, seq.float().cpu()]), steps, held))
             executed.append(torch.as_tensor(step.action, dtype=torch.float32))
 
         record = run_episode(env, model, task, optimizer, seed=env_seed, on_step=on_step)
         successes.append(bool(record.success))
-        chunk = replay(task_name, start, torch.stack(intended))
-        chunk["episode"] = torch.full((len(intended),), i, dtype=torch.int64)
+        plans = torch.stack(intended)
+        if task_name == "fetch":  # the MuJoCo world (imported only here)
+            from environments.fetch_data import replay_plans
+
+            chunk = replay_plans(env, start, plans.numpy(), seed=env_seed, criterion=criterion)
+        else:
+            chunk = {k: v.numpy() for k, v in replay(task_name, start, plans).items()}
+        chunk["episode"] = np.full(len(intended), i, dtype=np.int64)
         parts.append(chunk)
         if on_episode is not None:
             on_episode(i, record.success)
-    arrays = {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return arrays, successes
 
 
-def _fit(actions: torch.Tensor, steps: int) -> torch.Tensor:
-    """Cut ``[L, A]`` actions to ``steps``, padding with zero actions when shorter."""
+def _fit(actions: torch.Tensor, steps: int, held: tuple[int, ...] = ()) -> torch.Tensor:
+    """Cut ``[L, A]`` actions to ``steps``, or pad them with zero actions to that length.
+
+    The ``held`` dims of the padding keep the last action's value (Fetch's gripper command).
+    """
     if len(actions) >= steps:
         return actions[:steps]
-    return torch.cat([actions, actions.new_zeros(steps - len(actions), actions.shape[1])])
+    pad = actions.new_zeros(steps - len(actions), actions.shape[1])
+    if len(actions):
+        for dim in held:
+            pad[:, dim] = actions[-1, dim]
+    return torch.cat([actions, pad])
 
 
 def refine(
@@ -189,10 +210,11 @@ def refine(
     """Run the rounds of the module docstring and copy the last model to ``out``.
 
     Args:
-        task_name: ``rrc`` or ``shepherd``.
+        task_name: one of :data:`REFINE_TASKS`.
         checkpoint: the model to start from (trained on ``data``), or an ensemble file (every
             member refined, see the module docstring).
-        data: the dataset folder the model was trained on (its train and val splits).
+        data: the dataset folder the model was trained on (its train and val splits; on
+            Fetch whole episodes, e.g. ``diverse``).
         out: where the refined checkpoint goes.
         config: the rounds' settings.
         work: folder of the rounds (default: ``out`` without suffix + ``-refine``).
@@ -205,12 +227,13 @@ def refine(
         The summary also written to ``work/refine.json``.
 
     Raises:
-        ValueError: for a task without a torch simulator, or a checkpoint of another task.
+        ValueError: for a task without a ground truth here, a checkpoint or data of another
+            task, or Fetch data of windows.
     """
     config = config or RefineConfig()
-    if task_name not in TASKS:
-        raise ValueError(f"refine: task must be one of {TASKS} (a torch simulator), "
-                         f"got {task_name!r}")  # fmt: skip
+    if task_name not in REFINE_TASKS:
+        raise ValueError(f"refine: task must be one of {REFINE_TASKS} (a ground truth to "
+                         f"replay plans on), got {task_name!r}")  # fmt: skip
     checkpoint, out = Path(checkpoint), Path(out)
     work = Path(work) if work is not None else out.with_suffix("").with_name(f"{out.stem}-refine")
     work.mkdir(parents=True, exist_ok=True)
@@ -221,9 +244,17 @@ def refine(
     if meta_data["task"] != task_name:
         raise ValueError(f"refine: {data} holds {meta_data['task']!r} data, not {task_name!r}")
     steps = splits["train"]["actions"].shape[1]
+    if task_name == "fetch" and steps != meta_data.get("episode_steps", steps):
+        raise ValueError(f"refine: {data} holds {steps}-step windows of the "
+                         f"{meta_data.get('episode_steps')}-step episodes "
+                         f"({meta_data.get('dataset')!r}); Fetch refines on whole episodes, "
+                         "e.g. the 'diverse' set")  # fmt: skip
+    criterion = meta_data.get("grasp_criterion", "contact")
     if meta.get("kind") == ENSEMBLE_KIND:  # each member goes on with its own settings
-        train_configs = [_finetune_config(task_name, member, info, config)
-                         for member, info in zip(model.members, meta["members"], strict=True)]
+        train_configs = [
+            _finetune_config(task_name, member, info, config)
+            for member, info in zip(model.members, meta["members"], strict=True)
+        ]
     else:
         train_configs = [_finetune_config(task_name, model, meta, config)]
     overrides = planner_overrides("icem", population, iterations, None, task.planner_defaults)
@@ -252,7 +283,7 @@ def refine(
             model, _ = load_checkpoint(current, task=task_name)
             arrays, successes = collect_round(
                 task_name, model, episodes=config.episodes, seed=config.seed + r, steps=steps,
-                elites=config.elites, overrides=overrides,
+                elites=config.elites, overrides=overrides, criterion=criterion,
                 on_episode=None if on_episode is None else (lambda i, s, r=r: on_episode(r, i, s)),
             )  # fmt: skip
             write_npz(npz, {**arrays, "episode_success": np.array(successes)})
@@ -308,8 +339,10 @@ def _finetune(
     train_data, val_data = SequenceData.from_arrays(train_arr), SequenceData.from_arrays(val_arr)
     ensemble = isinstance(model, Ensemble)
     if ensemble:
-        jobs = [(member, round_out.parent / f"member{i}" / "model.pt")
-                for i, member in enumerate(model.members)]
+        jobs = [
+            (member, round_out.parent / f"member{i}" / "model.pt")
+            for i, member in enumerate(model.members)
+        ]
     else:
         jobs = [(model, round_out)]
     for (member, out), train_config in zip(jobs, train_configs, strict=True):
@@ -331,8 +364,11 @@ def _trained(round_out: Path) -> dict[str, Any]:
         return {"best_epoch": meta["summary"]["best_epoch"], "val_mse": meta["summary"]["val_mse"]}
     members = [{"best_epoch": m["summary"]["best_epoch"], "val_mse": m["summary"]["val_mse"]}
                for m in meta["members"]]  # fmt: skip
-    return {"best_epoch": max(m["best_epoch"] for m in members),
-            "val_mse": sum(m["val_mse"] for m in members) / len(members), "members": members}
+    return {
+        "best_epoch": max(m["best_epoch"] for m in members),
+        "val_mse": sum(m["val_mse"] for m in members) / len(members),
+        "members": members,
+    }
 
 
 def _finetune_config(task: str, model, meta: dict, config: RefineConfig) -> TrainConfig:
@@ -388,4 +424,4 @@ def _first_held_out(episodes: int, fraction: float) -> int:
     return episodes - max(1, round(fraction * episodes))
 
 
-__all__ = ["COLLECT_SEED", "RefineConfig", "collect_round", "refine"]
+__all__ = ["COLLECT_SEED", "REFINE_TASKS", "RefineConfig", "collect_round", "refine"]

@@ -441,3 +441,41 @@ def test_cli_fetch(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no checkpoints/fetch-policy.pt here
     assert main(missing) == 2
     assert "--rebuild-policy" in capsys.readouterr().err
+
+
+# --- replaying a planner's intentions ----------------------------------------------------------
+def test_replay_plans_remakes_the_generators_episodes(grasp_sets, env):
+    """From each stored episode's reset state, its actions give its arrays bit for bit."""
+    _, splits = grasp_sets["diverse"]
+    arrays = splits["train"]
+    for i in range(len(arrays["seed"])):
+        seed = int(arrays["seed"][i])
+        env.reset(seed=seed)
+        start = env.get_state()
+        qpos = start.qpos.copy()
+        got = fd.replay_plans(env, start, arrays["actions"][i : i + 1], seed=seed)
+        assert set(got) == set(arrays)  # the split format: trainable beside the dataset
+        for key, value in got.items():
+            assert value.dtype == arrays[key].dtype, key
+            if key in ("source", "noise_scale"):
+                continue
+            np.testing.assert_array_equal(value[0], arrays[key][i], err_msg=key)
+        assert got["source"][0] == fd.PLANNER_SOURCE and got["noise_scale"][0] == 0
+        np.testing.assert_array_equal(start.qpos, qpos)  # the start state is left alone
+    assert arrays["grasped"].any()  # the equality covered a grasp
+
+
+def test_replay_plans_clips_and_checks(grasp_sets, env):
+    _, splits = grasp_sets["diverse"]
+    arrays = splits["val"]
+    env.reset(seed=int(arrays["seed"][0]))
+    start = env.get_state()
+    actions = np.stack([arrays["actions"][0], arrays["actions"][0] * 3.0])
+    got = fd.replay_plans(env, start, actions)
+    clipped = fd.replay_plans(env, start, np.clip(actions, -1, 1))
+    np.testing.assert_array_equal(got["obs"], clipped["obs"])
+    assert got["obs"].shape == (2, 51, 11) and not np.array_equal(got["obs"][0], got["obs"][1])
+    with pytest.raises(ValueError, match=r"\[C, T, 4\]"):
+        fd.replay_plans(env, start, actions[0])
+    with pytest.raises(ValueError, match="'touch'"):
+        fd.replay_plans(env, start, actions, criterion="touch")

@@ -139,8 +139,8 @@ def test_refine_rounds_resume_and_redo_only_what_is_missing(tmp_path, checkpoint
 
 
 def test_refine_rejects_other_tasks_and_mismatched_data(tmp_path, checkpoint, rrc_data):
-    with pytest.raises(ValueError, match="'fetch'"):
-        refine("fetch", checkpoint, rrc_data["time"], tmp_path / "o.pt")
+    with pytest.raises(ValueError, match="'billiard'"):
+        refine("billiard", checkpoint, rrc_data["time"], tmp_path / "o.pt")
     with pytest.raises(ValueError, match="task 'rrc'.*'shepherd'"):
         refine("shepherd", checkpoint, rrc_data["time"], tmp_path / "o.pt")
 
@@ -155,8 +155,8 @@ def test_cli_refine_prints_the_rounds(tmp_path, checkpoint, rrc_data, capsys):
     assert "round 1: collection " in printed and f"refined checkpoint {out}" in printed
     assert (tmp_path / "r-refine" / "refine.json").exists()
     with pytest.raises(SystemExit):  # argparse names the choices
-        main(["refine", "--task", "fetch", "--model", "x", "--data", "y", "--out", "z"])
-    assert "invalid choice: 'fetch'" in capsys.readouterr().err
+        main(["refine", "--task", "billiard", "--model", "x", "--data", "y", "--out", "z"])
+    assert "invalid choice: 'billiard'" in capsys.readouterr().err
     missing = ["refine", "--task", "rrc", "--model", str(tmp_path / "none.pt"), "--data",
                str(rrc_data["time"]), "--out", str(out)]  # fmt: skip
     assert main(missing) == 2
