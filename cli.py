@@ -802,6 +802,11 @@ def _add_refine_parser(sub: Any) -> None:
     p.add_argument("--iterations", type=_positive_int, default=None,
                    help="collection planner iterations (default: the task's)")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--workers", type=_positive_int, default=1,
+                   help="Ray tasks that plan and replay each round's episodes, one CPU each "
+                   "(default 1: in this process, no Ray); the data are the same for any number")
+    p.add_argument("--address", default=None,
+                   help="join this Ray cluster (`ray start --head`) instead of a local one")
     p.set_defaults(func=cmd_refine)
 
 
@@ -831,7 +836,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     with bar:
         summary = refine(args.task, args.model, args.data, args.out, config, work=args.work,
                          population=args.population, iterations=args.iterations,
-                         on_episode=on_episode, on_epoch=on_epoch)  # fmt: skip
+                         on_episode=on_episode, on_epoch=on_epoch, workers=args.workers,
+                         address=args.address)  # fmt: skip
     for r in summary["rounds"]:
         print(f"round {r['round']}: collection {r['successes']}/{r['episodes']} succeeded, "
               f"{r['sequences']} sequences; fine-tuned val MSE {r['val_mse']:.3e} "

@@ -124,8 +124,12 @@ def collect_round(
     overrides: dict[str, Any] | None = None,
     criterion: str = "contact",
     on_episode: Callable[[int, bool], None] | None = None,
+    only: range | None = None,
 ) -> tuple[dict[str, np.ndarray], list[bool]]:
     """Plan ``episodes`` episodes with ``model`` and replay its plans on the ground truth.
+
+    An episode depends only on its env seed (``run_episode`` reseeds env and planner), so any
+    split of the episodes over workers (:func:`collect_round_parallel`) gives the same arrays.
 
     Args:
         task_name: one of :data:`REFINE_TASKS`.
@@ -137,6 +141,7 @@ def collect_round(
         overrides: optimizer settings (``planner_overrides``); default: the task's budget.
         criterion: Fetch: the dataset's grasp criterion for the ``grasped`` flags.
         on_episode: called with ``(episode index, success)`` after each episode.
+        only: plan just these episode indices (of ``range(episodes)``); default all.
 
     Returns:
         ``(arrays, successes)``: the split arrays (``obs [C, T+1, D]``, ``actions [C, T, A]``,
@@ -151,7 +156,9 @@ def collect_round(
     act_dim, held = task.act_dim, _HELD_DIMS.get(task_name, ())
     parts: list[dict[str, np.ndarray]] = []
     successes: list[bool] = []
-    for i, env_seed in enumerate(env_seeds(seed, episodes)):
+    seeds = env_seeds(seed, episodes)
+    for i in range(episodes) if only is None else only:
+        env_seed = seeds[i]
         env.reset(seed=env_seed)
         start = env.unwrapped.get_state()
         intended: list[torch.Tensor] = []  # [T, A] each
@@ -180,6 +187,57 @@ def collect_round(
     return arrays, successes
 
 
+def collect_round_parallel(
+    task_name: str,
+    checkpoint: str | Path,
+    *,
+    episodes: int,
+    workers: int,
+    address: str | None = None,
+    on_episode: Callable[[int, bool], None] | None = None,
+    **kwargs: Any,
+) -> tuple[dict[str, np.ndarray], list[bool]]:
+    """:func:`collect_round` with the episodes spread over ``workers`` Ray tasks.
+
+    Each task loads ``checkpoint`` and plans a contiguous block of the episodes; the blocks are
+    joined in episode order, so the result equals the serial one bit for bit. Ray is started
+    with ``workers`` CPUs (or ``address`` joined) unless it runs already; one torch thread per
+    task. ``on_episode`` is called per episode once its block is back.
+    """
+    from core.cluster import start_ray
+
+    started = start_ray(workers, address)
+    import ray
+
+    try:
+        task = ray.remote(num_cpus=1, max_retries=1)(_collect_block)
+        blocks = max(1, min(workers, episodes))
+        bounds = [k * episodes // blocks for k in range(blocks + 1)]
+        refs = [task.remote(task_name, str(checkpoint), episodes, range(a, b), kwargs)
+                for a, b in zip(bounds, bounds[1:], strict=False)]  # fmt: skip
+        parts, successes = [], []
+        for first, ref in zip(bounds, refs, strict=False):
+            arrays, won = ray.get(ref)
+            parts.append(arrays)
+            successes.extend(won)
+            for j, success in enumerate(won):
+                if on_episode is not None:
+                    on_episode(first + j, success)
+    finally:
+        if started:
+            ray.shutdown()
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, successes
+
+
+def _collect_block(
+    task_name: str, checkpoint: str, episodes: int, only: range, kwargs: dict[str, Any]
+) -> tuple[dict[str, np.ndarray], list[bool]]:
+    """Ray task body of :func:`collect_round_parallel`: one thread, the model from its file."""
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(checkpoint, task=task_name)
+    return collect_round(task_name, model, episodes=episodes, only=only, **kwargs)
+
+
 def _fit(actions: torch.Tensor, steps: int, held: tuple[int, ...] = ()) -> torch.Tensor:
     """Cut ``[L, A]`` actions to ``steps``, or pad them with zero actions to that length.
 
@@ -206,6 +264,8 @@ def refine(
     iterations: int | None = None,
     on_episode: Callable[[int, int, bool], None] | None = None,
     on_epoch: Callable[[int, dict[str, Any]], None] | None = None,
+    workers: int = 1,
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run the rounds of the module docstring and copy the last model to ``out``.
 
@@ -222,6 +282,9 @@ def refine(
         iterations: collection planner iterations (default: the task's).
         on_episode: called with ``(round, episode index, success)`` while collecting.
         on_epoch: called with ``(round, train progress dict)`` after each fine-tuning epoch.
+        workers: Ray tasks that plan and replay a round's episodes (1: here, no Ray); the
+            collected data are the same for any number.
+        address: join this Ray cluster instead of starting a local one.
 
     Returns:
         The summary also written to ``work/refine.json``.
@@ -280,12 +343,18 @@ def refine(
                 arrays = {k: f[k] for k in f.files}
             successes = [bool(s) for s in arrays.pop("episode_success")]
         else:
-            model, _ = load_checkpoint(current, task=task_name)
-            arrays, successes = collect_round(
-                task_name, model, episodes=config.episodes, seed=config.seed + r, steps=steps,
-                elites=config.elites, overrides=overrides, criterion=criterion,
+            collect = dict(
+                episodes=config.episodes, seed=config.seed + r, steps=steps, elites=config.elites,
+                overrides=overrides, criterion=criterion,
                 on_episode=None if on_episode is None else (lambda i, s, r=r: on_episode(r, i, s)),
             )  # fmt: skip
+            if workers > 1:
+                arrays, successes = collect_round_parallel(
+                    task_name, current, workers=workers, address=address, **collect
+                )
+            else:
+                model, _ = load_checkpoint(current, task=task_name)
+                arrays, successes = collect_round(task_name, model, **collect)
             write_npz(npz, {**arrays, "episode_success": np.array(successes)})
         collected.append(arrays)
         logger.info("round %d: %d/%d collection episodes succeeded, %d sequences", r,
@@ -424,4 +493,11 @@ def _first_held_out(episodes: int, fraction: float) -> int:
     return episodes - max(1, round(fraction * episodes))
 
 
-__all__ = ["COLLECT_SEED", "REFINE_TASKS", "RefineConfig", "collect_round", "refine"]
+__all__ = [
+    "COLLECT_SEED",
+    "REFINE_TASKS",
+    "RefineConfig",
+    "collect_round",
+    "collect_round_parallel",
+    "refine",
+]

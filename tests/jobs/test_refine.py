@@ -227,3 +227,24 @@ def test_refine_an_ensemble_fine_tunes_every_member_into_an_ensemble(tmp_path, r
     assert "round 1: collection " in capsys.readouterr().out
     assert isinstance(load_checkpoint(tmp_path / "cli.pt")[0], Ensemble)
     assert (tmp_path / "cli-refine" / "round1" / "member1" / "model.pt").exists()
+
+
+def test_any_split_of_the_episodes_collects_the_same_arrays(tmp_path, checkpoint):
+    """Episodes depend on their seed only: blocks on Ray tasks join to the serial round."""
+    from jobs.refine import collect_round_parallel
+
+    kwargs = dict(seed=7, steps=50, elites=1, overrides={"num_samples": 16, "num_iterations": 1})
+    model = load_checkpoint(checkpoint, task="rrc")[0]
+    serial, won = collect_round("rrc", model, episodes=3, **kwargs)
+    tail, tail_won = collect_round("rrc", model, episodes=3, only=range(1, 3), **kwargs)
+    head = serial["episode"] >= 1
+    assert tail_won == won[1:] and set(tail) == set(serial)
+    for key, value in tail.items():
+        np.testing.assert_array_equal(value, serial[key][head], err_msg=key)
+    seen = []
+    parallel, par_won = collect_round_parallel(
+        "rrc", checkpoint, episodes=3, workers=2, on_episode=lambda i, s: seen.append(i), **kwargs
+    )
+    assert par_won == won and seen == [0, 1, 2]
+    for key, value in serial.items():
+        np.testing.assert_array_equal(parallel[key], value, err_msg=key)

@@ -78,11 +78,22 @@ def test_refine_fetch_refuses_windows_naming_the_dataset(tmp_path, checkpoint, f
         refine("fetch", checkpoint, fetch_sets / "grasp", tmp_path / "o.pt")
 
 
-def test_cli_refine_fetch(tmp_path, checkpoint, fetch_sets, capsys):
+def test_cli_refine_fetch_on_two_ray_workers_collects_what_one_process_does(
+    tmp_path, checkpoint, fetch_sets, capsys
+):
     out = tmp_path / "r.pt"
     argv = ["-q", "refine", "--task", "fetch", "--model", str(checkpoint), "--data",
             str(fetch_sets / "diverse"), "--out", str(out), "--rounds", "1", "--episodes", "2",
             "--epochs", "1", "--elites", "0", "--population", "12",
-            "--iterations", "1"]  # fmt: skip
+            "--iterations", "1", "--workers", "2"]  # fmt: skip
     assert main(argv) == 0
     assert "round 1: collection " in capsys.readouterr().out and out.exists()
+    config = RefineConfig(rounds=1, episodes=2, epochs=1, elites=0)
+    serial = tmp_path / "serial"
+    refine("fetch", checkpoint, fetch_sets / "diverse", tmp_path / "s.pt", config, work=serial,
+           **BUDGET)  # fmt: skip
+    with np.load(tmp_path / "r-refine" / "round1" / "planner.npz") as a:
+        with np.load(serial / "round1" / "planner.npz") as b:
+            assert a.files == b.files
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
