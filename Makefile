@@ -20,7 +20,7 @@ GATELORD := $(VENV)/bin/gatelord
 	evaluate-checkpoints seeds paper-checkpoint gap plan-shepherd-checkpoints fetch-data \
 	fetch-policy fetch-planning fetch-checkpoints billiard-data billiard-checkpoint \
 	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells rl-policies \
-	rl-doorkey-5x5
+	rl-doorkey-5x5 rrc-ensembles
 
 setup: $(STAMP)
 
@@ -111,6 +111,35 @@ rrc-sweeps: | data/rrc-time/meta.json data/rrc-random/meta.json data/shepherd/me
 	$(PY) scripts/compare_sweeps.py runs/sweeps/tables23 runs/sweeps/d3 \
 		--out runs/sweeps/d3/tables/vs-tables23.md || status=1; \
 	$(PY) scripts/sync_tables.py; exit $$status
+
+# RRC: single models against ensembles of 3 from disjoint training seeds (docs/results-rrc.md,
+# "Ensembles of the preset's GateL0RD recipe"): the planning preset's `base` GateL0RD cells (the Tables
+# 2-3 recipe, 3000 epochs) for seeds 0-8 on Ray (about 30 min each, two at a time), then each
+# cell alone and the ensembles {0,1,2}, {3,4,5}, {6,7,8} (each aggregation) on the same 100
+# fresh episodes, plan seed 600.
+RRC_ENS := results/rrc-ens
+RRC_CELL = runs/sweeps/planning/rrc-gatelord-base-s$(1)/model.pt
+RRC_PLAN := $(GATELORD) -q plan --task rrc --episodes 100 --seed 600
+# The bundled RRC ensemble: repetition 0 of that study (seeds 0-2; docs/results-rrc.md).
+checkpoints/rrc-gatelord-ens3.pt: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) ensemble --out $@ --sweep runs/sweeps/planning --train --config sweeps/planning.toml \
+		--tasks rrc --models gatelord --variants base --seeds 0-2 --set plan_episodes=0 \
+		--backend ray --workers 2 --no-tables
+
+rrc-ensembles: | data/rrc-time/meta.json data/rrc-random/meta.json
+	$(GATELORD) ensemble --out $(RRC_ENS)/gatelord-base-s0-8.pt --sweep runs/sweeps/planning \
+		--train --config sweeps/planning.toml --tasks rrc --models gatelord --variants base \
+		--seeds 0-8 --set plan_episodes=0 --backend ray --workers 2 --no-tables
+	for s in 0 1 2 3 4 5 6 7 8; do [ -f $(RRC_ENS)/gatelord-s$$s.json ] || $(RRC_PLAN) \
+		--model $(call RRC_CELL,$$s) --label gatelord-single \
+		--json $(RRC_ENS)/gatelord-s$$s.json || exit 1; done
+	for r in 0 1 2; do a=$$((3 * r)); \
+		$(GATELORD) ensemble --out $(RRC_ENS)/gatelord-ens3-r$$r.pt $(call RRC_CELL,$$a) \
+			$(call RRC_CELL,$$((a + 1))) $(call RRC_CELL,$$((a + 2))) || exit 1; \
+		for c in mean pessimistic fixed; do [ -f $(RRC_ENS)/gatelord-ens3-$$c-r$$r.json ] || \
+			$(RRC_PLAN) --model $(RRC_ENS)/gatelord-ens3-r$$r.pt --ensemble-cost $$c \
+			--json $(RRC_ENS)/gatelord-ens3-$$c-r$$r.json || exit 1; done; done
+	$(GATELORD) table $(RRC_ENS)/gatelord-*.json --reference gatelord-single --out $(RRC_ENS)/table
 
 data/rrc-time/meta.json: | $(STAMP)
 	$(GATELORD) generate --task rrc --dataset time --out data/rrc-time

@@ -19,7 +19,8 @@ def test_the_bundled_set_is_complete():
     expected = {f"{t}-{m}" for t in ("rrc", "shepherd", "fetch") for m in MODELS}
     diverse = {"fetch-diverse-gatelord", "fetch-diverse-gru"}  # D.8 models, for planning Fetch
     billiard = {"billiard-gatelord"}  # make billiard-checkpoint
-    assert expected | {"rrc-gatelord-paper"} | diverse | billiard == names
+    ensembles = {"rrc-gatelord-ens3"}  # make checkpoints/rrc-gatelord-ens3.pt
+    assert expected | {"rrc-gatelord-paper"} | diverse | billiard | ensembles == names
     assert FETCH_POLICY.is_file()
 
 
@@ -100,3 +101,21 @@ def test_the_bundled_gatelord_policy_solves_doorkey_8x8():
     result = evaluate_rl(RLEvaluateJob(policy=ROOT / "rl" / "doorkey-8x8-gatelord.pt",
                                        episodes=16, seed=1_000_000))
     assert result["success_rate"] >= 0.9 and result["mean_gate_openings"] is not None
+
+
+def test_the_bundled_rrc_ensemble_is_the_documented_recipe():
+    """Three GateL0RD cells of the planning preset's `base` variant (3000 epochs, `gap`)."""
+    from jobs.planning import plan_task
+
+    path = ROOT / "rrc-gatelord-ens3.pt"
+    model, info = load_checkpoint(path, task="rrc", obs_dim=4, act_dim=2)
+    assert info["kind"] == "ensemble" and model.size == 3
+    assert info["summary"]["seeds"] == [0, 1, 2]
+    for member in info["members"]:
+        summary = member["summary"]
+        assert summary["complete"] and summary["epochs"] == 3000
+        assert summary["train_config"]["schedule"] == "gap"
+        assert member["source"].endswith("/model.pt") and "rrc-gatelord-base-s" in member["source"]
+    res = plan_task("rrc", str(path), episodes=1, seed=100, population=16, iterations=1,
+                    elites=4, ensemble_cost="pessimistic")  # fmt: skip
+    assert res["ensemble"]["cost"] == "pessimistic" and res["label"] == "gatelord-ens3-pessimistic"
