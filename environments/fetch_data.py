@@ -328,11 +328,22 @@ class FastFetchStep:
         Returns:
             (right, left) finger contacts with the object.
         """
-        from environments import fetch
+        return step_and_record(self.model, self.data, self.ids, action, state_out)
 
-        fetch.step(self.model, self.data, self.ids, action)
-        fetch.full_state(self.model, self.data, self.ids, state_out)
-        return fetch.finger_contacts(self.data, self.ids)
+
+def step_and_record(
+    model, data, ids, action: np.ndarray, state_out: np.ndarray
+) -> tuple[bool, bool]:
+    """One ``env.step`` of the MuJoCo ``data`` (:func:`environments.fetch.step`).
+
+    Writes the 25-dim state after it into ``state_out``; returns the (right, left) finger
+    contacts with the object.
+    """
+    from environments import fetch
+
+    fetch.step(model, data, ids, action)
+    fetch.full_state(model, data, ids, state_out)
+    return fetch.finger_contacts(data, ids)
 
 
 def colored_noise(rng: np.random.Generator, steps: int = EPISODE_STEPS) -> np.ndarray:
@@ -802,15 +813,13 @@ def replay_plans(
     c, steps = actions.shape[:2]
     state = np.empty((c, steps + 1, STATE_DIM))
     contacts = np.empty((c, steps + 1, 2), dtype=bool)
-    data = fetch.copy_data(model, start)
+    data = mujoco.MjData(model)
     for i in range(c):
         mujoco.mj_copyData(data, model, start)
         fetch.full_state(model, data, ids, state[i, 0])
         contacts[i, 0] = fetch.finger_contacts(data, ids)
         for t in range(steps):
-            fetch.step(model, data, ids, actions[i, t])
-            fetch.full_state(model, data, ids, state[i, t + 1])
-            contacts[i, t + 1] = fetch.finger_contacts(data, ids)
+            contacts[i, t + 1] = step_and_record(model, data, ids, actions[i, t], state[i, t + 1])
     obs = state[..., :OBS_DIM]
     flags = episode_flags(obs, contacts, criterion)
     return {

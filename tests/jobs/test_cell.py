@@ -154,6 +154,20 @@ def test_interrupted_training_resumes_bit_for_bit(tmp_path, rrc_data):
     assert "attempt 1" in log and "attempt 2" in log and "interrupted" in log
 
 
+def _raises_in_clean_up(first: BaseException, then: Exception):
+    """A progress hook that, at training epoch 2, raises ``first`` and, while it propagates,
+    ``then`` (what a library's clean-up does when a signal lands inside it)."""
+
+    def hook(stage, info):
+        if stage == "train" and info.get("epoch") == 2:
+            try:
+                raise first
+            finally:
+                raise then
+
+    return hook
+
+
 @pytest.mark.parametrize("interrupt", [KeyboardInterrupt, SweepTerminated])
 def test_an_interrupt_a_library_turned_into_an_error_still_interrupts(
     tmp_path, rrc_data, interrupt
@@ -161,16 +175,9 @@ def test_an_interrupt_a_library_turned_into_an_error_still_interrupts(
     """The signal landed inside a clean-up that raised its own error (as ``torch.save``
     does when SIGTERM comes while it closes its zip file): the cell is stopped, not failed."""
     (cell,) = make_cells(rrc_data, epochs=3, eval_every=1)
-
-    def interrupted_inside_a_library(stage, info):
-        if stage == "train" and info.get("epoch") == 2:
-            try:
-                raise interrupt("SIGTERM")
-            finally:
-                raise RuntimeError("unexpected pos 3904 vs 3798")
-
+    hook = _raises_in_clean_up(interrupt("SIGTERM"), RuntimeError("unexpected pos 3904 vs 3798"))
     with pytest.raises(interrupt):
-        run_cell(cell, tmp_path, on_progress=interrupted_inside_a_library)
+        run_cell(cell, tmp_path, on_progress=hook)
     assert cell_status(cell, tmp_path) == "partial"
     assert not (tmp_path / "failures.json").exists()
     assert "interrupted" in log_path(tmp_path, cell).read_text()
@@ -178,15 +185,8 @@ def test_an_interrupt_a_library_turned_into_an_error_still_interrupts(
 
 def test_an_error_without_an_interrupt_behind_it_fails_the_cell(tmp_path, rrc_data):
     (cell,) = make_cells(rrc_data, epochs=3, eval_every=1)
-
-    def fails(stage, info):
-        if stage == "train" and info.get("epoch") == 2:
-            try:
-                raise ValueError("inner")
-            finally:
-                raise RuntimeError("outer")
-
-    assert run_cell(cell, tmp_path, on_progress=fails)["status"] == "failed"
+    hook = _raises_in_clean_up(ValueError("inner"), RuntimeError("outer"))
+    assert run_cell(cell, tmp_path, on_progress=hook)["status"] == "failed"
 
 
 def test_a_failing_cell_reports_and_logs_its_error(tmp_path, rrc_data):
