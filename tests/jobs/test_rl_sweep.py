@@ -340,14 +340,14 @@ def test_zero_shot_during_training_enters_the_hash_only_when_set():
     assert len(hashes) == 3
     job = fewer.train_job(Path("x"))
     assert (job.zero_shot_env, job.zero_shot_every, job.zero_shot_episodes) == (ZERO, 5, 7)
-    # the preset: the D.10 cells evaluate zero-shot every 10 updates for 20 episodes; the other
+    # the preset: the D.10 cells evaluate zero-shot every 40 updates for 20 episodes; the other
     # 90 cells have the hashes they had before
     cells = expand_grid(load_sweep_file(Path(__file__).parents[2] / "sweeps" / "minigrid.toml"))
     d10 = {"MiniGrid-DoorKey-8x8-v0": "MiniGrid-DoorKey-16x16-v0",
            "MiniGrid-MemoryS13Random-v0": "MiniGrid-MemoryS17Random-v0"}
     for cell in cells:
         expected = None if cell.env not in d10 else {
-            "zero_shot_env": d10[cell.env], "zero_shot_every": 10, "zero_shot_episodes": 20}
+            "zero_shot_env": d10[cell.env], "zero_shot_every": 40, "zero_shot_episodes": 20}
         assert cell.zero_shot_curve() == expected, cell.name
     assert settings_hash([c.hashes() for c in cells if c.env not in d10]) == "4b75eb68781f2b70"
 
