@@ -14,6 +14,8 @@ MODELS := gatelord gru lstm elman
 CHECKPOINTS := $(foreach t,rrc shepherd,$(foreach m,$(MODELS),checkpoints/$(t)-$(m).pt))
 SEEDS := 0 1 2
 EPISODES ?= 10
+# test processes of `make test` (pytest-xdist); 2 is what CI has
+TEST_WORKERS ?= 2
 GATELORD := $(VENV)/bin/gatelord
 
 .PHONY: setup demo test test-slow data figures bench clean checkpoints reproduce-planning \
@@ -285,10 +287,10 @@ archive-planning-cells:
 	$(SAVE_CELLS)
 
 test: $(STAMP)
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n $(TEST_WORKERS)
 
 test-slow: $(STAMP)
-	$(VENV)/bin/pytest -m slow
+	$(VENV)/bin/pytest -m slow -n $(TEST_WORKERS)
 
 figures: $(STAMP)
 	$(PY) scripts/render_envs.py
