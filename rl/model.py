@@ -8,8 +8,11 @@ GateL0RD paper's reinforcement-learning experiments start from): the 7x7x3 egoce
 integer codes (no scaling) -> Conv(3->16, 2x2) - ReLU - MaxPool(2x2) - Conv(16->32, 2x2) - ReLU -
 Conv(32->64, 2x2) - ReLU -> E -> recurrent cell -> the actor and the critic, each
 Linear(H, 64) - Tanh - Linear(64, A or 1). Every ``nn.Linear`` weight is drawn from N(0, 1) with
-each row scaled to unit norm, every ``nn.Linear`` bias is zero; the cells keep their own
-initialisation. The heads read the cell's output: h for the LSTM and the GRU, y_t for GateL0RD.
+each row scaled to unit norm, every ``nn.Linear`` bias is zero (rl-starter-files' ``init_params``).
+The authors' GateL0RD agent applies that init to its cell too, whose g, r, p and o are
+``nn.Linear`` layers there, so GateL0RD's layers start the same way here; ``nn.LSTMCell`` and
+``nn.GRUCell`` keep PyTorch's own initialisation, as in rl-starter-files. The heads read the
+cell's output: h for the LSTM and the GRU, y_t for GateL0RD.
 """
 
 from __future__ import annotations
@@ -17,19 +20,34 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from world_models.cell import GateL0RDCell
 from world_models.module import GateL0RD
 
 CELLS = ("lstm", "gru", "gatelord")
 
 
+def _unit_rows_(weight: Tensor, bias: Tensor | None) -> None:
+    """N(0, 1) weights, each row (the last dim: one output unit's inputs) scaled to unit norm;
+    zero bias."""
+    with torch.no_grad():
+        weight.normal_(0.0, 1.0)
+        weight /= weight.square().sum(-1, keepdim=True).sqrt()
+        if bias is not None:
+            bias.zero_()
+
+
 def init_linear(module: nn.Module) -> None:
-    """rl-starter-files' init of an ``nn.Linear``: N(0, 1) rows of unit norm, zero bias."""
+    """rl-starter-files' init of every linear layer: N(0, 1) rows of unit norm, zero bias.
+
+    For an ``nn.Linear``, and for the layers of a :class:`GateL0RDCell` (its g/r and p/o
+    weights, stacked in pairs: ``[2, out, in]``, each row of each layer normalised).
+    """
     if isinstance(module, nn.Linear):
-        with torch.no_grad():
-            module.weight.normal_(0.0, 1.0)
-            module.weight /= module.weight.square().sum(1, keepdim=True).sqrt()
-            if module.bias is not None:
-                module.bias.zero_()
+        _unit_rows_(module.weight, module.bias)
+    elif isinstance(module, GateL0RDCell):
+        for weight, bias in zip(module.gr_weights, module.gr_biases, strict=True):
+            _unit_rows_(weight, bias)
+        _unit_rows_(module.po_weight, module.po_bias)
 
 
 class ACModel(nn.Module):

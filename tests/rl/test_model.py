@@ -37,6 +37,26 @@ def test_linear_layers_have_unit_norm_rows_and_zero_bias():
         assert torch.all(lin.bias == 0)
 
 
+def test_gatelord_layers_start_as_the_authors_linear_layers():
+    # their cell's g, r, p, o are nn.Linear, which the agent's init_params reaches: N(0, 1) rows
+    # of unit norm, zero bias; here they are stacked in pairs [2, out, in]
+    torch.manual_seed(0)
+    cell = ACModel(7, "gatelord").core.cells[0]
+    weights = [*cell.gr_weights, cell.po_weight]
+    biases = [*cell.gr_biases, cell.po_bias]
+    assert [tuple(w.shape) for w in weights] == [(2, 64, 128), (2, 64, 128)]
+    for weight, bias in zip(weights, biases, strict=True):
+        torch.testing.assert_close(weight.norm(dim=-1), torch.ones(weight.shape[:-1]))
+        assert torch.all(bias == 0)
+        assert weight.std().item() == pytest.approx(128 ** -0.5, rel=0.05)  # not U(+-1/sqrt(128))
+        assert not torch.equal(weight[0], weight[1])  # g and r (p and o) drawn apart
+    # the LSTM and the GRU keep PyTorch's init (rl-starter-files: LSTMCell is no "Linear")
+    for kind in ("lstm", "gru"):
+        core = ACModel(7, kind).core
+        assert core.bias_ih.abs().max() > 0
+        assert core.weight_hh.abs().max() <= 64 ** -0.5
+
+
 @pytest.mark.parametrize("cell", ["lstm", "gru", "gatelord"])
 def test_unroll_equals_stepping_with_the_mask(cell):
     torch.manual_seed(1)
