@@ -309,12 +309,12 @@ clean:
 # behind the bundled files was made in these two legs; a resume is reproducible).
 rl-policies: checkpoints/rl/doorkey-8x8-gatelord.pt checkpoints/rl/doorkey-8x8-lstm.pt
 
+# the seed-0 cells of the MiniGrid preset's eps1e-8 variant (4M frames; the same weights as
+# `gatelord rl train --env MiniGrid-DoorKey-8x8-v0 --cell CELL --frames 4000000 --seed 0 --adam-eps 1e-8`)
 checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
-	$(GATELORD) rl train --env MiniGrid-DoorKey-8x8-v0 --cell $* --frames 1000000 --seed 0 \
-		--adam-eps 1e-8 --out runs/rl/dk8-eps1e-8-$*-s0
-	$(GATELORD) rl train --env MiniGrid-DoorKey-8x8-v0 --cell $* --frames 4000000 --seed 0 \
-		--adam-eps 1e-8 --out runs/rl/dk8-eps1e-8-$*-s0
-	mkdir -p checkpoints/rl && cp runs/rl/dk8-eps1e-8-$*-s0/policy.pt $@
+	$(GATELORD) sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 \
+		--models $* --seeds 0 --backend local --no-tables
+	mkdir -p checkpoints/rl && cp runs/sweeps/minigrid/MiniGrid-DoorKey-8x8-v0-$*-eps1e-8-s0/policy.pt $@
 
 # DoorKey-5x5, 5 seeds per cell through the MiniGrid sweep preset (docs/rl.md, 0.4 core-hours).
 rl-doorkey-5x5: | $(STAMP)
