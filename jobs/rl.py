@@ -337,7 +337,10 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
     Returns:
         ``{"ENV cell": {"frames": [...], "success_mean", "success_std", "return_mean",
         "return_std", "seeds": [...]}}``; the curves of one group are cut to its shortest run.
-        The values at each update are those over the last 100 episodes (``log.json``).
+        The values at each update are those over the last 100 episodes (``log.json``); an
+        update whose window is not full yet (its ``episodes`` below the most the run's rows
+        have) is NaN, as the tables count it: the first updates of a run hold only the
+        episodes that ended early, which in a goal-reaching task are mostly the successes.
         Where runs of a group have zero-shot rows (:class:`RLTrainJob`'s ``zero_shot_env``),
         the group also has ``"zero_shot": {ZERO_SHOT_ENV: {"frames", "success_mean",
         "success_std", "reward_mean", "reward_std", "episodes", "seeds"}}``: over the runs with
@@ -354,7 +357,8 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
     out = {}
     for name, members in sorted(groups.items()):
         steps = min(len(history) for _, history in members)
-        curves = {key: np.array([[row[key] for row in history[:steps]] for _, history in members])
+        curves = {key: np.array([[_full_window(row, history, key) for row in history[:steps]]
+                                 for _, history in members], dtype=float)
                   for key in ("success", "return")}
         out[name] = {"frames": [row["frames"] for row in members[0][1][:steps]],
                      "seeds": [seed for seed, _ in members]}
@@ -367,6 +371,13 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
         if zero_shot:
             out[name]["zero_shot"] = zero_shot
     return out
+
+
+def _full_window(row: dict, history: list[dict], key: str) -> float:
+    """``row[key]``, or NaN while the row's episode window is not full (``learning_curves``)."""
+    full = max(r.get("episodes", 0) for r in history)
+    value = row[key]
+    return np.nan if value is None or row.get("episodes", full) < full else value
 
 
 def _zero_shot_curves(members: list[tuple[int, list[dict]]]) -> dict[str, dict]:
@@ -431,8 +442,11 @@ def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
         for ax, label in zip(axes[1], ("success rate", "mean reward"), strict=True):
             ax.set_ylabel(f"zero-shot {label}")
         axes[1][0].legend(fontsize=8)
+    from matplotlib.ticker import EngFormatter
+
     for ax in axes.flat:
         ax.set_xlabel("frames")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 100k, 1.5M
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     from jobs.tables import save_figure

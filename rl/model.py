@@ -27,8 +27,7 @@ CELLS = ("lstm", "gru", "gatelord")
 
 
 def _unit_rows_(weight: Tensor, bias: Tensor | None) -> None:
-    """N(0, 1) weights, each row (the last dim: one output unit's inputs) scaled to unit norm;
-    zero bias."""
+    """N(0, 1) weights, each row (last dim: one unit's inputs) of unit norm; zero bias."""
     with torch.no_grad():
         weight.normal_(0.0, 1.0)
         weight /= weight.square().sum(-1, keepdim=True).sqrt()

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -82,6 +83,19 @@ def test_learning_curves_mean_and_std_over_seeds(tmp_path):
     assert curve["return_mean"] == pytest.approx([0.05, 0.3])
     with pytest.raises(ValueError, match="no training log"):
         learning_curves([tmp_path])
+
+
+def test_learning_curves_start_where_the_episode_window_is_full(tmp_path):
+    # the first update holds only the episodes that ended early: mostly successes
+    rows = [(3, 1.0), (60, 0.4), (100, 0.2), (100, 0.5)]
+    history = [{"frames": 100 * (i + 1), "episodes": n, "success": v, "return": v}
+               for i, (n, v) in enumerate(rows)]
+    write_json(tmp_path / "s0" / "log.json", {
+        "config": {"env_id": "E", "cell": "lstm", "seed": 0}, "history": history})
+    curve = learning_curves([tmp_path / "s0"])["E lstm"]
+    assert curve["frames"] == [100, 200, 300, 400]
+    assert np.isnan(curve["success_mean"][:2]).all() and np.isnan(curve["return_mean"][1])
+    assert curve["success_mean"][2:] == pytest.approx([0.2, 0.5])
 
 
 def test_evaluate_is_seeded_and_gates_only_for_gatelord(tmp_path):
