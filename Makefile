@@ -304,13 +304,12 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) data runs results
 
-# MiniGrid (docs/rl.md): the bundled DoorKey-8x8 policies, seed 0, Adam eps 1e-8 (the
-# supplement's 1e-4 does not learn DoorKey-8x8 here), 1M frames then resumed to 4M (the run
-# behind the bundled files was made in these two legs; a resume is reproducible).
+# MiniGrid (docs/rl.md): the bundled DoorKey-8x8 policies, the seed-0 cells of the MiniGrid
+# preset's eps1e-8 variant (Adam eps 1e-8: the supplement's 1e-4 did not learn DoorKey-8x8 in 1M
+# frames here; 4M frames; the same weights as `gatelord rl train --env MiniGrid-DoorKey-8x8-v0
+# --cell CELL --frames 4000000 --seed 0 --adam-eps 1e-8`).
 rl-policies: checkpoints/rl/doorkey-8x8-gatelord.pt checkpoints/rl/doorkey-8x8-lstm.pt
 
-# the seed-0 cells of the MiniGrid preset's eps1e-8 variant (4M frames; the same weights as
-# `gatelord rl train --env MiniGrid-DoorKey-8x8-v0 --cell CELL --frames 4000000 --seed 0 --adam-eps 1e-8`)
 checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
 	$(GATELORD) sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 \
 		--models $* --seeds 0 --backend local --no-tables

@@ -357,8 +357,8 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
     out = {}
     for name, members in sorted(groups.items()):
         steps = min(len(history) for _, history in members)
-        curves = {key: np.array([[_full_window(row, history, key) for row in history[:steps]]
-                                 for _, history in members], dtype=float)
+        curves = {key: np.array([_full_windows(history, key)[:steps] for _, history in members],
+                                dtype=float)
                   for key in ("success", "return")}
         out[name] = {"frames": [row["frames"] for row in members[0][1][:steps]],
                      "seeds": [seed for seed, _ in members]}
@@ -373,11 +373,11 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
     return out
 
 
-def _full_window(row: dict, history: list[dict], key: str) -> float:
-    """``row[key]``, or NaN while the row's episode window is not full (``learning_curves``)."""
-    full = max(r.get("episodes", 0) for r in history)
-    value = row[key]
-    return np.nan if value is None or row.get("episodes", full) < full else value
+def _full_windows(history: list[dict], key: str) -> list[float]:
+    """``row[key]`` of each row, NaN while its episode window is not full (``learning_curves``)."""
+    full = max(row.get("episodes", 0) for row in history)
+    return [np.nan if row[key] is None or row.get("episodes", full) < full else row[key]
+            for row in history]
 
 
 def _zero_shot_curves(members: list[tuple[int, list[dict]]]) -> dict[str, dict]:
