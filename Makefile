@@ -22,7 +22,7 @@ GATELORD := $(VENV)/bin/gatelord
 	evaluate-checkpoints seeds paper-checkpoint gap plan-shepherd-checkpoints fetch-data \
 	fetch-policy fetch-planning fetch-checkpoints billiard-data billiard-checkpoint \
 	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells rl-policies \
-	rl-doorkey-5x5 rrc-ensembles
+	rl-doorkey-5x5 rrc-ensembles archive-minigrid-cells
 
 setup: $(STAMP)
 
@@ -314,6 +314,15 @@ checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
 	$(GATELORD) sweep --config sweeps/minigrid.toml --envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 \
 		--models $* --seeds 0 --backend local --no-tables
 	mkdir -p checkpoints/rl && cp runs/sweeps/minigrid/MiniGrid-DoorKey-8x8-v0-$*-eps1e-8-s0/policy.pt $@
+
+# The MiniGrid preset's finished cells outlast a session on a machine that may start bare: their
+# results (cell.json, eval.json, the log gzipped; no policy) are kept in git
+# (archive/sweeps/minigrid, README there); `gatelord table archive/sweeps/minigrid` reads them.
+RL_CELLS := archive/sweeps/minigrid
+archive-minigrid-cells: | $(STAMP)
+	$(PY) -c "from pathlib import Path; from jobs.rl_sweep import archive_cell; \
+		[print(archive_cell(p.parent, '$(RL_CELLS)')) \
+		 for p in sorted(Path('runs/sweeps/minigrid').glob('*/cell.json'))]"
 
 # DoorKey-5x5, 5 seeds per cell through the MiniGrid sweep preset (docs/rl.md, 0.4 core-hours).
 rl-doorkey-5x5: | $(STAMP)

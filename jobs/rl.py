@@ -24,12 +24,15 @@ zero-shot curves.
 from __future__ import annotations
 
 import dataclasses
+import gzip
+import json
 import os
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,6 +44,8 @@ from rl.envs import make_env
 from rl.ppo import PPO, PPOConfig
 
 POLICY_FILE, LOG_FILE = "policy.pt", "log.json"
+ARCHIVED_LOG = "log.json.gz"
+"""A run's log kept gzipped (the sweep cells in ``archive/sweeps/minigrid``)."""
 ZERO_SHOT_SEED = 1_000_000_000
 """Default first episode seed of the zero-shot evaluations during training.
 
@@ -328,6 +333,20 @@ def ppo_config(**overrides) -> PPOConfig:
                                                if v is not None})
 
 
+def read_log(run: str | Path) -> dict[str, Any] | None:
+    """A training folder's ``log.json`` (where it has none, its gzipped ``log.json.gz``).
+
+    None if neither is there or readable.
+    """
+    run = Path(run)
+    if (run / LOG_FILE).is_file() or not (run / ARCHIVED_LOG).is_file():
+        return read_json(run / LOG_FILE)
+    try:
+        return json.loads(gzip.decompress((run / ARCHIVED_LOG).read_bytes()))
+    except (OSError, ValueError):
+        return None
+
+
 def learning_curves(runs: list[Path]) -> dict[str, dict]:
     """Success rate and return against frames per (env, cell), mean and std over the runs.
 
@@ -348,7 +367,7 @@ def learning_curves(runs: list[Path]) -> dict[str, dict]:
     """
     groups: dict[str, list[tuple[int, list[dict]]]] = {}
     for run in runs:
-        log = read_json(Path(run) / LOG_FILE)
+        log = read_log(run)
         if not log or not log.get("history"):
             raise ValueError(f"{run} holds no training log ({LOG_FILE})")
         cfg = log["config"]

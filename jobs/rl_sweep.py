@@ -28,6 +28,7 @@ restrict it to part of the grid.
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -35,14 +36,16 @@ from functools import cache
 from pathlib import Path
 from typing import Any, ClassVar
 
-from core.files import read_json, settings_hash, write_json
+from core.files import settings_hash, write_json
 from jobs.grid import DEFAULT_VARIANT, SweepError, _choices, _unknown
 
 __all__ = [
     "STAGE_FILES",
     "RLCell",
+    "archive_cell",
     "expand_rl_grid",
     "normalize_rl_settings",
+    "read_log",
     "rl_setting_keys",
     "summary",
 ]
@@ -388,8 +391,64 @@ def summary(stages: dict[str, Any]) -> dict[str, Any]:
 
 
 def read_log(folder: str | Path) -> dict[str, Any]:
-    """The ``log.json`` of a finished RL cell (``config``, ``history``)."""
-    log = read_json(Path(folder) / "log.json")
+    """The training log of a finished RL cell (``config``, ``history``).
+
+    Its ``log.json``, or for a cell kept in git (:func:`archive_cell`) ``log.json.gz``.
+    """
+    from jobs.rl import read_log as read_run_log
+
+    log = read_run_log(folder)
     if not log or "history" not in log:
         raise SweepError(f"{folder}: no training log (log.json)")
     return log
+
+
+def archive_cell(folder: str | Path, dest: str | Path) -> Path:
+    """Copies a finished RL cell's results into ``dest/NAME``, small enough to keep in git.
+
+    Kept: ``cell.json`` and ``eval.json`` as they are, ``log.json`` gzipped (``log.json.gz``,
+    no timestamp, so the same log gives the same bytes); ``policy.pt`` (weights and Adam's
+    state, 0.65 MB) is left out. ``gatelord table`` reads such a folder like the sweep's, and
+    ``cell.json`` still holds every file's SHA-256, the policy's too. The copy is made beside
+    ``dest/NAME`` and renamed into place, so an interrupted call leaves the old copy or none.
+
+    Raises:
+        SweepError: ``folder`` is not a finished RL cell (no ``cell.json`` with a ``train``
+            stage, or a file that does not match its recorded SHA-256).
+    """
+    import shutil
+    import uuid
+
+    from core.files import file_sha256
+    from jobs.cell import read_record
+    from jobs.rl import ARCHIVED_LOG
+
+    folder, dest = Path(folder), Path(dest)
+    record = read_record(folder)
+    if record is None or "train" not in (record.get("stages") or {}):
+        raise SweepError(f"{folder}: not a finished RL cell (no cell.json with a train stage)")
+    kept = ["cell.json"]
+    for stage in record["stages"].values():
+        for name, sha in (stage.get("files") or {}).items():
+            if (folder / name).is_file() and file_sha256(folder / name) != sha:
+                raise SweepError(f"{folder / name}: its SHA-256 is not the one cell.json records")
+            if name != "policy.pt":
+                kept.append(name)
+    dest.mkdir(parents=True, exist_ok=True)
+    stage_dir = dest / f".{folder.name}.{uuid.uuid4().hex[:8]}"
+    stage_dir.mkdir()
+    try:
+        for name in kept:
+            if name == "log.json":
+                data = gzip.compress((folder / name).read_bytes(), compresslevel=9, mtime=0)
+                (stage_dir / ARCHIVED_LOG).write_bytes(data)
+            else:
+                shutil.copy2(folder / name, stage_dir / name)
+        final = dest / folder.name
+        if final.exists():
+            shutil.rmtree(final)
+        stage_dir.rename(final)
+    finally:
+        if stage_dir.exists():
+            shutil.rmtree(stage_dir)
+    return final

@@ -3,7 +3,9 @@ a killed cell (locally and on Ray), and the RL tables on hand-made logs."""
 
 from __future__ import annotations
 
+import gzip
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -13,7 +15,7 @@ from core.files import write_json
 from jobs.aggregate import sweep_tables
 from jobs.cell import cell_status, partial_dir, read_record, run_cell
 from jobs.grid import SweepError, SweepSpec, expand_grid, load_sweep_file
-from jobs.rl_sweep import RLCell
+from jobs.rl_sweep import RLCell, archive_cell, read_log
 from jobs.rl_tables import frames_to_success, mann_whitney, rl_rows, rl_tests
 from jobs.sweep import run_sweep
 from rl.checkpoint import read_policy
@@ -138,6 +140,30 @@ def test_tiny_grid_through_sweep_then_table(tmp_path, capsys):
     assert "DoorKey-6x6-v0: " in row
     assert "| DoorKey-5x5-v0 | lstm | gatelord | 2 vs 2 |" in (tables / "rl-tests.md").read_text()
     assert "| all | | | 4 |" in (tables / "cost.md").read_text()
+
+    # kept as archive/sweeps/minigrid keeps cells (no policy, the log gzipped): the same tables
+    kept = tmp_path / "kept"
+    for name in names:
+        assert archive_cell(out / name, kept) == kept / name
+    assert sorted(p.name for p in (kept / names[0]).iterdir()) == [
+        "cell.json", "eval.json", "log.json.gz"]  # fmt: skip
+    assert gzip.decompress((kept / names[0] / "log.json.gz").read_bytes()) == (
+        out / names[0] / "log.json").read_bytes()  # fmt: skip
+    archive_cell(out / names[0], kept)  # again: the same bytes (no timestamp in the gzip)
+    assert read_log(kept / names[0]) == json.loads((out / names[0] / "log.json").read_text())
+    assert main(["table", str(kept), "--out", str(tmp_path / "kept-tables")]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "kept-tables" / "rl.md").read_text() == (tables / "rl.md").read_text()
+    assert (tmp_path / "kept-tables" / "rl-tests.md").read_text() == (
+        tables / "rl-tests.md").read_text()  # fmt: skip
+    bad = tmp_path / "bad" / names[0]
+    shutil.copytree(out / names[0], bad)
+    with (bad / "log.json").open("a") as f:
+        f.write(" ")
+    with pytest.raises(SweepError, match=r"log\.json: its SHA-256 is not the one"):
+        archive_cell(bad, kept)
+    with pytest.raises(SweepError, match="not a finished RL cell"):
+        archive_cell(tmp_path, kept)
 
     # the rerun skips every cell; other settings make them stale
     stamp = (out / names[0] / "cell.json").stat().st_mtime_ns
