@@ -414,7 +414,7 @@ def archive_cell(folder: str | Path, dest: str | Path) -> Path:
 
     Raises:
         SweepError: ``folder`` is not a finished RL cell (no ``cell.json`` with a ``train``
-            stage, or a file that does not match its recorded SHA-256).
+            stage, or a file other than the policy missing or not matching its SHA-256).
     """
     import shutil
     import uuid
@@ -430,10 +430,13 @@ def archive_cell(folder: str | Path, dest: str | Path) -> Path:
     kept = ["cell.json"]
     for stage in record["stages"].values():
         for name, sha in (stage.get("files") or {}).items():
-            if (folder / name).is_file() and file_sha256(folder / name) != sha:
+            if name == "policy.pt":
+                continue
+            if not (folder / name).is_file():
+                raise SweepError(f"{folder / name}: missing (cell.json records it)")
+            if file_sha256(folder / name) != sha:
                 raise SweepError(f"{folder / name}: its SHA-256 is not the one cell.json records")
-            if name != "policy.pt":
-                kept.append(name)
+            kept.append(name)
     dest.mkdir(parents=True, exist_ok=True)
     stage_dir = dest / f".{folder.name}.{uuid.uuid4().hex[:8]}"
     stage_dir.mkdir()

@@ -164,6 +164,8 @@ def test_tiny_grid_through_sweep_then_table(tmp_path, capsys):
         archive_cell(bad, kept)
     with pytest.raises(SweepError, match="not a finished RL cell"):
         archive_cell(tmp_path, kept)
+    with pytest.raises(SweepError, match=r"log\.json: missing"):  # a kept copy is not a source
+        archive_cell(kept / names[0], tmp_path / "again")
 
     # the rerun skips every cell; other settings make them stale
     stamp = (out / names[0] / "cell.json").stat().st_mtime_ns
