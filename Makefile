@@ -22,7 +22,7 @@ GATELORD := $(VENV)/bin/gatelord
 	evaluate-checkpoints seeds paper-checkpoint gap plan-shepherd-checkpoints fetch-data \
 	fetch-policy fetch-planning fetch-checkpoints billiard-data billiard-checkpoint \
 	billiard-sweeps rrc-sweeps sweep-planning-shepherd archive-planning-cells rl-policies \
-	rl-doorkey-5x5 rrc-ensembles archive-minigrid-cells
+	rl-doorkey-5x5 rrc-ensembles sweep-minigrid archive-minigrid-cells
 
 setup: $(STAMP)
 
@@ -315,14 +315,20 @@ checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
 		--models $* --seeds 0 --backend local --no-tables
 	mkdir -p checkpoints/rl && cp runs/sweeps/minigrid/MiniGrid-DoorKey-8x8-v0-$*-eps1e-8-s0/policy.pt $@
 
-# The MiniGrid preset's finished cells outlast a session on a machine that may start bare: their
-# results (cell.json, eval.json, the log gzipped; no policy) are kept in git
-# (archive/sweeps/minigrid, README there); `gatelord table archive/sweeps/minigrid` reads them.
-RL_CELLS := archive/sweeps/minigrid
+# The MiniGrid preset's cells outlast a session on a machine that may start bare, so they are
+# kept in git (archive/sweeps/minigrid, README there): the finished cells' results (cell.json,
+# eval.json, the log gzipped; no policy) and the cells in flight as they resume (their last
+# checkpoint). `make sweep-minigrid` restores the kept cells in flight, runs the sweep
+# (MINIGRID: its cells) and keeps the cells again; after stopping it with Ctrl-C, run
+# `make archive-minigrid-cells`. `gatelord table archive/sweeps/minigrid` reads the kept cells.
+MINIGRID ?= --envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 --seeds 0-4
+sweep-minigrid: | $(STAMP)
+	$(PY) scripts/keep_minigrid_cells.py --restore
+	status=0; $(GATELORD) sweep --config sweeps/minigrid.toml $(MINIGRID) || status=1; \
+	$(PY) scripts/keep_minigrid_cells.py || status=1; exit $$status
+
 archive-minigrid-cells: | $(STAMP)
-	$(PY) -c "from pathlib import Path; from jobs.rl_sweep import archive_cell; \
-		[print(archive_cell(p.parent, '$(RL_CELLS)')) \
-		 for p in sorted(Path('runs/sweeps/minigrid').glob('*/cell.json'))]"
+	$(PY) scripts/keep_minigrid_cells.py
 
 # DoorKey-5x5, 5 seeds per cell through the MiniGrid sweep preset (docs/rl.md, 0.4 core-hours).
 rl-doorkey-5x5: | $(STAMP)

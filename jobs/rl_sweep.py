@@ -43,9 +43,11 @@ __all__ = [
     "STAGE_FILES",
     "RLCell",
     "archive_cell",
+    "keep_partial",
     "expand_rl_grid",
     "normalize_rl_settings",
     "read_log",
+    "restore_partials",
     "rl_setting_keys",
     "summary",
 ]
@@ -455,3 +457,70 @@ def archive_cell(folder: str | Path, dest: str | Path) -> Path:
         if stage_dir.exists():
             shutil.rmtree(stage_dir)
     return final
+
+
+PARTIAL_FILES = ("policy.pt", "log.json", "stages.json")
+"""What a cell in flight resumes from (its last checkpoint), kept by :func:`keep_partial`."""
+
+
+def keep_partial(folder: str | Path, dest: str | Path) -> Path:
+    """Copies an RL cell in flight (``OUT/.partial/NAME``) into ``dest/.partial/NAME``.
+
+    The copy is what the cell resumes from on another machine (:func:`restore_partials`): its
+    last checkpoint (``policy.pt``: weights, Adam's state, counters, generator), its log and the
+    settings hash of its training (``stages.json``). A copy whose log does not end at the
+    checkpoint's frames (taken while a checkpoint was being written) is refused: stop the sweep
+    first, or try again. The copy is made beside its place and renamed into it.
+
+    Raises:
+        SweepError: a file missing, or the log and the checkpoint at different frames.
+    """
+    import shutil
+    import uuid
+
+    from rl.checkpoint import read_policy
+
+    folder, dest = Path(folder), Path(dest) / ".partial"
+    missing = [name for name in PARTIAL_FILES if not (folder / name).is_file()]
+    if missing:
+        raise SweepError(f"{folder}: not a cell in flight with a checkpoint (no {missing[0]})")
+    dest.mkdir(parents=True, exist_ok=True)
+    stage_dir = dest / f".{folder.name}.{uuid.uuid4().hex[:8]}"
+    stage_dir.mkdir()
+    try:
+        for name in PARTIAL_FILES:
+            shutil.copy2(folder / name, stage_dir / name)
+        frames = read_policy(stage_dir / "policy.pt")["progress"]["frames"]
+        history = read_log(stage_dir)["history"]
+        logged = history[-1]["frames"] if history else 0
+        if logged != frames:
+            raise SweepError(f"{folder}: the checkpoint is at {frames} frames, the log at "
+                             f"{logged}; stop the sweep before keeping its cells")  # fmt: skip
+        final = dest / folder.name
+        if final.exists():
+            shutil.rmtree(final)
+        stage_dir.rename(final)
+    finally:
+        if stage_dir.exists():
+            shutil.rmtree(stage_dir)
+    return final
+
+
+def restore_partials(source: str | Path, out: str | Path) -> list[str]:
+    """Copies the cells in flight kept in ``source/.partial`` into ``out/.partial``.
+
+    A cell that is finished in ``out`` or already in flight there is left alone (the sweep
+    resumes what is there). Returns the names of the cells copied.
+    """
+    import shutil
+
+    source, out = Path(source) / ".partial", Path(out)
+    copied = []
+    for kept in sorted(source.glob("*/policy.pt")):
+        name = kept.parent.name
+        if (out / name / "cell.json").is_file() or (out / ".partial" / name).exists():
+            continue
+        (out / ".partial").mkdir(parents=True, exist_ok=True)
+        shutil.copytree(kept.parent, out / ".partial" / name)
+        copied.append(name)
+    return copied

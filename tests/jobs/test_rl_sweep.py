@@ -15,7 +15,7 @@ from core.files import write_json
 from jobs.aggregate import sweep_tables
 from jobs.cell import cell_status, partial_dir, read_record, run_cell
 from jobs.grid import SweepError, SweepSpec, expand_grid, load_sweep_file
-from jobs.rl_sweep import RLCell, archive_cell, read_log
+from jobs.rl_sweep import RLCell, archive_cell, keep_partial, read_log, restore_partials
 from jobs.rl_tables import frames_to_success, mann_whitney, rl_rows, rl_tests
 from jobs.sweep import run_sweep
 from rl.checkpoint import read_policy
@@ -214,6 +214,24 @@ def test_an_interrupted_cell_resumes_from_its_policy(tmp_path):
     work = partial_dir(out, cells[0])
     assert cell_status(cells[0], out) == "partial"
     assert read_policy(work / "policy.pt")["progress"]["updates"] == 2  # the last checkpoint
+    # kept in git for another machine (archive/sweeps/minigrid/.partial), restored there
+    kept = keep_partial(work, tmp_path / "kept")
+    assert kept == tmp_path / "kept" / ".partial" / cells[0].name
+    assert sorted(p.name for p in kept.iterdir()) == ["log.json", "policy.pt", "stages.json"]
+    other = tmp_path / "other-machine"
+    assert restore_partials(tmp_path / "kept", other) == [cells[0].name]
+    assert restore_partials(tmp_path / "kept", other) == []  # in flight there already
+    result = run_sweep(cells, other, backend="local", show_progress=False)
+    assert result.done[0]["attempt"] == 2 and read_record(other / cells[0].name)["stages"][
+        "train"]["resumed"]  # fmt: skip
+    assert restore_partials(tmp_path / "kept", other) == []  # finished there
+    log = json.loads((work / "log.json").read_text())
+    write_json(work / "log.json", {**log, "history": log["history"][:-1]})
+    with pytest.raises(SweepError, match="checkpoint is at 256 frames, the log at 128"):
+        keep_partial(work, tmp_path / "kept")
+    write_json(work / "log.json", log)
+    with pytest.raises(SweepError, match="not a cell in flight"):
+        keep_partial(tmp_path, tmp_path / "kept")
     result = run_sweep(cells, out, backend="local", show_progress=False)
     assert [o["name"] for o in result.done] == [cells[0].name] and result.done[0]["attempt"] == 2
     record = read_record(out / cells[0].name)
@@ -222,6 +240,15 @@ def test_an_interrupted_cell_resumes_from_its_policy(tmp_path):
     assert [row["frames"] for row in history] == [128 * k for k in range(1, 9)]
     log = (out / "logs" / f"{cells[0].name}.log").read_text()
     assert "attempt 1" in log and "attempt 2" in log and not work.exists()
+    # resumed from the same checkpoint on both: the same run (frames/s aside)
+    def run_of(folder):
+        history = json.loads((folder / "log.json").read_text())["history"]
+        weights = read_policy(folder / "policy.pt")["state_dict"]
+        return [{k: v for k, v in row.items() if k != "fps"} for row in history], weights
+
+    (rows, weights), (rows_here, weights_here) = run_of(other / cells[0].name), run_of(
+        out / cells[0].name)  # fmt: skip
+    assert rows == rows_here and all(weights[k].equal(weights_here[k]) for k in weights)
 
 
 @pytest.mark.slow  # two Ray workers training side by side: minutes on 2 shared cores
