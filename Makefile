@@ -318,11 +318,13 @@ checkpoints/rl/doorkey-8x8-%.pt: | $(STAMP)
 # The MiniGrid preset's cells outlast a session on a machine that may start bare, so they are
 # kept in git (archive/sweeps/minigrid, README there): the finished cells' results (cell.json,
 # eval.json, the log gzipped; no policy) and the cells in flight as they resume (their last
-# checkpoint). `make sweep-minigrid` restores the kept cells in flight, runs the sweep
-# (MINIGRID: its cells) and keeps the cells again; after stopping it with Ctrl-C, run
-# `make archive-minigrid-cells`. `gatelord table archive/sweeps/minigrid` reads the kept cells.
-MINIGRID ?= --envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 --seeds 0-4
+# checkpoint). `make sweep-minigrid MINIGRID='...'` restores the kept cells in flight, runs the
+# sweep over the cells MINIGRID names (sweep options) and keeps the cells again; after stopping
+# it with Ctrl-C, run `make archive-minigrid-cells`. `gatelord table archive/sweeps/minigrid`
+# reads the kept cells.
+RL_CELLS := archive/sweeps/minigrid
 sweep-minigrid: | $(STAMP)
+	@[ -n "$(MINIGRID)" ] || { echo "name the cells, e.g. make sweep-minigrid MINIGRID='--envs MiniGrid-DoorKey-8x8-v0 --variants eps1e-8 --seeds 5-6' (cells finished in $(RL_CELLS) are trained again: leave them out)"; exit 2; }
 	$(PY) scripts/keep_minigrid_cells.py --restore
 	status=0; $(GATELORD) sweep --config sweeps/minigrid.toml $(MINIGRID) || status=1; \
 	$(PY) scripts/keep_minigrid_cells.py || status=1; exit $$status

@@ -29,6 +29,7 @@ import json
 import os
 import time
 import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -343,7 +344,7 @@ def read_log(run: str | Path) -> dict[str, Any] | None:
         return read_json(run / LOG_FILE)
     try:
         return json.loads(gzip.decompress((run / ARCHIVED_LOG).read_bytes()))
-    except (OSError, ValueError):
+    except (OSError, EOFError, ValueError, zlib.error):
         return None
 
 

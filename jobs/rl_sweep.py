@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
+import hashlib
 import re
-from collections.abc import Mapping
+import zlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -46,6 +48,7 @@ __all__ = [
     "keep_partial",
     "expand_rl_grid",
     "normalize_rl_settings",
+    "partial_frames",
     "read_log",
     "restore_partials",
     "rl_setting_keys",
@@ -405,13 +408,47 @@ def read_log(folder: str | Path) -> dict[str, Any]:
     return log
 
 
+def _copy_into_place(final: Path, write: Callable[[Path], None]) -> Path:
+    """Makes ``final`` with ``write(folder)`` in a hidden folder beside it, then renames it.
+
+    ``write`` may raise (a check of the copy): nothing changes then. An interrupted call leaves
+    the old ``final`` or none.
+    """
+    import shutil
+    import uuid
+
+    final.parent.mkdir(parents=True, exist_ok=True)
+    stage_dir = final.parent / f".{final.name}.{uuid.uuid4().hex[:8]}"
+    stage_dir.mkdir()
+    try:
+        write(stage_dir)
+        if final.exists():
+            shutil.rmtree(final)
+        stage_dir.rename(final)
+    finally:
+        if stage_dir.exists():
+            shutil.rmtree(stage_dir)
+    return final
+
+
+def _kept_log_matches(kept: Path, sha: str) -> bool:
+    from jobs.rl import ARCHIVED_LOG
+
+    try:
+        data = gzip.decompress((kept / ARCHIVED_LOG).read_bytes())
+    except (OSError, EOFError, zlib.error):
+        return False
+    return hashlib.sha256(data).hexdigest() == sha
+
+
 def archive_cell(folder: str | Path, dest: str | Path) -> Path:
     """Copies a finished RL cell's results into ``dest/NAME``, small enough to keep in git.
 
     Kept: ``cell.json`` and ``eval.json`` as they are, ``log.json`` gzipped (``log.json.gz``,
-    no timestamp, so the same log gives the same bytes); ``policy.pt`` (weights and Adam's
-    state, 0.65 MB) is left out. ``gatelord table`` reads such a folder like the sweep's, and
-    ``cell.json`` still holds every file's SHA-256, the policy's too. The copy is made beside
+    no timestamp); ``policy.pt`` (weights and Adam's state, 0.65 MB) is left out. ``gatelord
+    table`` reads such a folder like the sweep's, and ``cell.json`` still holds every file's
+    SHA-256, the policy's too. A cell kept already with the same ``cell.json`` and files is
+    left as it is (another zlib may gzip the same log to other bytes). The copy is made beside
     ``dest/NAME`` and renamed into place, so an interrupted call leaves the old copy or none.
 
     Raises:
@@ -419,17 +456,16 @@ def archive_cell(folder: str | Path, dest: str | Path) -> Path:
             stage, or a file other than the policy missing or not matching its SHA-256).
     """
     import shutil
-    import uuid
 
     from core.files import file_sha256
     from jobs.cell import read_record
     from jobs.rl import ARCHIVED_LOG
 
-    folder, dest = Path(folder), Path(dest)
+    folder, final = Path(folder), Path(dest) / Path(folder).name
     record = read_record(folder)
     if record is None or "train" not in (record.get("stages") or {}):
         raise SweepError(f"{folder}: not a finished RL cell (no cell.json with a train stage)")
-    kept = ["cell.json"]
+    files = {}
     for stage in record["stages"].values():
         for name, sha in (stage.get("files") or {}).items():
             if name == "policy.pt":
@@ -438,89 +474,124 @@ def archive_cell(folder: str | Path, dest: str | Path) -> Path:
                 raise SweepError(f"{folder / name}: missing (cell.json records it)")
             if file_sha256(folder / name) != sha:
                 raise SweepError(f"{folder / name}: its SHA-256 is not the one cell.json records")
-            kept.append(name)
-    dest.mkdir(parents=True, exist_ok=True)
-    stage_dir = dest / f".{folder.name}.{uuid.uuid4().hex[:8]}"
-    stage_dir.mkdir()
-    try:
-        for name in kept:
+            files[name] = sha
+    if (final / "cell.json").is_file() and (final / "cell.json").read_bytes() == (
+        folder / "cell.json"
+    ).read_bytes() and all(
+        _kept_log_matches(final, sha) if name == "log.json"
+        else (final / name).is_file() and file_sha256(final / name) == sha
+        for name, sha in files.items()
+    ):  # fmt: skip
+        return final
+
+    def write(stage_dir: Path) -> None:
+        shutil.copy2(folder / "cell.json", stage_dir / "cell.json")
+        for name in files:
             if name == "log.json":
                 data = gzip.compress((folder / name).read_bytes(), compresslevel=9, mtime=0)
                 (stage_dir / ARCHIVED_LOG).write_bytes(data)
             else:
                 shutil.copy2(folder / name, stage_dir / name)
-        final = dest / folder.name
-        if final.exists():
-            shutil.rmtree(final)
-        stage_dir.rename(final)
-    finally:
-        if stage_dir.exists():
-            shutil.rmtree(stage_dir)
-    return final
+
+    return _copy_into_place(final, write)
 
 
 PARTIAL_FILES = ("policy.pt", "log.json", "stages.json")
 """What a cell in flight resumes from (its last checkpoint), kept by :func:`keep_partial`."""
 
 
-def keep_partial(folder: str | Path, dest: str | Path) -> Path:
+def partial_frames(folder: str | Path) -> int:
+    """The frames of a cell in flight: its checkpoint's, if its log ends there too.
+
+    Raises:
+        SweepError: a file of :data:`PARTIAL_FILES` missing or unreadable, or the log and the
+            checkpoint at different frames (a kill or a copy between their two writes).
+    """
+    from rl.checkpoint import read_policy
+
+    folder = Path(folder)
+    missing = [name for name in PARTIAL_FILES if not (folder / name).is_file()]
+    if missing:
+        raise SweepError(f"{folder}: not a cell in flight with a checkpoint (no {missing[0]})")
+    try:
+        frames = int(read_policy(folder / "policy.pt")["progress"]["frames"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise SweepError(f"{folder / 'policy.pt'}: not a readable checkpoint ({err})") from None
+    history = read_log(folder)["history"]
+    logged = history[-1]["frames"] if history else 0
+    if logged != frames:
+        raise SweepError(f"{folder}: the checkpoint is at {frames} frames, the log at {logged} "
+                         f"(copied or killed between their writes); stop the sweep and keep "
+                         f"the cell after it resumed, or try again")  # fmt: skip
+    return frames
+
+
+def keep_partial(folder: str | Path, dest: str | Path) -> Path | None:
     """Copies an RL cell in flight (``OUT/.partial/NAME``) into ``dest/.partial/NAME``.
 
     The copy is what the cell resumes from on another machine (:func:`restore_partials`): its
     last checkpoint (``policy.pt``: weights, Adam's state, counters, generator), its log and the
-    settings hash of its training (``stages.json``). A copy whose log does not end at the
-    checkpoint's frames (taken while a checkpoint was being written) is refused: stop the sweep
-    first, or try again. The copy is made beside its place and renamed into it.
+    settings hash of its training (``stages.json``); its text log (``OUT/logs``) is not kept.
+    A copy that is further on (more frames) is left as it is, and so is a cell finished in
+    ``dest``: both return None. The copy is checked (:func:`partial_frames`) before it is
+    renamed into place.
 
     Raises:
-        SweepError: a file missing, or the log and the checkpoint at different frames.
+        SweepError: see :func:`partial_frames`, for ``folder`` or the copy.
     """
     import shutil
-    import uuid
 
-    from rl.checkpoint import read_policy
+    folder, dest = Path(folder), Path(dest)
+    frames = partial_frames(folder)
+    final = dest / ".partial" / folder.name
+    if (dest / folder.name / "cell.json").is_file():
+        return None
+    if final.exists():
+        try:
+            if partial_frames(final) >= frames:
+                return None
+        except SweepError:
+            pass  # an unusable copy is replaced
 
-    folder, dest = Path(folder), Path(dest) / ".partial"
-    missing = [name for name in PARTIAL_FILES if not (folder / name).is_file()]
-    if missing:
-        raise SweepError(f"{folder}: not a cell in flight with a checkpoint (no {missing[0]})")
-    dest.mkdir(parents=True, exist_ok=True)
-    stage_dir = dest / f".{folder.name}.{uuid.uuid4().hex[:8]}"
-    stage_dir.mkdir()
-    try:
+    def write(stage_dir: Path) -> None:
         for name in PARTIAL_FILES:
             shutil.copy2(folder / name, stage_dir / name)
-        frames = read_policy(stage_dir / "policy.pt")["progress"]["frames"]
-        history = read_log(stage_dir)["history"]
-        logged = history[-1]["frames"] if history else 0
-        if logged != frames:
-            raise SweepError(f"{folder}: the checkpoint is at {frames} frames, the log at "
-                             f"{logged}; stop the sweep before keeping its cells")  # fmt: skip
-        final = dest / folder.name
-        if final.exists():
-            shutil.rmtree(final)
-        stage_dir.rename(final)
-    finally:
-        if stage_dir.exists():
-            shutil.rmtree(stage_dir)
-    return final
+        partial_frames(stage_dir)
+
+    return _copy_into_place(final, write)
 
 
 def restore_partials(source: str | Path, out: str | Path) -> list[str]:
     """Copies the cells in flight kept in ``source/.partial`` into ``out/.partial``.
 
-    A cell that is finished in ``out`` or already in flight there is left alone (the sweep
-    resumes what is there). Returns the names of the cells copied.
+    A cell finished in ``out`` or in ``source`` is left alone, and so is a cell in flight in
+    ``out`` as far on as the kept copy (the sweep resumes what is there); a kept copy that is
+    further on replaces it. Each copy is made beside its place and renamed into it. Returns
+    the names of the cells copied.
     """
     import shutil
 
-    source, out = Path(source) / ".partial", Path(out)
+    source, out = Path(source), Path(out)
     copied = []
-    for kept in sorted(source.glob("*/policy.pt")):
+    for kept in sorted((source / ".partial").glob("*/policy.pt")):
         name = kept.parent.name
-        if (out / name / "cell.json").is_file() or (out / ".partial" / name).exists():
+        if name.startswith(".") or (out / name / "cell.json").is_file() or (
+            source / name / "cell.json"
+        ).is_file():  # fmt: skip
             continue
-        (out / ".partial").mkdir(parents=True, exist_ok=True)
-        shutil.copytree(kept.parent, out / ".partial" / name)
+        frames = partial_frames(kept.parent)
+        local = out / ".partial" / name
+        if local.exists():
+            try:
+                if partial_frames(local) >= frames:
+                    continue
+            except SweepError:
+                pass  # an unusable local copy is replaced
+
+        def write(stage_dir: Path, kept_dir: Path = kept.parent) -> None:
+            for file in PARTIAL_FILES:
+                shutil.copy2(kept_dir / file, stage_dir / file)
+
+        _copy_into_place(local, write)
         copied.append(name)
     return copied

@@ -6,16 +6,26 @@ from __future__ import annotations
 import gzip
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import pytest
+import torch
 
 from cli import main
 from core.files import write_json
+from core.locks import FolderLock
 from jobs.aggregate import sweep_tables
 from jobs.cell import cell_status, partial_dir, read_record, run_cell
 from jobs.grid import SweepError, SweepSpec, expand_grid, load_sweep_file
-from jobs.rl_sweep import RLCell, archive_cell, keep_partial, read_log, restore_partials
+from jobs.rl_sweep import (
+    RLCell,
+    archive_cell,
+    keep_partial,
+    partial_frames,
+    read_log,
+    restore_partials,
+)
 from jobs.rl_tables import frames_to_success, mann_whitney, rl_rows, rl_tests
 from jobs.sweep import run_sweep
 from rl.checkpoint import read_policy
@@ -149,7 +159,14 @@ def test_tiny_grid_through_sweep_then_table(tmp_path, capsys):
         "cell.json", "eval.json", "log.json.gz"]  # fmt: skip
     assert gzip.decompress((kept / names[0] / "log.json.gz").read_bytes()) == (
         out / names[0] / "log.json").read_bytes()  # fmt: skip
+    gz = kept / names[0] / "log.json.gz"
+    first = gz.read_bytes()
+    shutil.rmtree(kept / names[0])
     archive_cell(out / names[0], kept)  # again: the same bytes (no timestamp in the gzip)
+    assert gz.read_bytes() == first
+    stamp = gz.stat().st_mtime_ns
+    archive_cell(out / names[0], kept)  # kept already with the same files: left as it is
+    assert gz.stat().st_mtime_ns == stamp
     assert read_log(kept / names[0]) == json.loads((out / names[0] / "log.json").read_text())
     assert main(["table", str(kept), "--out", str(tmp_path / "kept-tables")]) == 0
     capsys.readouterr()
@@ -225,6 +242,19 @@ def test_an_interrupted_cell_resumes_from_its_policy(tmp_path):
     assert result.done[0]["attempt"] == 2 and read_record(other / cells[0].name)["stages"][
         "train"]["resumed"]  # fmt: skip
     assert restore_partials(tmp_path / "kept", other) == []  # finished there
+    # a copy further on is never replaced by one behind it, either way
+    assert keep_partial(work, tmp_path / "kept") is None  # the kept copy is as far on
+    behind = tmp_path / "behind"
+    assert restore_partials(tmp_path / "kept", behind) == [cells[0].name]
+    local = behind / ".partial" / cells[0].name
+    data = read_policy(local / "policy.pt")
+    torch.save({**data, "progress": {**data["progress"], "frames": 128}}, local / "policy.pt")
+    log = json.loads((local / "log.json").read_text())
+    write_json(local / "log.json", {**log, "history": log["history"][:1]})
+    assert partial_frames(local) == 128
+    assert keep_partial(local, tmp_path / "kept") is None and partial_frames(kept) == 256
+    assert restore_partials(tmp_path / "kept", behind) == [cells[0].name]  # further on: replaced
+    assert partial_frames(local) == 256 and not list(local.parent.glob(".*"))  # no staging left
     log = json.loads((work / "log.json").read_text())
     write_json(work / "log.json", {**log, "history": log["history"][:-1]})
     with pytest.raises(SweepError, match="checkpoint is at 256 frames, the log at 128"):
@@ -240,6 +270,8 @@ def test_an_interrupted_cell_resumes_from_its_policy(tmp_path):
     assert [row["frames"] for row in history] == [128 * k for k in range(1, 9)]
     log = (out / "logs" / f"{cells[0].name}.log").read_text()
     assert "attempt 1" in log and "attempt 2" in log and not work.exists()
+    archive_cell(out / cells[0].name, tmp_path / "kept")  # finished in the archive: not restored
+    assert restore_partials(tmp_path / "kept", tmp_path / "third-machine") == []
     # resumed from the same checkpoint on both: the same run (frames/s aside)
     def run_of(folder):
         history = json.loads((folder / "log.json").read_text())["history"]
@@ -447,3 +479,63 @@ def test_a_cell_with_zero_shot_during_training_and_its_curves(tmp_path):
                              tmp_path / "plain").written[f"rl_curves {ENV}"]
     with Image.open(curves) as image, Image.open(plain_curves) as plain_image:
         assert image.size[1] == 2 * plain_image.size[1]  # the zero-shot row of panels
+
+
+def test_the_keep_script_keeps_the_presets_cells_and_restores_those_in_flight(tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).parents[2] / "scripts" / "keep_minigrid_cells.py"
+    spec = importlib.util.spec_from_file_location("keep_minigrid_cells", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    sweep, archive = tmp_path / "sweep", tmp_path / "archive"
+    script.PRESET = _toml(tmp_path / "preset.toml", sweep, seeds="[0]")
+    script.SWEEP, script.ARCHIVE, script.ROOT = sweep, archive, tmp_path
+    finished, in_flight = expand_grid(load_sweep_file(script.PRESET))  # gatelord, lstm
+
+    def stop_in_update_3(cell, out_dir):
+        def on_progress(stage, info):
+            if stage == "train" and info.get("frames", 0) >= 3 * 128:
+                raise KeyboardInterrupt
+
+        return run_cell(cell, out_dir, on_progress=on_progress)
+
+    run_sweep([finished], sweep, backend="local", show_progress=False)
+    run_sweep([in_flight], sweep, backend="local", runner=stop_in_update_3, show_progress=False)
+    (other,) = make_rl_cells(models=("gru",))  # not a cell of the preset
+    run_sweep([other], sweep, backend="local", show_progress=False)
+    assert script.main([]) == 0
+    printed = capsys.readouterr().out
+    assert f"finished  archive/{finished.name}" in printed
+    kept = f"archive/.partial/{in_flight.name}"
+    assert f"in flight sweep/.partial/{in_flight.name}: {kept}" in printed
+    assert f"skipped   sweep/{other.name}: not a cell of the preset" in printed
+    assert sorted(p.name for p in archive.iterdir()) == [".partial", finished.name]
+    assert script.main([]) == 0  # again: nothing new
+    assert "a copy as far on is kept already" in capsys.readouterr().out
+
+    shutil.rmtree(sweep)  # another machine, bare
+    assert script.main(["--restore"]) == 0
+    printed = capsys.readouterr().out
+    assert f"restored {in_flight.name}" in printed and finished.name in printed.splitlines()[-1]
+    assert partial_frames(sweep / ".partial" / in_flight.name) == 256
+    run_sweep([in_flight], sweep, backend="local", show_progress=False)
+    assert script.main([]) == 0
+    assert "its kept copy in flight removed" in capsys.readouterr().out
+    assert sorted(p.name for p in archive.iterdir()) == [".partial", finished.name, in_flight.name]
+    assert not list((archive / ".partial").iterdir())
+    held, release = threading.Event(), threading.Event()
+
+    def a_running_sweep():
+        with FolderLock(sweep, "a sweep"):
+            held.set()
+            release.wait(30)
+
+    holder = threading.Thread(target=a_running_sweep)
+    holder.start()
+    try:
+        assert held.wait(30) and script.main([]) == 2  # a running sweep is not touched
+    finally:
+        release.set()
+        holder.join()
+    assert "in use by a sweep" in capsys.readouterr().err
