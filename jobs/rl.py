@@ -431,6 +431,10 @@ def _band(ax, frames: list, mean: list, std: list, label: str, color: str) -> No
     ax.fill_between(frames, mean - std, mean + std, alpha=0.25, color=color)
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
     """Writes the curves of :func:`learning_curves` as a PNG (success rate and mean reward).
 
@@ -449,11 +453,11 @@ def plot_learning_curves(curves: dict[str, dict], path: Path) -> Path:
         color = f"C{i % 10}"  # a group's zero-shot curves in its colour
         for ax, key in zip(axes[0], ("success", "return"), strict=True):
             _band(ax, curve["frames"], curve[f"{key}_mean"], curve[f"{key}_std"],
-                  f"{name} ({len(curve['seeds'])} seeds)", color)
+                  f"{name} ({_seeds(len(curve['seeds']))})", color)
         for j, (env, zs) in enumerate((curve.get("zero_shot") or {}).items()):
             for ax, key in zip(axes[1], ("success", "reward"), strict=True):
                 _band(ax, zs["frames"], zs[f"{key}_mean"], zs[f"{key}_std"],
-                      f"{name} -> {env.removeprefix('MiniGrid-')} ({len(zs['seeds'])} seeds, "
+                      f"{name} -> {env.removeprefix('MiniGrid-')} ({_seeds(len(zs['seeds']))}, "
                       f"{zs['episodes'][-1]} episodes)", color)
                 ax.lines[-1].set_linestyle(("-", "--", ":", "-.")[j % 4])
     for ax, label in zip(axes[0], ("success rate", "mean reward"), strict=True):
