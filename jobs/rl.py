@@ -342,9 +342,18 @@ def read_log(run: str | Path) -> dict[str, Any] | None:
     run = Path(run)
     if (run / LOG_FILE).is_file() or not (run / ARCHIVED_LOG).is_file():
         return read_json(run / LOG_FILE)
+    data = gunzip_or_none(run / ARCHIVED_LOG)
     try:
-        return json.loads(gzip.decompress((run / ARCHIVED_LOG).read_bytes()))
-    except (OSError, EOFError, ValueError, zlib.error):
+        return None if data is None else json.loads(data)
+    except ValueError:
+        return None
+
+
+def gunzip_or_none(path: str | Path) -> bytes | None:
+    """The gunzipped bytes of ``path``; None if it is missing, not gzip or cut short."""
+    try:
+        return gzip.decompress(Path(path).read_bytes())
+    except (OSError, EOFError, zlib.error):
         return None
 
 

@@ -31,14 +31,13 @@ import dataclasses
 import gzip
 import hashlib
 import re
-import zlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import Any, ClassVar
 
-from core.files import settings_hash, write_json
+from core.files import publish_folder, settings_hash, write_json
 from jobs.grid import DEFAULT_VARIANT, SweepError, _choices, _unknown
 
 __all__ = [
@@ -409,10 +408,10 @@ def read_log(folder: str | Path) -> dict[str, Any]:
 
 
 def _copy_into_place(final: Path, write: Callable[[Path], None]) -> Path:
-    """Makes ``final`` with ``write(folder)`` in a hidden folder beside it, then renames it.
+    """Makes ``final`` with ``write(folder)`` in a hidden folder beside it, then publishes it.
 
-    ``write`` may raise (a check of the copy): nothing changes then. An interrupted call leaves
-    the old ``final`` or none.
+    ``write`` may raise (a check of the copy): nothing changes then. ``final`` is always the
+    old folder or the new one (:func:`core.files.publish_folder`).
     """
     import shutil
     import uuid
@@ -422,9 +421,7 @@ def _copy_into_place(final: Path, write: Callable[[Path], None]) -> Path:
     stage_dir.mkdir()
     try:
         write(stage_dir)
-        if final.exists():
-            shutil.rmtree(final)
-        stage_dir.rename(final)
+        publish_folder(stage_dir, final, trash=final.parent / f".{stage_dir.name}.old")
     finally:
         if stage_dir.exists():
             shutil.rmtree(stage_dir)
@@ -432,13 +429,10 @@ def _copy_into_place(final: Path, write: Callable[[Path], None]) -> Path:
 
 
 def _kept_log_matches(kept: Path, sha: str) -> bool:
-    from jobs.rl import ARCHIVED_LOG
+    from jobs.rl import ARCHIVED_LOG, gunzip_or_none
 
-    try:
-        data = gzip.decompress((kept / ARCHIVED_LOG).read_bytes())
-    except (OSError, EOFError, zlib.error):
-        return False
-    return hashlib.sha256(data).hexdigest() == sha
+    data = gunzip_or_none(kept / ARCHIVED_LOG)
+    return data is not None and hashlib.sha256(data).hexdigest() == sha
 
 
 def archive_cell(folder: str | Path, dest: str | Path) -> Path:
@@ -526,6 +520,28 @@ def partial_frames(folder: str | Path) -> int:
     return frames
 
 
+def _copy_partial(src: Path, final: Path, frames: int) -> Path | None:
+    """Copies ``src``'s :data:`PARTIAL_FILES` into ``final``, checking the copy.
+
+    Not where a usable copy at ``final`` is as far on as ``frames``: None then.
+    """
+    import shutil
+
+    if final.exists():
+        try:
+            if partial_frames(final) >= frames:
+                return None
+        except SweepError:
+            pass  # an unusable copy is replaced
+
+    def write(stage_dir: Path) -> None:
+        for name in PARTIAL_FILES:
+            shutil.copy2(src / name, stage_dir / name)
+        partial_frames(stage_dir)
+
+    return _copy_into_place(final, write)
+
+
 def keep_partial(folder: str | Path, dest: str | Path) -> Path | None:
     """Copies an RL cell in flight (``OUT/.partial/NAME``) into ``dest/.partial/NAME``.
 
@@ -539,26 +555,11 @@ def keep_partial(folder: str | Path, dest: str | Path) -> Path | None:
     Raises:
         SweepError: see :func:`partial_frames`, for ``folder`` or the copy.
     """
-    import shutil
-
     folder, dest = Path(folder), Path(dest)
     frames = partial_frames(folder)
-    final = dest / ".partial" / folder.name
     if (dest / folder.name / "cell.json").is_file():
         return None
-    if final.exists():
-        try:
-            if partial_frames(final) >= frames:
-                return None
-        except SweepError:
-            pass  # an unusable copy is replaced
-
-    def write(stage_dir: Path) -> None:
-        for name in PARTIAL_FILES:
-            shutil.copy2(folder / name, stage_dir / name)
-        partial_frames(stage_dir)
-
-    return _copy_into_place(final, write)
+    return _copy_partial(folder, dest / ".partial" / folder.name, frames)
 
 
 def restore_partials(source: str | Path, out: str | Path) -> list[str]:
@@ -566,11 +567,9 @@ def restore_partials(source: str | Path, out: str | Path) -> list[str]:
 
     A cell finished in ``out`` or in ``source`` is left alone, and so is a cell in flight in
     ``out`` as far on as the kept copy (the sweep resumes what is there); a kept copy that is
-    further on replaces it. Each copy is made beside its place and renamed into it. Returns
-    the names of the cells copied.
+    further on replaces it. Each copy is checked and made beside its place, then renamed into
+    it. Returns the names of the cells copied.
     """
-    import shutil
-
     source, out = Path(source), Path(out)
     copied = []
     for kept in sorted((source / ".partial").glob("*/policy.pt")):
@@ -579,19 +578,6 @@ def restore_partials(source: str | Path, out: str | Path) -> list[str]:
             source / name / "cell.json"
         ).is_file():  # fmt: skip
             continue
-        frames = partial_frames(kept.parent)
-        local = out / ".partial" / name
-        if local.exists():
-            try:
-                if partial_frames(local) >= frames:
-                    continue
-            except SweepError:
-                pass  # an unusable local copy is replaced
-
-        def write(stage_dir: Path, kept_dir: Path = kept.parent) -> None:
-            for file in PARTIAL_FILES:
-                shutil.copy2(kept_dir / file, stage_dir / file)
-
-        _copy_into_place(local, write)
-        copied.append(name)
+        if _copy_partial(kept.parent, out / ".partial" / name, partial_frames(kept.parent)):
+            copied.append(name)
     return copied

@@ -18,7 +18,6 @@ sweep folder's lock: a running sweep is not touched (stop it first).
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from core.files import read_json  # noqa: E402
 from core.locks import FolderLock, FolderLocked  # noqa: E402
 from jobs.cell import read_record  # noqa: E402
 from jobs.grid import SweepError, expand_grid, load_sweep_file  # noqa: E402
@@ -43,8 +43,7 @@ def _not_the_presets(folder: Path, cells: dict, finished: bool) -> str | None:
     if finished:
         record = read_record(folder) or {}
         return None if record.get("hashes") == cell.hashes() else "other settings"
-    stages = json.loads((folder / "stages.json").read_text()) if (
-        folder / "stages.json").is_file() else {}  # fmt: skip
+    stages = read_json(folder / "stages.json") or {}
     return None if stages.get("train_hash") == cell.hashes()["train"] else "other settings"
 
 
